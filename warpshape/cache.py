@@ -1,0 +1,90 @@
+"""The on-disk cache (datasets, mesh hierarchies) and atomic file writes.
+
+The cache lives in ``$WARPSHAPE_CACHE`` if set, else in the user's cache folder
+(``$XDG_CACHE_HOME/warpshape`` or ``~/.cache/warpshape``). Every entry is keyed by a hash of everything
+that produced it, written to a temporary file and renamed into place, so a reader never sees a
+half-written entry and a killed writer leaves only a stray temporary file.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import json
+import os
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+
+def cache_dir(*parts: str) -> Path:
+    """The cache folder (created), or a sub-folder of it."""
+    root = os.environ.get("WARPSHAPE_CACHE")
+    if root:
+        base = Path(root).expanduser()
+    else:
+        base = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")).expanduser() / "warpshape"
+    path = base.joinpath(*parts)
+    path.mkdir(parents=True, exist_ok=True)
+    return path
+
+
+def hash_key(*items) -> str:
+    """A stable hex key for JSON-able items, bytes and NumPy arrays (contents, dtype and shape)."""
+    h = hashlib.sha256()
+    for item in items:
+        if isinstance(item, np.ndarray):
+            a = np.ascontiguousarray(item)
+            h.update(f"ndarray:{a.dtype.str}:{a.shape}".encode())
+            h.update(a.tobytes())
+        elif isinstance(item, (bytes, bytearray)):
+            h.update(b"bytes:" + bytes(item))
+        else:
+            h.update(("json:" + json.dumps(item, sort_keys=True, default=str)).encode())
+        h.update(b"\x00")
+    return h.hexdigest()[:32]
+
+
+@contextlib.contextmanager
+def atomic_write(path, mode: str = "wb"):
+    """Open a temporary file beside ``path``; on success fsync and rename it over ``path``.
+
+    On any exception the temporary file is removed and ``path`` is left as it was.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, mode) as fh:
+            yield fh
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
+        raise
+
+
+def save_npz(path, **arrays) -> None:
+    """Write arrays to ``path`` (``.npz``) atomically."""
+    with atomic_write(path) as fh:
+        np.savez(fh, **arrays)
+
+
+def load_npz(path) -> dict[str, np.ndarray] | None:
+    """Read a cache entry written by :func:`save_npz`; ``None`` if it is missing or unreadable.
+
+    An unreadable entry (truncated, corrupt) is deleted so that it is rebuilt.
+    """
+    path = Path(path)
+    if not path.is_file():
+        return None
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            return {k: data[k] for k in data.files}
+    except Exception:
+        with contextlib.suppress(OSError):
+            path.unlink()
+        return None
