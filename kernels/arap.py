@@ -1,0 +1,106 @@
+"""ARAP local step and right-hand side (Sorkine & Alexa 2007; paper Eq. 5-7), uniform weights.
+
+Arrays are batched ``(B, V)`` of ``vec3``/``mat33`` in float32 or float64 (``vec3f``/``vec3d``); the
+kernels are generic (``typing.Any``) and Warp specialises them per dtype at the first launch. Launch
+dimension is ``(B, V)``, so consecutive threads touch consecutive vertices of one mesh (coalesced on
+CUDA). The one-ring comes from a CSR adjacency (``indptr (V + 1,)``, ``indices (2E,)``, int32): each
+thread gathers over its own row, so no atomics are needed and the result does not depend on
+scheduling.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import warp as wp
+
+
+@wp.func
+def edge_covariance(
+    rest: wp.array2d(dtype=Any),
+    guess: wp.array2d(dtype=Any),
+    indptr: wp.array(dtype=wp.int32),
+    indices: wp.array(dtype=wp.int32),
+    b: int,
+    i: int,
+):
+    """``S_i = sum_j (x_j - x_i)(y_j - y_i)^T`` over the one-ring of ``i`` in mesh ``b``."""
+    xi = rest[b, i]
+    yi = guess[b, i]
+    s = wp.outer(xi - xi, yi - yi)  # a zero matrix of the arrays' own dtype
+    for k in range(indptr[i], indptr[i + 1]):
+        j = indices[k]
+        s += wp.outer(rest[b, j] - xi, guess[b, j] - yi)
+    return s
+
+
+@wp.func
+def rotation_from_covariance(s: Any):
+    """The proper rotation ``R = V U^T`` closest to the covariance ``S = U diag(sigma) V^T``.
+
+    ``wp.svd3`` returns ``U`` and ``V`` with determinant +1 and puts the sign of ``det S`` on the
+    smallest singular value, which is exactly the textbook reflection fix (flip ``U``'s column of the
+    smallest singular value where ``det(V U^T) < 0``) already applied, so ``V U^T`` is always a
+    rotation. For ``S = 0`` (a cell collapsed to a point, in the rest or the guess) ``wp.svd3`` returns
+    some arbitrary rotation; the identity is returned instead, as NumPy's SVD gives, never NaN.
+    """
+    if wp.ddot(s, s) == s.dtype(0.0):
+        return wp.identity(n=3, dtype=s.dtype)
+    sd = wp.mat33d(s)
+    u = wp.mat33d()
+    sigma = wp.vec3d()
+    v = wp.mat33d()
+    wp.svd3(sd, u, sigma, v)
+    return type(s)(v * wp.transpose(u))
+
+
+@wp.kernel(enable_backward=False)
+def accumulate_covariances(
+    rest: wp.array2d(dtype=Any),
+    guess: wp.array2d(dtype=Any),
+    indptr: wp.array(dtype=wp.int32),
+    indices: wp.array(dtype=wp.int32),
+    covariances: wp.array2d(dtype=Any),
+):
+    """``covariances[b, i] = S_i`` of rest ``(B, V)`` vec3 and guess ``(B, V)`` vec3."""
+    b, i = wp.tid()
+    covariances[b, i] = edge_covariance(rest, guess, indptr, indices, b, i)
+
+
+@wp.kernel(enable_backward=False)
+def fit_rotations(covariances: wp.array2d(dtype=Any), rotations: wp.array2d(dtype=Any)):
+    """``rotations[b, i]`` = the reflection-safe SVD rotation of ``covariances[b, i]`` (both mat33)."""
+    b, i = wp.tid()
+    rotations[b, i] = rotation_from_covariance(covariances[b, i])
+
+
+@wp.kernel(enable_backward=False)
+def fit_rotations_fused(
+    rest: wp.array2d(dtype=Any),
+    guess: wp.array2d(dtype=Any),
+    indptr: wp.array(dtype=wp.int32),
+    indices: wp.array(dtype=wp.int32),
+    rotations: wp.array2d(dtype=Any),
+):
+    """:func:`accumulate_covariances` then :func:`fit_rotations` in one pass, without storing ``S``."""
+    b, i = wp.tid()
+    rotations[b, i] = rotation_from_covariance(edge_covariance(rest, guess, indptr, indices, b, i))
+
+
+@wp.kernel(enable_backward=False)
+def assemble_rhs(
+    rest: wp.array2d(dtype=Any),
+    rotations: wp.array2d(dtype=Any),
+    indptr: wp.array(dtype=wp.int32),
+    indices: wp.array(dtype=wp.int32),
+    rhs: wp.array2d(dtype=Any),
+):
+    """``rhs[b, i] = sum_j 1/2 (R_i + R_j)(x_i - x_j)``, the global step's right-hand side (vec3)."""
+    b, i = wp.tid()
+    xi = rest[b, i]
+    ri = rotations[b, i]
+    acc = xi - xi
+    for k in range(indptr[i], indptr[i + 1]):
+        j = indices[k]
+        acc += (ri + rotations[b, j]) * (xi - rest[b, j])
+    rhs[b, i] = acc * xi.dtype(0.5)

@@ -1,0 +1,187 @@
+"""Batched Jacobi-preconditioned conjugate gradient on the uniform graph Laplacian with Dirichlet vertices.
+
+Solves, for every mesh ``b`` of a batch and every coordinate ``c``, the system ``L_ff x_f = rhs_f + A_fd x_d``
+(``L = D - A`` the uniform Laplacian of the one-ring, ``f`` the free and ``d`` the Dirichlet vertices,
+whose values stay as they are in ``x``). That is ``3 B`` independent SPD systems sharing one sparsity
+pattern; the three coordinates of a mesh share also the matrix, so a "system scalar" is a ``vec3`` per
+mesh and all updates are componentwise.
+
+Matrix-free from CSR. The free/Dirichlet split is carried by ``inv_diag (B, V)``: ``1 / deg_i`` on free
+vertices and exactly 0 on Dirichlet (and isolated) ones, so the preconditioned residual, the search
+direction and the update vanish there by construction and ``x`` is never written at a Dirichlet vertex.
+
+One CG iteration is two launches over the whole batch, with no host round trip:
+
+* :func:`cg_direction_matvec` forms ``p = z + beta p_old`` *and* ``q = L_ff p`` in one pass (it reads
+  ``z`` and ``p_old`` of the neighbours, so ``p`` is double-buffered), and accumulates ``p . q``;
+* :func:`cg_update` takes the step ``alpha = (r . z) / (p . q)``, updates ``x``, ``r``, ``z`` and
+  accumulates ``r . z`` and ``r . r`` for the next iteration.
+
+Scalars live in history arrays ``(max_iter + 1, B)`` of vec3 (row ``k`` = iteration ``k``), zeroed once per
+solve, so no launch has to clear an accumulator that another launch is still reading. A system whose
+residual is at or below ``tol`` relative to its right-hand side takes zero steps from then on (its
+``alpha`` is 0); the host only looks at the history every few iterations to stop early.
+
+Reductions: a launch is ``(B, T)`` with ``T`` threads per mesh; thread ``t`` visits vertices
+``t, t + T, t + 2T, ...`` (consecutive threads, consecutive vertices: coalesced on CUDA) and adds its
+partial sum with a single ``atomic_add``, ``T`` atomics per mesh and launch instead of ``V``.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import warp as wp
+
+
+@wp.func
+def guarded_ratio(num: Any, den: Any, active: Any):
+    """Componentwise ``num / den`` where ``active`` is nonzero and ``den`` is not 0, else 0."""
+    out = num - num
+    for c in range(3):
+        if active[c] != num.dtype(0.0) and den[c] != num.dtype(0.0):
+            out[c] = num[c] / den[c]
+    return out
+
+
+@wp.func
+def active_systems(rr: Any, bb: Any, tol2: Any):
+    """Componentwise 1 where ``||r||^2 > tol^2 ||f||^2`` (the system still iterates), else 0."""
+    out = rr - rr
+    for c in range(3):
+        if rr[c] > tol2 * bb[c]:
+            out[c] = rr.dtype(1.0)
+    return out
+
+
+@wp.kernel(enable_backward=False)
+def cg_initial_residual(
+    x: wp.array2d(dtype=Any),
+    rhs: wp.array2d(dtype=Any),
+    inv_diag: wp.array2d(dtype=Any),
+    indptr: wp.array(dtype=wp.int32),
+    indices: wp.array(dtype=wp.int32),
+    threads: int,
+    r: wp.array2d(dtype=Any),
+    z: wp.array2d(dtype=Any),
+    p_a: wp.array2d(dtype=Any),
+    p_b: wp.array2d(dtype=Any),
+    rz: wp.array2d(dtype=Any),
+    rr: wp.array2d(dtype=Any),
+    bb: wp.array(dtype=Any),
+):
+    """Residual ``r = f - L_ff x_f`` of the warm start ``x``, ``z = r / deg``; zeroes both ``p`` buffers.
+
+    Accumulates into row 0 of ``rz``, ``rr`` and into ``bb = ||f||^2`` with ``f = rhs_f + A_fd x_d``, the
+    effective right-hand side against which convergence is judged.
+    """
+    b, t = wp.tid()
+    zero = x[b, 0] - x[b, 0]
+    acc_rz = zero
+    acc_rr = zero
+    acc_bb = zero
+    for i in range(t, x.shape[1], threads):
+        p_a[b, i] = zero
+        p_b[b, i] = zero
+        d = inv_diag[b, i]
+        if d == inv_diag.dtype(0.0):
+            r[b, i] = zero
+            z[b, i] = zero
+            continue
+        xi = x[b, i]
+        f = rhs[b, i]
+        lap = zero
+        for k in range(indptr[i], indptr[i + 1]):
+            j = indices[k]
+            xj = x[b, j]
+            lap += xi - xj
+            if inv_diag[b, j] == inv_diag.dtype(0.0):
+                f += xj
+        ri = rhs[b, i] - lap
+        zi = ri * d
+        r[b, i] = ri
+        z[b, i] = zi
+        acc_rz += wp.cw_mul(ri, zi)
+        acc_rr += wp.cw_mul(ri, ri)
+        acc_bb += wp.cw_mul(f, f)
+    wp.atomic_add(rz, 0, b, acc_rz)
+    wp.atomic_add(rr, 0, b, acc_rr)
+    wp.atomic_add(bb, b, acc_bb)
+
+
+@wp.kernel(enable_backward=False)
+def cg_direction_matvec(
+    z: wp.array2d(dtype=Any),
+    p_old: wp.array2d(dtype=Any),
+    inv_diag: wp.array2d(dtype=Any),
+    indptr: wp.array(dtype=wp.int32),
+    indices: wp.array(dtype=wp.int32),
+    rz: wp.array2d(dtype=Any),
+    rr: wp.array2d(dtype=Any),
+    bb: wp.array(dtype=Any),
+    tol2: Any,
+    k: int,
+    threads: int,
+    p: wp.array2d(dtype=Any),
+    q: wp.array2d(dtype=Any),
+    pq: wp.array2d(dtype=Any),
+):
+    """``p = z + beta p_old`` (``beta = rz[k] / rz[k-1]``, 0 at ``k = 0``), ``q = L_ff p``, ``pq[k] += p . q``."""
+    b, t = wp.tid()
+    zero = z[b, 0] - z[b, 0]
+    beta = zero
+    if k > 0:
+        beta = guarded_ratio(rz[k, b], rz[k - 1, b], active_systems(rr[k, b], bb[b], tol2))
+    acc = zero
+    for i in range(t, z.shape[1], threads):
+        d = inv_diag[b, i]
+        if d == inv_diag.dtype(0.0):
+            continue
+        pi = z[b, i] + wp.cw_mul(beta, p_old[b, i])
+        # Dirichlet neighbours have z = p_old = 0, so the sum runs over free neighbours only.
+        nsum = zero
+        for e in range(indptr[i], indptr[i + 1]):
+            j = indices[e]
+            nsum += z[b, j] + wp.cw_mul(beta, p_old[b, j])
+        qi = pi * inv_diag.dtype(indptr[i + 1] - indptr[i]) - nsum
+        p[b, i] = pi
+        q[b, i] = qi
+        acc += wp.cw_mul(pi, qi)
+    wp.atomic_add(pq, k, b, acc)
+
+
+@wp.kernel(enable_backward=False)
+def cg_update(
+    p: wp.array2d(dtype=Any),
+    q: wp.array2d(dtype=Any),
+    inv_diag: wp.array2d(dtype=Any),
+    rz: wp.array2d(dtype=Any),
+    rr: wp.array2d(dtype=Any),
+    pq: wp.array2d(dtype=Any),
+    bb: wp.array(dtype=Any),
+    tol2: Any,
+    k: int,
+    threads: int,
+    x: wp.array2d(dtype=Any),
+    r: wp.array2d(dtype=Any),
+    z: wp.array2d(dtype=Any),
+):
+    """``x += alpha p``, ``r -= alpha q``, ``z = r / deg`` with ``alpha = rz[k] / pq[k]``; fills row ``k + 1``."""
+    b, t = wp.tid()
+    zero = x[b, 0] - x[b, 0]
+    alpha = guarded_ratio(rz[k, b], pq[k, b], active_systems(rr[k, b], bb[b], tol2))
+    acc_rz = zero
+    acc_rr = zero
+    for i in range(t, x.shape[1], threads):
+        d = inv_diag[b, i]
+        if d == inv_diag.dtype(0.0):
+            continue
+        x[b, i] = x[b, i] + wp.cw_mul(alpha, p[b, i])
+        ri = r[b, i] - wp.cw_mul(alpha, q[b, i])
+        zi = ri * d
+        r[b, i] = ri
+        z[b, i] = zi
+        acc_rz += wp.cw_mul(ri, zi)
+        acc_rr += wp.cw_mul(ri, ri)
+    wp.atomic_add(rz, k + 1, b, acc_rz)
+    wp.atomic_add(rr, k + 1, b, acc_rr)

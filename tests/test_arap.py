@@ -1,0 +1,257 @@
+"""ARAP: the Warp backend against the NumPy/SciPy reference, and the properties ARAP must have."""
+
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+import pytest
+import torch
+
+from warpshape.arap import ARAPSolver, arap, arap_energy
+
+# Differences allowed between the Warp (CG to tol=1e-6) and the reference (direct) backends, as
+# fractions of the bounding-box diagonal: float64 as the issue asks; float32 carries ~1e-7 rounding
+# through S_i and ~50 CG iterations (the SVD itself runs in float64: wp.svd3 in float32 is off by up to
+# 2e-2 in R on near-planar cells), and measures ~2e-6 here.
+TOL64 = 1e-4
+TOL32 = 2e-5
+
+
+def _rot(axis: int, angle):
+    """(..., 3, 3) rotation about a coordinate axis by ``angle`` (tensor of any shape)."""
+    c, s = torch.cos(angle), torch.sin(angle)
+    one, zero = torch.ones_like(c), torch.zeros_like(c)
+    a, b = [(1, 2), (2, 0), (0, 1)][axis]
+    m = [[None] * 3 for _ in range(3)]
+    for i in range(3):
+        for j in range(3):
+            m[i][j] = one if (i == j == axis) else zero
+    m[a][a], m[a][b], m[b][a], m[b][b] = c, -s, s, c
+    return torch.stack([torch.stack(row, -1) for row in m], -2)
+
+
+def _deform(v: torch.Tensor, kind: str, seed: int = 0) -> torch.Tensor:
+    """A bent, twisted or noisy version of ``v`` (V, 3); noise is relative to the mesh size."""
+    g = torch.Generator().manual_seed(seed)
+    h = v[:, 2:3] - v[:, 2].min()
+    size = float((v.max(0).values - v.min(0).values).norm())
+    if kind == "bend":
+        return (_rot(1, 0.8 * h[:, 0] / size) @ v[:, :, None])[:, :, 0]
+    if kind == "twist":
+        return (_rot(2, 2.0 * h[:, 0] / size) @ v[:, :, None])[:, :, 0]
+    if kind == "noise":
+        return v + 0.02 * size * torch.randn(v.shape, generator=g, dtype=v.dtype)
+    raise AssertionError(kind)
+
+
+def _batch(mesh, dtype, kinds=("bend", "twist", "noise")):
+    v, f = mesh
+    v = torch.as_tensor(v, dtype=dtype)
+    rest = v.expand(len(kinds), *v.shape).contiguous()
+    guess = torch.stack([_deform(v, k, seed=i) for i, k in enumerate(kinds)])
+    # Noise on every guess too, so no sample is an exact isometry of the rest mesh.
+    g = torch.Generator().manual_seed(7)
+    size = float((v.max(0).values - v.min(0).values).norm())
+    guess = guess + 0.003 * size * torch.randn(guess.shape, generator=g, dtype=dtype)
+    return rest, guess, torch.as_tensor(f), size
+
+
+def _anchors(num_vertices, batch, per_sample, fraction=0.05, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    k = max(1, int(fraction * num_vertices))
+    if not per_sample:
+        return torch.randperm(num_vertices, generator=g)[:k]
+    return torch.stack([torch.randperm(num_vertices, generator=g)[:k] for _ in range(batch)])
+
+
+@pytest.fixture(params=["sphere", "capsule"])
+def mesh(request):
+    return request.getfixturevalue(request.param)
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+@pytest.mark.parametrize("per_sample", [False, True])
+def test_warp_matches_reference(mesh, dtype, per_sample):
+    rest, guess, faces, size = _batch(mesh, dtype)
+    anchors = _anchors(rest.shape[1], rest.shape[0], per_sample)
+    out = arap(rest, guess, faces, anchors)
+    ref = arap(rest, guess, faces, anchors, backend="numpy")
+    assert out.shape == guess.shape and out.dtype == dtype and ref.dtype == dtype
+    err = float((out.double() - ref.double()).norm(dim=-1).max()) / size
+    assert err < (TOL64 if dtype == torch.float64 else TOL32), err
+    # The comparison means something only if ARAP moved the vertices well beyond that bound.
+    moved = float((ref.double() - guess.double()).norm(dim=-1).max()) / size
+    assert moved > 100 * TOL64
+    assert out.arap_stats.converged and out.arap_stats.cg_iterations.max() > 0
+
+
+def test_rotations_are_proper_and_match_numpy():
+    """wp.svd3's sign convention: ``V U^T`` must be the reflection-fixed Kabsch rotation."""
+    import warp as wp
+
+    from warpshape import _warp
+    from warpshape.kernels.arap import fit_rotations
+
+    _warp.init()
+    rng = np.random.default_rng(3)
+    s = rng.standard_normal((1, 64, 3, 3))
+    s[0, ::2] *= -1.0  # half of them with det < 0
+    s[0, 1] = 0.0  # a collapsed cell
+    out = wp.zeros((1, 64), dtype=wp.mat33d)
+    wp.launch(fit_rotations, (1, 64), inputs=[wp.array(s, dtype=wp.mat33d)], outputs=[out])
+    r = out.numpy()[0]
+    assert np.all(np.isfinite(r))
+    np.testing.assert_allclose(np.linalg.det(r), 1.0, atol=1e-9)
+    np.testing.assert_allclose(r[1], np.eye(3), atol=1e-12)
+    u, _, vt = np.linalg.svd(s[0])
+    d = np.sign(np.linalg.det(np.swapaxes(vt, 1, 2) @ np.swapaxes(u, 1, 2)))
+    u[:, :, 2] *= d[:, None]
+    ref = np.swapaxes(vt, 1, 2) @ np.swapaxes(u, 1, 2)
+    np.testing.assert_allclose(np.delete(r, 1, 0), np.delete(ref, 1, 0), atol=1e-6)
+
+
+@pytest.mark.parametrize("backend", ["warp", "numpy"])
+def test_rigid_motion_is_kept(sphere, backend):
+    v = torch.as_tensor(sphere[0])
+    q = _rot(0, torch.tensor(0.7, dtype=v.dtype)) @ _rot(2, torch.tensor(-1.1, dtype=v.dtype))
+    guess = (v @ q.T + torch.tensor([0.3, -2.0, 1.0], dtype=v.dtype))[None].repeat(2, 1, 1)
+    out = arap(v[None].repeat(2, 1, 1), guess, sphere[1], _anchors(len(v), 2, True), backend=backend)
+    assert float((out - guess).abs().max()) < 1e-6
+
+
+@pytest.mark.parametrize("backend", ["warp", "numpy"])
+def test_one_iteration_does_not_raise_energy(capsule, backend):
+    rest, guess, faces, _ = _batch(capsule, torch.float64)
+    out = arap(rest, guess, faces, _anchors(rest.shape[1], 3, True), backend=backend)
+    before, after = arap_energy(rest, guess, faces), arap_energy(rest, out, faces)
+    assert torch.all(after <= before * (1 + 1e-9)), (before, after)
+    assert torch.all(after < 0.9 * before)
+
+
+def test_iterations_converge_to_reference(capsule):
+    rest, guess, faces, size = _batch(capsule, torch.float64)
+    anchors = _anchors(rest.shape[1], 3, True)
+    ref = arap(rest, guess, faces, anchors, iterations=30, backend="numpy")
+    energies, dists = [], []
+    y = guess
+    for _ in range(8):
+        y = arap(rest, y, faces, anchors, tol=1e-9)
+        energies.append(arap_energy(rest, y, faces))
+        dists.append(float((y - ref).norm(dim=-1).max()) / size)
+    energies = torch.stack(energies)
+    assert torch.all(energies[1:] <= energies[:-1] * (1 + 1e-9)), energies
+    # ARAP with 5 % anchors converges slowly (first order), but steadily towards the fixed point.
+    assert all(b < a for a, b in zip(dists, dists[1:])) and dists[-1] < 0.7 * dists[0], dists
+    # Several iterations in one call are the same as chained calls, and agree with the reference.
+    many = arap(rest, guess, faces, anchors, iterations=30, tol=1e-9)
+    assert float((many - ref).norm(dim=-1).max()) / size < TOL64
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+@pytest.mark.parametrize("backend", ["warp", "numpy"])
+def test_anchors_exact_and_output_like_guess(sphere, dtype, backend):
+    rest, guess, faces, _ = _batch(sphere, dtype)
+    guess.requires_grad_(True)
+    anchors = _anchors(rest.shape[1], 3, True)
+    out = arap(rest, guess, faces, anchors, backend=backend)
+    assert out.shape == guess.shape and out.dtype == guess.dtype and out.device == guess.device
+    assert not out.requires_grad and out.data_ptr() != guess.data_ptr()
+    for b in range(3):
+        assert torch.equal(out[b, anchors[b]], guess.detach()[b, anchors[b]])
+    # A single mesh (V, 3) with (K,) anchors works the same.
+    one = arap(rest[0], guess[0], faces, anchors[0], backend=backend)
+    assert one.shape == guess.shape[1:]
+    assert torch.allclose(one, out[0], atol=1e-6 if dtype == torch.float64 else 1e-4)
+
+
+def test_batch_equals_per_sample(capsule):
+    rest, guess, faces, _ = _batch(capsule, torch.float64)
+    anchors = _anchors(rest.shape[1], 3, True)
+    out = arap(rest, guess, faces, anchors)
+    for b in range(3):
+        single = arap(rest[b : b + 1], guess[b : b + 1], faces, anchors[b : b + 1])
+        # Each mesh is an independent set of CG systems: the same arithmetic, batch or not.
+        assert torch.allclose(single[0], out[b], atol=1e-12, rtol=0)
+
+
+def test_solver_reuse_and_stats(sphere):
+    rest, guess, faces, _ = _batch(sphere, torch.float32)
+    solver = ARAPSolver(faces, rest.shape[1], "cpu")
+    a = solver(rest, guess, _anchors(rest.shape[1], 3, True, seed=1))
+    b = solver(rest, guess, _anchors(rest.shape[1], 3, True, seed=2))
+    assert not torch.equal(a, b)  # different anchors, different result, same buffers
+    st = solver.last_stats
+    assert st.cg_iterations.shape == (1, 3, 3) and st.residuals.shape == (1, 3, 3)
+    assert np.all(st.residuals <= 1e-6) and np.all(st.cg_iterations > 0)
+
+
+def test_nonconvergence_warns(capsule):
+    rest, guess, faces, _ = _batch(capsule, torch.float64)
+    with pytest.warns(RuntimeWarning, match=r"did not reach relative residual 1e-06 within 1 iterations"):
+        out = arap(rest, guess, faces, _anchors(rest.shape[1], 3, False), max_iter=1)
+    assert not out.arap_stats.converged and torch.isfinite(out).all()
+
+
+@pytest.mark.parametrize("backend", ["warp", "numpy"])
+def test_degenerate_cells_give_no_nan(sphere, backend):
+    v, f = sphere
+    rest = torch.as_tensor(v).clone()
+    guess = _deform(rest, "bend")
+    # A collapsed cell in the guess (one-ring on one point), a flat patch in the rest mesh, and a
+    # whole guess collapsed to a point: S_i = 0, rank-deficient S_i, every S_i = 0.
+    ring = np.unique(f[np.any(f == 0, axis=1)])
+    guess[ring] = guess[0].clone()
+    rest[:, 2] = torch.where(rest[:, 2] > 0.8, 0.8, rest[:, 2])
+    anchors = _anchors(len(v), 1, False)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        out = arap(rest, guess, f, anchors, backend=backend)
+    assert torch.isfinite(out).all()
+    point = torch.zeros_like(guess)
+    out = arap(rest, point, f, anchors, backend=backend)
+    assert torch.isfinite(out).all()
+
+
+def _bad_inputs(sphere):
+    v, f = sphere
+    rest = torch.as_tensor(v)
+    guess = rest + 0.01
+    V = len(v)
+    ok = torch.arange(0, V, 20)
+    nan = guess.clone()
+    nan[5, 1] = float("nan")
+    inf = rest.clone()
+    inf[3, 0] = float("inf")
+    return {
+        "shape mismatch": (rest, guess[:-1], f, ok, r"differ in shape"),
+        "batch vs single": (rest[None], guess, f, ok, r"differ in shape"),
+        "not xyz": (rest[:, :2], guess[:, :2], f, ok, r"expected shape"),
+        "dtype mismatch": (rest.float(), guess, f, ok, r"differ in dtype"),
+        "integer points": (rest.long(), guess.long(), f, ok, r"float32 or float64"),
+        "too few vertices": (rest[:-3], guess[:-3], f, ok, r"out of range"),
+        "V not matching faces": (rest, guess, f[:, ::-1] + V, ok, r"out of range"),
+        "nan guess": (rest, nan, f, ok, r"guess: contains NaN"),
+        "inf rest": (inf, guess, f, ok, r"rest: contains NaN"),
+        "anchor out of range": (rest, guess, f, torch.tensor([0, V]), r"out of range"),
+        "negative anchor": (rest, guess, f, torch.tensor([-1, 4]), r"out of range"),
+        "repeated anchor": (rest, guess, f, torch.tensor([3, 9, 3]), r"vertex 3 repeated"),
+        "empty anchors": (rest, guess, f, torch.tensor([], dtype=torch.long), r"empty anchor set"),
+        "float anchors": (rest, guess, f, ok.double(), r"integer vertex indices"),
+        "anchors batch mismatch": (rest[None].repeat(2, 1, 1), guess[None].repeat(2, 1, 1), f,
+                                   ok[None].repeat(3, 1), r"does not match a batch"),
+        "bad faces": (rest, guess, f[:, :2], ok, r"faces"),
+    }
+
+
+@pytest.mark.parametrize("backend", ["warp", "numpy"])
+def test_bad_input_raises(sphere, backend):
+    for name, (r, g, f, a, msg) in _bad_inputs(sphere).items():
+        with pytest.raises(ValueError, match=msg):
+            arap(r, g, f, a, backend=backend)
+            pytest.fail(f"no ValueError for {name}")
+    v = torch.as_tensor(sphere[0])
+    for kwargs, msg in (({"iterations": 0}, "iterations"), ({"tol": -1.0}, "tol"), ({"max_iter": 0}, "max_iter"),
+                        ({"backend": "cholmod"}, "backend")):
+        with pytest.raises(ValueError, match=msg):
+            arap(v, v, sphere[1], torch.arange(4), **{"backend": backend, **kwargs})
