@@ -1,0 +1,170 @@
+"""warpshape.ops / warpshape.nn: Warp kernels against torch references, gradients, bad input, quiet start."""
+
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import scipy.sparse as sp
+import torch
+
+from warpshape.hierarchy import build_hierarchy
+from warpshape.nn import Pool, SpiralConv
+from warpshape.ops import CSR, sparse_matmul, spiral_gather, spiral_index
+from warpshape.spirals import build_spirals
+
+
+@pytest.fixture(scope="module")
+def spirals(sphere):
+    v, f = sphere
+    return build_spirals(f, len(v), 9)
+
+
+@pytest.fixture(scope="module")
+def padded_spirals():
+    """A small table with padding entries (index V = 6); vertex 3 is read only by its own spiral."""
+    v = 6
+    s = torch.tensor([[0, 1, 2], [1, 2, 6], [2, 0, 1], [3, 6, 6], [4, 0, 6], [5, 4, 0]])
+    return s, v
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_gather_matches_index_select(spirals, dtype):
+    x = torch.randn(3, spirals.shape[0], 5, dtype=dtype)
+    a = spiral_gather(x, spirals)
+    b = spiral_gather(x, spirals, backend="torch")
+    assert a.shape == (3, spirals.shape[0], 9 * 5) and a.dtype == dtype
+    # A gather copies values, so both backends agree bit for bit.
+    assert torch.equal(a, b)
+    # And the layout is out[b, v, l*C + c] = x[b, s[v, l], c].
+    torch.testing.assert_close(a.reshape(3, -1, 9, 5)[1, 17, 4], x[1, spirals[17, 4]], rtol=0, atol=0)
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_gather_backward_matches_torch(spirals, dtype):
+    x1 = torch.randn(2, spirals.shape[0], 4, dtype=dtype, requires_grad=True)
+    x2 = x1.detach().clone().requires_grad_(True)
+    g = torch.randn(2, spirals.shape[0], 36, dtype=dtype)
+    spiral_gather(x1, spirals).backward(g)
+    spiral_gather(x2, spirals, backend="torch").backward(g)
+    tol = 1e-12 if dtype == torch.float64 else 1e-6
+    torch.testing.assert_close(x1.grad, x2.grad, rtol=tol, atol=tol)
+
+
+def test_gather_gradcheck(padded_spirals):
+    s, v = padded_spirals
+    x = torch.randn(2, v, 3, dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(lambda t: spiral_gather(t, s), (x,))
+    assert torch.autograd.gradgradcheck(lambda t: spiral_gather(t, s) ** 2, (x,))
+
+
+def test_padding_gives_zeros_and_no_gradient(padded_spirals):
+    s, v = padded_spirals
+    x = torch.randn(1, v, 2, dtype=torch.float64, requires_grad=True)
+    y = spiral_gather(x, s)
+    out = y.reshape(1, v, 3, 2)
+    assert torch.all(out[0, 3, 1:] == 0) and torch.all(out[0, 1, 2] == 0)
+    # The gradient of x[u] counts exactly how often u is read, padding never.
+    y.sum().backward()
+    counts = torch.bincount(s.reshape(-1), minlength=v + 1)[:v].to(torch.float64)
+    torch.testing.assert_close(x.grad[0, :, 0], counts)
+
+
+def test_gather_bad_input(spirals):
+    x = torch.randn(2, spirals.shape[0], 3)
+    with pytest.raises(ValueError, match="indices must lie"):
+        spiral_gather(x, torch.full_like(spirals, spirals.shape[0] + 1))
+    with pytest.raises(ValueError, match="indices must lie"):
+        spiral_gather(x, spirals - 1)
+    with pytest.raises(ValueError, match="vertices|rows"):
+        spiral_gather(x[:, :-1], spirals)
+    with pytest.raises(ValueError, match="shape"):
+        spiral_gather(x[0], spirals)
+    with pytest.raises(ValueError, match="dtype"):
+        spiral_gather(x.to(torch.int32), spirals)
+    with pytest.raises(ValueError, match="integer"):
+        spiral_gather(x, spirals.float())
+    with pytest.raises(ValueError, match="backend"):
+        spiral_gather(x, spirals, backend="numpy")
+
+
+def _random_sparse(rows, cols, nnz_per_row, seed=0):
+    rng = np.random.default_rng(seed)
+    r = np.repeat(np.arange(rows), nnz_per_row)
+    c = rng.integers(0, cols, size=len(r))
+    return sp.csr_matrix((rng.standard_normal(len(r)), (r, c)), shape=(rows, cols))
+
+
+@pytest.mark.parametrize("backend", ["warp", "torch"])
+def test_sparse_matmul_matches_scipy(backend):
+    m = _random_sparse(40, 30, 3)
+    x = torch.randn(2, 30, 5, dtype=torch.float64)
+    y = sparse_matmul(x, CSR.from_scipy(m, torch.float64), backend=backend)
+    expected = np.stack([m @ x[i].numpy() for i in range(2)])
+    np.testing.assert_allclose(y.numpy(), expected, rtol=1e-12, atol=1e-12)
+
+
+def test_sparse_matmul_gradcheck_and_empty_rows():
+    m = _random_sparse(12, 9, 2).tolil()
+    m[4, :] = 0  # an empty row must give zeros
+    m = m.tocsr()
+    m.eliminate_zeros()
+    a = CSR.from_scipy(m, torch.float64)
+    x = torch.randn(2, 9, 3, dtype=torch.float64, requires_grad=True)
+    assert torch.all(sparse_matmul(x, a)[:, 4] == 0)
+    assert torch.autograd.gradcheck(lambda t: sparse_matmul(t, a), (x,))
+    with pytest.raises(ValueError, match="rows"):
+        sparse_matmul(torch.randn(2, 8, 3), a)
+
+
+@pytest.mark.parametrize("c_in,c_out", [(3, 8), (8, 3)])
+def test_spiral_conv_forms_agree(spirals, c_in, c_out):
+    torch.manual_seed(0)
+    gather = SpiralConv(c_in, c_out, spirals, form="gather").double()
+    gsum = SpiralConv(c_in, c_out, spirals, form="gather-sum").double()
+    ref = SpiralConv(c_in, c_out, spirals, backend="torch").double()
+    gsum.load_state_dict(gather.state_dict())
+    ref.load_state_dict(gather.state_dict())
+    x = torch.randn(2, spirals.shape[0], c_in, dtype=torch.float64, requires_grad=True)
+    ys = [m(x) for m in (gather, gsum, ref)]
+    for y in ys[1:]:
+        torch.testing.assert_close(y, ys[0], rtol=1e-12, atol=1e-12)
+    grads = [torch.autograd.grad(y.square().sum(), [x, m.layer.weight]) for y, m in zip(ys, (gather, gsum, ref))]
+    for g in grads[1:]:
+        for a, b in zip(g, grads[0]):
+            torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-10)
+    assert SpiralConv(c_in, c_out, spirals).form == ("gather-sum" if c_out < c_in else "gather")
+
+
+def test_spiral_conv_gradcheck(padded_spirals):
+    s, v = padded_spirals
+    for form in ("gather", "gather-sum"):
+        conv = SpiralConv(3, 2, s, form=form).double()
+        x = torch.randn(2, v, 3, dtype=torch.float64, requires_grad=True)
+        assert torch.autograd.gradcheck(conv, (x,))
+    with pytest.raises(ValueError, match="expected input"):
+        conv(torch.randn(2, v, 4, dtype=torch.float64))
+    assert "seq_length=3" in repr(conv)
+
+
+def test_pool_matches_hierarchy(sphere):
+    v, f = sphere
+    levels = build_hierarchy(v, f, factors=(4,))
+    x = torch.randn(2, len(v), 3, dtype=torch.float64)
+    down, up = Pool(levels[1].down), Pool(levels[1].up)
+    xd = down(x)
+    np.testing.assert_allclose(xd[1].numpy(), levels[1].down @ x[1].numpy(), rtol=1e-12)
+    np.testing.assert_allclose(up(xd)[0].numpy(), levels[1].up @ xd[0].numpy(), rtol=1e-12)
+    torch.testing.assert_close(Pool(levels[1].up, backend="torch")(xd), up(xd))
+    # Buffers travel with state_dict.
+    assert {"a_indptr", "a_indices", "a_values"} <= set(down.state_dict())
+
+
+def test_warp_starts_quietly():
+    code = (
+        "import torch; from warpshape.ops import spiral_gather;"
+        "print(spiral_gather(torch.ones(1, 2, 1), torch.tensor([[0, 1], [1, 2]])).sum().item())"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "3.0"
+    assert out.stderr == ""

@@ -1,0 +1,152 @@
+"""Torch modules of the spiral autoencoder: spiral convolution and hierarchy pooling.
+
+Operators (spirals, pooling matrices) are registered as buffers, so they follow ``.to(device)`` and
+are saved with the model's ``state_dict``.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from .ops import CSR, SpiralIndex, _check_backend, check_spirals, sparse_matmul, spiral_gather, spiral_index
+
+FORMS = ("auto", "gather", "gather-sum")
+
+
+def _register_csr(module: nn.Module, prefix: str, csr: CSR, persistent: bool) -> None:
+    module.register_buffer(f"{prefix}_indptr", csr.indptr, persistent=persistent)
+    module.register_buffer(f"{prefix}_indices", csr.indices, persistent=persistent)
+    module.register_buffer(f"{prefix}_values", csr.values, persistent=persistent)
+
+
+def _csr_buffer(module: nn.Module, prefix: str, shape) -> CSR:
+    return CSR(
+        getattr(module, f"{prefix}_indptr"),
+        getattr(module, f"{prefix}_indices"),
+        getattr(module, f"{prefix}_values"),
+        tuple(shape),
+    )
+
+
+def _gather_sum_csr(spirals: torch.Tensor) -> CSR:
+    """``(V, V*L)`` matrix summing row ``spirals[v, l] * L + l`` of ``Z (B, V*L, C)`` into ``v``."""
+    v, length = spirals.shape
+    flat = spirals.reshape(-1)
+    keep = flat < v
+    rows = torch.arange(v).repeat_interleave(length)[keep]
+    cols = (flat * length + torch.arange(length).repeat(v))[keep]
+    return CSR.from_coo(rows, cols, torch.ones(int(keep.sum())), (v, v * length))
+
+
+class SpiralConv(nn.Module):
+    """Spiral convolution (SpiralNet++): gather each vertex's spiral, then one Linear over ``L * C_in``.
+
+    ``y[b, v] = W @ concat_l x[b, spirals[v, l]] + bias``, with zeros where the spiral is padded.
+
+    Two forms compute the same map. ``"gather"`` materialises the gathered ``(B, V, L*C_in)`` tensor, then
+    multiplies. ``"gather-sum"`` first multiplies every vertex by each of the ``L`` weight blocks,
+    ``Z (B, V, L*C_out)``, then sums ``Z`` along the spiral with a Warp sparse product; it moves
+    ``L*C_out`` instead of ``L*C_in`` numbers per vertex. ``"auto"`` takes the form that moves fewer
+    (``gather-sum`` when ``C_out < C_in``), which is also the one that measured faster (see
+    ``benchmarks/bench_spiral.py``).
+
+    Args:
+        in_channels: ``C_in``.
+        out_channels: ``C_out``.
+        spirals: ``(V, L)`` integer spiral table (entries in ``[0, V]``, ``V`` = padding).
+        backend: ``"warp"`` or ``"torch"`` (``index_select`` reference; always the gather form).
+        form: ``"auto"``, ``"gather"`` or ``"gather-sum"``.
+
+    Shapes: input ``(B, V, C_in)``, output ``(B, V, C_out)``, float32 or float64.
+    """
+
+    def __init__(self, in_channels: int, out_channels: int, spirals, backend: str = "warp", form: str = "auto"):
+        super().__init__()
+        _check_backend(backend)
+        if form not in FORMS:
+            raise ValueError(f"unknown form {form!r}; expected one of {FORMS}")
+        s = check_spirals(spirals).cpu()
+        self.in_channels = int(in_channels)
+        self.out_channels = int(out_channels)
+        self.num_vertices, self.seq_length = int(s.shape[0]), int(s.shape[1])
+        self.backend = backend
+        if form == "auto":
+            form = "gather-sum" if out_channels < in_channels else "gather"
+        self.form = form
+        self.layer = nn.Linear(in_channels * self.seq_length, out_channels)
+        self.register_buffer("spirals", s)
+        index = spiral_index(s)
+        _register_csr(self, "inverse", index.inverse, persistent=False)
+        _register_csr(self, "gather", index.gather, persistent=False)
+        if form == "gather-sum":
+            a = _gather_sum_csr(s)
+            _register_csr(self, "gsum", a, persistent=False)
+            _register_csr(self, "gsum_t", a.transpose(), persistent=False)
+        self.reset_parameters()
+
+    def reset_parameters(self) -> None:
+        nn.init.xavier_uniform_(self.layer.weight)
+        nn.init.zeros_(self.layer.bias)
+
+    def _index(self) -> SpiralIndex:
+        v, length = self.num_vertices, self.seq_length
+        return SpiralIndex(
+            self.spirals.to(torch.int32),
+            _csr_buffer(self, "inverse", (v, v * length)),
+            _csr_buffer(self, "gather", (v * length, v)),
+        )
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if x.dim() != 3 or x.shape[1] != self.num_vertices or x.shape[2] != self.in_channels:
+            raise ValueError(
+                f"SpiralConv: expected input (B, {self.num_vertices}, {self.in_channels}), got {tuple(x.shape)}"
+            )
+        if self.backend == "torch":
+            return self.layer(spiral_gather(x, self.spirals, backend="torch"))
+        if self.form == "gather":
+            return self.layer(spiral_gather(x, self._index()))
+        b, v, c_in = x.shape
+        length, c_out = self.seq_length, self.out_channels
+        # W (C_out, L*C_in) -> (C_in, L*C_out): block l maps x[u] to its contribution at spiral slot l.
+        w = self.layer.weight.reshape(c_out, length, c_in).permute(2, 1, 0).reshape(c_in, length * c_out)
+        z = (x @ w).reshape(b, v * length, c_out)
+        a = _csr_buffer(self, "gsum", (v, v * length))
+        a_t = _csr_buffer(self, "gsum_t", (v * length, v))
+        return sparse_matmul(z, a.to(dtype=z.dtype), a_t.to(dtype=z.dtype)) + self.layer.bias
+
+    def extra_repr(self) -> str:
+        return (
+            f"{self.in_channels}, {self.out_channels}, seq_length={self.seq_length}, "
+            f"form={self.form!r}, backend={self.backend!r}"
+        )
+
+
+class Pool(nn.Module):
+    """Apply a fixed sparse ``(R, N)`` matrix to every batch entry: ``(B, N, C) -> (B, R, C)``.
+
+    Used with the hierarchy's ``D`` (down-sampling, a selection) and ``U`` (barycentric up-sampling).
+
+    Args:
+        matrix: scipy sparse matrix or :class:`~warpshape.ops.CSR`.
+        backend: ``"warp"`` (CSR kernel; deterministic, no atomics) or ``"torch"`` (``torch.sparse.mm``).
+    """
+
+    def __init__(self, matrix, backend: str = "warp"):
+        super().__init__()
+        _check_backend(backend)
+        # float64 weights: a float32 model casts them once with .float(); a float64 one keeps them exact.
+        a = matrix if isinstance(matrix, CSR) else CSR.from_scipy(matrix, torch.float64)
+        self.shape = a.shape
+        self.backend = backend
+        _register_csr(self, "a", a, persistent=True)
+        _register_csr(self, "a_t", a.transpose(), persistent=False)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        a = _csr_buffer(self, "a", self.shape).to(dtype=x.dtype)
+        a_t = _csr_buffer(self, "a_t", self.shape[::-1]).to(dtype=x.dtype)
+        return sparse_matmul(x, a, a_t, backend=self.backend)
+
+    def extra_repr(self) -> str:
+        return f"{self.shape[1]} -> {self.shape[0]}, backend={self.backend!r}"
+

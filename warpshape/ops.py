@@ -1,0 +1,287 @@
+"""Torch ops backed by Warp kernels: the spiral gather and batched sparse products (pooling).
+
+Each public op checks its inputs, then calls a private ``torch.autograd.Function`` that views the
+tensors as Warp arrays without copying (``wp.from_torch``), launches on the tensors' device (on the
+current torch stream on CUDA) and returns torch tensors. ``backend="torch"`` runs the same op with plain
+torch (``index_select`` / ``torch.sparse.mm``): the reference in tests and a switch for users.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from . import _warp
+
+BACKENDS = ("warp", "torch")
+
+
+def _check_backend(backend: str) -> None:
+    if backend not in BACKENDS:
+        raise ValueError(f"unknown backend {backend!r}; expected one of {BACKENDS}")
+
+
+def _check_features(x: torch.Tensor, num_rows: int, name: str = "x") -> None:
+    if not isinstance(x, torch.Tensor):
+        raise TypeError(f"{name}: expected a torch.Tensor, got {type(x).__name__}")
+    if x.dim() != 3:
+        raise ValueError(f"{name}: expected shape (B, N, C), got {tuple(x.shape)}")
+    if x.shape[1] != num_rows:
+        raise ValueError(f"{name}: has {x.shape[1]} rows (vertices), the operator expects {num_rows}")
+    if x.dtype not in (torch.float32, torch.float64):
+        raise ValueError(f"{name}: dtype must be float32 or float64, got {x.dtype}")
+
+
+# --------------------------------------------------------------------------------------------------
+# sparse matrices in CSR form, as torch tensors
+# --------------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class CSR:
+    """A sparse ``(rows, cols)`` matrix in CSR form held as torch tensors on one device.
+
+    Attributes:
+        indptr: ``(rows + 1,)`` int32.
+        indices: ``(nnz,)`` int32 column indices, ascending within a row.
+        values: ``(nnz,)`` float32 or float64.
+        shape: ``(rows, cols)``.
+    """
+
+    indptr: torch.Tensor
+    indices: torch.Tensor
+    values: torch.Tensor
+    shape: tuple[int, int]
+
+    @staticmethod
+    def from_coo(rows, cols, values, shape, dtype=torch.float32, device="cpu") -> "CSR":
+        """Build from coordinate triplets (duplicates are kept as separate entries and so add up)."""
+        rows = torch.as_tensor(np.asarray(rows), dtype=torch.int64)
+        cols = torch.as_tensor(np.asarray(cols), dtype=torch.int64)
+        values = torch.as_tensor(np.asarray(values), dtype=dtype)
+        n_rows, n_cols = int(shape[0]), int(shape[1])
+        if rows.numel() and (rows.min() < 0 or rows.max() >= n_rows or cols.min() < 0 or cols.max() >= n_cols):
+            raise ValueError(f"sparse entries out of range for shape {(n_rows, n_cols)}")
+        order = torch.argsort(rows * n_cols + cols, stable=True)
+        counts = torch.bincount(rows, minlength=n_rows)
+        indptr = torch.zeros(n_rows + 1, dtype=torch.int64)
+        indptr[1:] = torch.cumsum(counts, 0)
+        return CSR(
+            indptr.to(torch.int32).to(device),
+            cols[order].to(torch.int32).to(device),
+            values[order].to(device),
+            (n_rows, n_cols),
+        )
+
+    @staticmethod
+    def from_scipy(matrix, dtype=torch.float32, device="cpu") -> "CSR":
+        coo = matrix.tocoo()
+        return CSR.from_coo(coo.row, coo.col, coo.data, coo.shape, dtype, device)
+
+    def to_coo(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """``(rows, cols, values)`` int64, int64, values dtype."""
+        counts = (self.indptr[1:] - self.indptr[:-1]).long()
+        rows = torch.repeat_interleave(torch.arange(self.shape[0], device=counts.device), counts)
+        return rows, self.indices.long(), self.values
+
+    def transpose(self) -> "CSR":
+        rows, cols, vals = self.to_coo()
+        t = CSR.from_coo(cols.cpu(), rows.cpu(), vals.cpu(), (self.shape[1], self.shape[0]), vals.dtype)
+        return t.to(self.values.device)
+
+    def to(self, device=None, dtype=None) -> "CSR":
+        return CSR(
+            self.indptr.to(device),
+            self.indices.to(device),
+            self.values.to(device=device, dtype=dtype),
+            self.shape,
+        )
+
+    def to_torch_sparse(self) -> torch.Tensor:
+        rows, cols, vals = self.to_coo()
+        return torch.sparse_coo_tensor(torch.stack([rows, cols]), vals, self.shape, check_invariants=False).coalesce()
+
+
+def _spmm_warp(a: CSR, x: torch.Tensor) -> torch.Tensor:
+    from .kernels import sparse as ksparse
+
+    x = x.contiguous()
+    out = torch.empty((x.shape[0], a.shape[0], x.shape[2]), dtype=x.dtype, device=x.device)
+    ksparse.spmm(
+        _warp.to_warp(a.indptr),
+        _warp.to_warp(a.indices),
+        _warp.to_warp(a.values),
+        _warp.to_warp(x.view(-1)),
+        _warp.to_warp(out.view(-1)),
+        batch=x.shape[0],
+        num_cols=x.shape[1],
+        num_channels=x.shape[2],
+        stream=_warp.stream_of(x),
+    )
+    return out
+
+
+class _SparseMatmul(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, x, a: CSR, a_t: CSR):
+        ctx.a_t = a_t
+        ctx.a = a
+        return _spmm_warp(a, x)
+
+    @staticmethod
+    def backward(ctx, grad_out):
+        # d(A x)/dx applied to g is A^T g; running it through the same Function keeps double backward.
+        return _SparseMatmul.apply(grad_out, ctx.a_t, ctx.a), None, None
+
+
+def sparse_matmul(x: torch.Tensor, a: CSR, a_t: CSR | None = None, backend: str = "warp") -> torch.Tensor:
+    """Batched sparse product ``A @ x[b]``, differentiable in ``x``.
+
+    Args:
+        x: ``(B, N, C)`` float32/float64.
+        a: ``(R, N)`` :class:`CSR` matrix with ``x``'s dtype and device (the values get no gradient).
+        a_t: its transpose, precomputed (it is built here if omitted; pass it in hot loops).
+        backend: ``"warp"`` (CSR kernel, deterministic) or ``"torch"`` (``torch.sparse.mm``).
+
+    Returns:
+        ``(B, R, C)`` with ``x``'s dtype and device.
+    """
+    _check_backend(backend)
+    _check_features(x, a.shape[1])
+    if a.values.dtype != x.dtype or a.values.device != x.device:
+        a = a.to(x.device, x.dtype)
+        a_t = None if a_t is None else a_t.to(x.device, x.dtype)
+    if backend == "torch":
+        b, n, c = x.shape
+        flat = x.permute(1, 0, 2).reshape(n, b * c)
+        out = torch.sparse.mm(a.to_torch_sparse(), flat)
+        return out.reshape(a.shape[0], b, c).permute(1, 0, 2).contiguous()
+    if a_t is None:
+        a_t = a.transpose()
+    return _SparseMatmul.apply(x, a, a_t)
+
+
+# --------------------------------------------------------------------------------------------------
+# spiral gather
+# --------------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class SpiralIndex:
+    """A spiral table prepared for the Warp gather.
+
+    Attributes:
+        spirals: ``(V, L)`` int32, entries in ``[0, V]``; ``V`` is the zero padding row.
+        inverse: the transposed gather as a ``(V, V*L)`` :class:`CSR` matrix (row ``u`` lists the
+            flattened output positions ``v*L + l`` that read vertex ``u``), used by the backward pass.
+        gather: the gather itself as a ``(V*L, V)`` :class:`CSR` matrix (the backward of the
+            backward, for double differentiation).
+    """
+
+    spirals: torch.Tensor
+    inverse: CSR
+    gather: CSR
+
+    @property
+    def num_vertices(self) -> int:
+        return int(self.spirals.shape[0])
+
+    @property
+    def length(self) -> int:
+        return int(self.spirals.shape[1])
+
+    def to(self, device=None, dtype=None) -> "SpiralIndex":
+        return SpiralIndex(self.spirals.to(device), self.inverse.to(device, dtype), self.gather.to(device, dtype))
+
+
+def check_spirals(spirals, num_vertices: int | None = None) -> torch.Tensor:
+    """Validate a ``(V, L)`` spiral table (entries in ``[0, V]``) and return it as int64."""
+    s = torch.as_tensor(spirals)
+    if s.dim() != 2 or s.shape[1] == 0:
+        raise ValueError(f"spirals: expected shape (V, L) with L >= 1, got {tuple(s.shape)}")
+    if s.dtype.is_floating_point or s.dtype == torch.bool:
+        raise ValueError(f"spirals: expected an integer tensor, got {s.dtype}")
+    v = s.shape[0] if num_vertices is None else num_vertices
+    if s.shape[0] != v:
+        raise ValueError(f"spirals: has {s.shape[0]} rows, x has {v} vertices")
+    if s.numel() and (int(s.min()) < 0 or int(s.max()) > v):
+        raise ValueError(f"spirals: indices must lie in [0, {v}] ({v} is the zero padding), found "
+                         f"{int(s.min())}..{int(s.max())}")
+    return s.long()
+
+
+def spiral_index(spirals, dtype=torch.float32) -> SpiralIndex:
+    """Prepare a ``(V, L)`` spiral table for :func:`spiral_gather` (int32 copy plus the inverse CSR)."""
+    s = check_spirals(spirals)
+    v, length = s.shape
+    flat = s.reshape(-1).cpu()
+    keep = flat < v
+    positions = torch.arange(v * length)[keep]
+    ones = torch.ones(int(keep.sum()), dtype=dtype)
+    inverse = CSR.from_coo(flat[keep], positions, ones, (v, v * length), dtype)
+    gather = CSR.from_coo(positions, flat[keep], ones, (v * length, v), dtype)
+    return SpiralIndex(s.to(torch.int32), inverse.to(s.device), gather.to(s.device))
+
+
+class _SpiralGather(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, x, index: SpiralIndex):
+        from .kernels import spiral as kspiral
+
+        x = x.contiguous()
+        b, v, c = x.shape
+        out = torch.empty((b, v, index.length * c), dtype=x.dtype, device=x.device)
+        kspiral.gather(
+            _warp.to_warp(x.view(-1)),
+            _warp.to_warp(index.spirals),
+            _warp.to_warp(out.view(-1)),
+            batch=b,
+            num_channels=c,
+            stream=_warp.stream_of(x),
+        )
+        ctx.index = index
+        ctx.channels = c
+        return out
+
+    @staticmethod
+    def backward(ctx, grad_out):
+        index = ctx.index
+        b, v, _ = grad_out.shape
+        rows = grad_out.contiguous().view(b, v * index.length, ctx.channels)
+        # The inverse gather is a sparse product with the transposed selection; differentiable again.
+        return sparse_matmul(rows, index.inverse, index.gather), None
+
+
+def spiral_gather(x: torch.Tensor, spirals, backend: str = "warp") -> torch.Tensor:
+    """Gather features along spirals: ``out[b, v, l*C + c] = x[b, spirals[v, l], c]``.
+
+    Args:
+        x: ``(B, V, C)`` float32/float64 vertex features.
+        spirals: ``(V, L)`` integer tensor with entries in ``[0, V]`` (``V`` gathers zeros, for padding),
+            or a :class:`SpiralIndex` built once by :func:`spiral_index` (faster in loops: it caches the
+            inverse index the backward pass needs).
+        backend: ``"warp"`` (default) or ``"torch"`` (``index_select``, the reference).
+
+    Returns:
+        ``(B, V, L*C)`` with ``x``'s dtype and device. Differentiable in ``x``; padding entries get
+        zero values and pass no gradient.
+    """
+    _check_backend(backend)
+    if isinstance(spirals, SpiralIndex):
+        index = spirals
+        _check_features(x, index.num_vertices)
+    else:
+        if not isinstance(x, torch.Tensor) or x.dim() != 3:
+            _check_features(x, -1)
+        s = check_spirals(spirals, x.shape[1])
+        if backend == "torch":
+            index = None
+        else:
+            index = spiral_index(s.to(x.device), x.dtype)
+    _check_features(x, x.shape[1] if index is None else index.num_vertices)
+    if backend == "torch":
+        s = index.spirals.long() if index is not None else s.to(x.device)
+        b, v, c = x.shape
+        padded = torch.cat([x, x.new_zeros(b, 1, c)], dim=1)
+        return padded.index_select(1, s.reshape(-1)).reshape(b, v, -1)
+    if index.spirals.device != x.device or index.inverse.values.dtype != x.dtype:
+        index = index.to(x.device, x.dtype)
+    return _SpiralGather.apply(x, index)
