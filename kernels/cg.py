@@ -12,8 +12,8 @@ direction and the update vanish there by construction and ``x`` is never written
 
 One CG iteration is two launches over the whole batch, with no host round trip:
 
-* :func:`cg_direction_matvec` forms ``p = z + beta p_old`` *and* ``q = L_ff p`` in one pass (it reads
-  ``z`` and ``p_old`` of the neighbours, so ``p`` is double-buffered), and accumulates ``p . q``;
+* :func:`cg_direction_matvec` forms ``p = z + beta p`` *and* ``q = L_ff p = L_ff z + beta q`` in one
+  pass (gathering only ``z`` over the one-ring), and accumulates ``p . q``;
 * :func:`cg_update` takes the step ``alpha = (r . z) / (p . q)``, updates ``x``, ``r``, ``z`` and
   accumulates ``r . z`` and ``r . r`` for the next iteration.
 
@@ -24,7 +24,10 @@ residual is at or below ``tol`` relative to its right-hand side takes zero steps
 
 Reductions: a launch is ``(B, T)`` with ``T`` threads per mesh; thread ``t`` visits vertices
 ``t, t + T, t + 2T, ...`` (consecutive threads, consecutive vertices: coalesced on CUDA) and adds its
-partial sum with a single ``atomic_add``, ``T`` atomics per mesh and launch instead of ``V``.
+partial sum with a single ``atomic_add``, ``T`` atomics per mesh and launch instead of ``V``. ``T`` is
+a launch width, not a semantic choice: enough to fill the device (thousands on a GPU), 1 on Warp's
+single-threaded CPU, where one thread then sweeps a mesh in memory order (measured 1.3-1.6x faster than
+``T = 256`` there). Results differ only in summation order.
 """
 
 from __future__ import annotations
@@ -64,13 +67,13 @@ def cg_initial_residual(
     threads: int,
     r: wp.array2d(dtype=Any),
     z: wp.array2d(dtype=Any),
-    p_a: wp.array2d(dtype=Any),
-    p_b: wp.array2d(dtype=Any),
+    p: wp.array2d(dtype=Any),
+    q: wp.array2d(dtype=Any),
     rz: wp.array2d(dtype=Any),
     rr: wp.array2d(dtype=Any),
     bb: wp.array(dtype=Any),
 ):
-    """Residual ``r = f - L_ff x_f`` of the warm start ``x``, ``z = r / deg``; zeroes both ``p`` buffers.
+    """Residual ``r = f - L_ff x_f`` of the warm start ``x``, ``z = r / deg``; zeroes ``p`` and ``q``.
 
     Accumulates into row 0 of ``rz``, ``rr`` and into ``bb = ||f||^2`` with ``f = rhs_f + A_fd x_d``, the
     effective right-hand side against which convergence is judged.
@@ -81,8 +84,9 @@ def cg_initial_residual(
     acc_rr = zero
     acc_bb = zero
     for i in range(t, x.shape[1], threads):
-        p_a[b, i] = zero
-        p_b[b, i] = zero
+        # Zero everywhere, anchors included: iteration 0 reads beta * p and beta * q with beta = 0.
+        p[b, i] = zero
+        q[b, i] = zero
         d = inv_diag[b, i]
         if d == inv_diag.dtype(0.0):
             r[b, i] = zero
@@ -112,7 +116,6 @@ def cg_initial_residual(
 @wp.kernel(enable_backward=False)
 def cg_direction_matvec(
     z: wp.array2d(dtype=Any),
-    p_old: wp.array2d(dtype=Any),
     inv_diag: wp.array2d(dtype=Any),
     indptr: wp.array(dtype=wp.int32),
     indices: wp.array(dtype=wp.int32),
@@ -126,7 +129,14 @@ def cg_direction_matvec(
     q: wp.array2d(dtype=Any),
     pq: wp.array2d(dtype=Any),
 ):
-    """``p = z + beta p_old`` (``beta = rz[k] / rz[k-1]``, 0 at ``k = 0``), ``q = L_ff p``, ``pq[k] += p . q``."""
+    """``p = z + beta p`` and ``q = L_ff p = L_ff z + beta q`` in place (``beta = rz[k] / rz[k-1]``, 0 at
+    ``k = 0``); ``pq[k] += p . q``.
+
+    Using ``L_ff (z + beta p) = L_ff z + beta q`` needs the neighbours of ``z`` only: one gather per
+    iteration instead of two, and ``p``, ``q`` are updated in place (no thread reads another's ``p``).
+    Rounding makes ``q`` drift from ``L_ff p`` by ~``k`` ulps, far below ``tol`` in the iteration
+    counts seen here (tens).
+    """
     b, t = wp.tid()
     zero = z[b, 0] - z[b, 0]
     beta = zero
@@ -137,13 +147,13 @@ def cg_direction_matvec(
         d = inv_diag[b, i]
         if d == inv_diag.dtype(0.0):
             continue
-        pi = z[b, i] + wp.cw_mul(beta, p_old[b, i])
-        # Dirichlet neighbours have z = p_old = 0, so the sum runs over free neighbours only.
+        zi = z[b, i]
+        # Dirichlet neighbours have z = 0, so the sum runs over free neighbours only.
         nsum = zero
         for e in range(indptr[i], indptr[i + 1]):
-            j = indices[e]
-            nsum += z[b, j] + wp.cw_mul(beta, p_old[b, j])
-        qi = pi * inv_diag.dtype(indptr[i + 1] - indptr[i]) - nsum
+            nsum += z[b, indices[e]]
+        pi = zi + wp.cw_mul(beta, p[b, i])
+        qi = zi * inv_diag.dtype(indptr[i + 1] - indptr[i]) - nsum + wp.cw_mul(beta, q[b, i])
         p[b, i] = pi
         q[b, i] = qi
         acc += wp.cw_mul(pi, qi)

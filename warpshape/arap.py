@@ -134,8 +134,9 @@ class ARAPSolver:
         faces: ``(F, 3)`` integer tensor or array of the shared topology.
         num_vertices: ``V``.
         device: torch device of the meshes this solver will see (``"cpu"``, ``"cuda:0"``, ...).
-        threads_per_mesh: threads per mesh in the CG's reductions (see ``kernels/cg.py``); default
-            ``min(V, 256)``.
+        threads_per_mesh: launch width per mesh of the CG kernels (see ``kernels/cg.py``); default: enough
+            threads to fill the device for the batch at hand (``2048`` per SM over ``B`` on CUDA), 1 on
+            Warp's CPU backend, which runs a launch on one thread.
         check_every: the host looks at the residual history every this many CG iterations to stop
             early; converged systems take zero steps in between, so this only costs idle launches.
         fused_local_step: compute ``S_i`` and ``R_i`` in one kernel without storing ``S`` (faster).
@@ -153,7 +154,7 @@ class ARAPSolver:
         self.template = Template.from_faces(faces, num_vertices)
         self.num_vertices = int(num_vertices)
         self.device = torch.device(device)
-        self.threads = int(threads_per_mesh or min(self.num_vertices, 256))
+        self.threads_per_mesh = threads_per_mesh
         self.check_every = max(1, int(check_every))
         self.fused_local_step = bool(fused_local_step)
         self.profile = False
@@ -167,6 +168,13 @@ class ARAPSolver:
         self._inv_deg = torch.as_tensor(np.divide(1.0, deg, out=np.zeros_like(deg), where=deg > 0),
                                         device=self.device)
         self._buffers: dict = {}
+
+    def _threads(self, dev, batch: int) -> int:
+        if self.threads_per_mesh:
+            return max(1, min(self.num_vertices, int(self.threads_per_mesh)))
+        # A launch width from what the hardware runs concurrently (Warp's CPU backend: one thread).
+        concurrent = getattr(dev, "sm_count", 0) * 2048 if dev.is_cuda else 1
+        return max(1, min(self.num_vertices, -(-concurrent // batch)))
 
     def default_max_iter(self) -> int:
         """CG cap when none is given: generous for a graph Laplacian, whose CG needs O(diameter) steps."""
@@ -190,7 +198,7 @@ class ARAPSolver:
                 "rhs": wp.empty(shape, dtype=vec, device=dev),
                 "r": wp.empty(shape, dtype=vec, device=dev),
                 "z": wp.empty(shape, dtype=vec, device=dev),
-                "p": (wp.empty(shape, dtype=vec, device=dev), wp.empty(shape, dtype=vec, device=dev)),
+                "p": wp.empty(shape, dtype=vec, device=dev),
                 "q": wp.empty(shape, dtype=vec, device=dev),
                 "rz": wp.empty((rows, batch), dtype=vec, device=dev),
                 "rr": wp.empty((rows, batch), dtype=vec, device=dev),
@@ -237,7 +245,7 @@ class ARAPSolver:
         x_w = _warp.to_warp(rest, dtype=vec)
         y_w = _warp.to_warp(y, dtype=vec)
         tol2 = scalar(tol * tol)
-        dims, cg_dims = (B, V), (B, self.threads)
+        dims, cg_dims = (B, V), (B, self._threads(dev, B))
         ip, ix = self._indptr, self._indices
 
         def phase(name, t0):
@@ -282,11 +290,11 @@ class ARAPSolver:
         rz, rr, pq, bb = w["rz"], w["rr"], w["pq"], w["bb"]
         for a in (rz, rr, pq, bb):
             a.zero_()
-        p = w["p"]
-        T = self.threads
+        p, q = w["p"], w["q"]
+        T = dims[1]
         ip, ix = self._indptr, self._indices
         wp.launch(C.cg_initial_residual, dims, inputs=[y_w, w["rhs"], inv_diag_w, ip, ix, T],
-                  outputs=[w["r"], w["z"], p[0], p[1], rz, rr, bb], device=dev, stream=stream)
+                  outputs=[w["r"], w["z"], p, q, rz, rr, bb], device=dev, stream=stream)
         bb_h = None
         k = 0
         while True:
@@ -295,10 +303,11 @@ class ARAPSolver:
                     bb_h = bb.numpy().astype(np.float64)
                 if np.all(rr[k].numpy() <= float(tol2) * bb_h) or k == max_iter:
                     break
-            wp.launch(C.cg_direction_matvec, dims,
-                      inputs=[w["z"], p[k % 2], inv_diag_w, ip, ix, rz, rr, bb, tol2, k, T],
-                      outputs=[p[(k + 1) % 2], w["q"], pq], device=dev, stream=stream)
-            wp.launch(C.cg_update, dims, inputs=[p[(k + 1) % 2], w["q"], inv_diag_w, rz, rr, pq, bb, tol2, k, T],
+            # p = z + beta p, q = L_ff p, p . q
+            wp.launch(C.cg_direction_matvec, dims, inputs=[w["z"], inv_diag_w, ip, ix, rz, rr, bb, tol2, k, T],
+                      outputs=[p, q, pq], device=dev, stream=stream)
+            # x += alpha p, r -= alpha q, z = r / deg, r . z, r . r
+            wp.launch(C.cg_update, dims, inputs=[p, q, inv_diag_w, rz, rr, pq, bb, tol2, k, T],
                       outputs=[y_w, w["r"], w["z"]], device=dev, stream=stream)
             k += 1
         # Per system: the first iteration at which it met the tolerance (it took no steps after).
