@@ -1,0 +1,76 @@
+"""Datasets of registered meshes: made on the spot from parametric models, or the user's own.
+
+``load(name_or_path, split="train", **options)`` returns a :class:`MeshDataset`:
+
+- ``"smal"`` (the trainer's default): animals in random poses. The real SMAL model if given
+  (``smal_model=`` / ``$WARPSHAPE_SMAL_MODEL``), else warpshape's own SMAL-like quadruped (honestly named
+  ``smal-quadruped``). See :mod:`warpshape.datasets.smal`.
+- ``"humans"``, ``"hands"``, ``"faces"``: from the ``anny`` parametric human model (optional extra,
+  ``pip install "warpshape[anny]"``). See :mod:`warpshape.datasets.anny_sets`.
+- a folder ``root/<subject>/.../*.ply|obj|off`` or an ``.npz`` file. See :mod:`warpshape.datasets.user`.
+
+Splits are by subject: ``"test"`` holds ``max(1, round(test_fraction * S))`` subjects chosen by a seeded
+shuffle (``test_fraction`` 0.1 = the paper's 9:1), ``"train"`` the others, ``"all"`` everything.
+Generated data is cached under ``$WARPSHAPE_CACHE`` (else the user cache folder), keyed by every option.
+"""
+
+from __future__ import annotations
+
+import functools
+import inspect
+from pathlib import Path
+
+from .base import SPLITS, MeshDataset, held_out_subjects, split_dataset
+from .cli import add_dataset_arguments, dataset_options
+from .sampling import TripletSampler, sample_triplets
+
+NAMES = ("smal", "humans", "hands", "faces")
+
+__all__ = [
+    "NAMES", "SPLITS", "MeshDataset", "TripletSampler", "add_dataset_arguments", "dataset_options",
+    "held_out_subjects", "load", "sample_triplets", "split_dataset",
+]
+
+
+def _loader(name_or_path):
+    if isinstance(name_or_path, str) and name_or_path in NAMES:
+        if name_or_path == "smal":
+            from .smal import load_smal
+
+            return load_smal
+        from . import anny_sets
+
+        return getattr(anny_sets, f"load_{name_or_path}")
+    path = Path(name_or_path).expanduser()
+    if path.is_dir():
+        from .user import load_folder
+
+        return functools.partial(load_folder, path)
+    if path.suffix.lower() == ".npz":
+        from .user import load_npz_dataset
+
+        if not path.is_file():
+            raise ValueError(f"{path}: no such file")
+        return functools.partial(load_npz_dataset, path)
+    raise ValueError(f"{name_or_path!r}: not a dataset name ({', '.join(NAMES)}), a folder or an .npz file")
+
+
+def load(name_or_path, split: str = "train", **options) -> MeshDataset:
+    """Load a dataset (see the module docstring).
+
+    Args:
+        name_or_path: ``"smal"``, ``"humans"``, ``"hands"``, ``"faces"``, a folder or an ``.npz`` path.
+        split: ``"train"``, ``"test"`` or ``"all"``.
+        **options: source options (see each loader); an option a source does not take is an error.
+
+    Returns:
+        a :class:`MeshDataset`.
+    """
+    if split not in SPLITS:
+        raise ValueError(f"split must be one of {SPLITS}, got {split!r}")
+    loader = _loader(name_or_path)
+    try:
+        inspect.signature(loader).bind(split, **options)
+    except TypeError as exc:
+        raise ValueError(f"{name_or_path}: {exc}") from None
+    return loader(split, **options)

@@ -1,0 +1,150 @@
+"""The user's own registered meshes: a folder of mesh files, or one ``.npz``.
+
+Folder layout: ``root/<subject>/.../*.ply|*.obj|*.off``; the first path component under ``root`` names
+the subject. COMA's layout ``root/<subject>/<expression>/*.ply`` also gives an expression class per mesh
+(the second component) when every mesh sits that deep. Files are taken in sorted path order; every mesh
+must have the first one's vertex count and faces. The parsed meshes are cached in the warpshape cache
+folder, keyed by every file's path, modification time and size; nothing is written next to the data.
+
+``.npz`` layout: ``vertices (N, V, 3)``, ``faces (F, 3)``, ``subjects (N,)`` integers, and optionally
+``shape_params (N, B)``, ``pose_params (N, P)``, ``expressions (N,)``.
+
+Vertices are taken in the files' units times ``scale`` (warpshape works in metres: pass ``scale=0.001``
+for millimetres) and centred per mesh. A subject with a single mesh cannot give a training pair: it is
+dropped with a warning naming it.
+"""
+
+from __future__ import annotations
+
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+from ..mesh import check_faces, list_mesh_files, load_mesh
+from ..progress import Progress
+from .base import DEFAULT_TEST_FRACTION, MeshDataset, cached_arrays, centre, split_dataset
+
+FOLDER_VERSION = 1
+
+
+def _drop_single_mesh_subjects(subjects: np.ndarray, names: list[str], where: str, paths=None) -> np.ndarray:
+    """Boolean mask of meshes to keep; warns once per dropped subject, naming it (and its file)."""
+    ids, counts = np.unique(subjects, return_counts=True)
+    lonely = ids[counts < 2]
+    for s in lonely:
+        i = int(np.flatnonzero(subjects == s)[0])
+        what = f"file {paths[i]}" if paths is not None else f"mesh {i}"
+        warnings.warn(f"{where}: subject {names[s]!r} has a single mesh ({what}); it cannot form a "
+                      "same-subject pair and is skipped", stacklevel=4)
+    return ~np.isin(subjects, lonely)
+
+
+def load_folder(root, split: str = "train", *, scale: float = 1.0, seed: int = 0,
+                test_fraction: float = DEFAULT_TEST_FRACTION, cache: bool = True, quiet: bool | None = None) -> MeshDataset:
+    """A folder of registered meshes (see the module docstring).
+
+    Raises:
+        ValueError: naming the file, for an empty folder, a file outside a subject folder, an unreadable
+            mesh, NaN/inf coordinates, another vertex count or other faces than the first mesh.
+    """
+    root = Path(root)
+    files = list_mesh_files(root)
+    if not files:
+        raise ValueError(f"{root}: no mesh files (.obj, .ply, .off) found")
+    rel = [f.relative_to(root) for f in files]
+    for f, r in zip(files, rel):
+        if len(r.parts) < 2:
+            raise ValueError(f"{f}: meshes must be in per-subject folders, root/<subject>/.../{r.name}")
+    stamp = []
+    for f, r in zip(files, rel):
+        st = f.stat()
+        stamp.append((r.as_posix(), st.st_mtime_ns, st.st_size))
+
+    def build():
+        v0, f0 = load_mesh(files[0])
+        verts = np.empty((len(files),) + v0.shape, dtype=np.float32)
+        with Progress(len(files), desc=f"{root.name}: reading meshes", quiet=quiet) as bar:
+            for i, path in enumerate(files):
+                v, f = (v0, f0) if i == 0 else load_mesh(path)
+                if v.shape != v0.shape:
+                    raise ValueError(f"{path}: has {len(v)} vertices, the first mesh {files[0]} has {len(v0)}")
+                if not np.array_equal(f, f0):
+                    raise ValueError(f"{path}: its faces differ from those of the first mesh {files[0]}")
+                verts[i] = v
+                bar.update()
+        subject_names = sorted({r.parts[0] for r in rel})
+        subjects = np.array([subject_names.index(r.parts[0]) for r in rel], dtype=np.int64)
+        arrays = dict(vertices=verts, faces=f0, subjects=subjects, subject_names=np.array(subject_names),
+                      paths=np.array([str(f) for f in files]))
+        if all(len(r.parts) >= 3 for r in rel):
+            names = sorted({r.parts[1] for r in rel})
+            arrays["expressions"] = np.array([names.index(r.parts[1]) for r in rel], dtype=np.int64)
+            arrays["expression_names"] = np.array(names)
+        return arrays
+
+    a = cached_arrays("folder", (FOLDER_VERSION, str(root.resolve()), stamp), build, use_cache=cache)
+    names = [str(s) for s in a["subject_names"]]
+    keep = _drop_single_mesh_subjects(a["subjects"], names, str(root), [str(p) for p in a["paths"]])
+    ds = MeshDataset(
+        name=str(root),
+        description=f"registered meshes from {root} ({len(files)} files, {len(names)} subjects)",
+        vertices=centre(a["vertices"][keep].astype(np.float64) * scale),
+        faces=a["faces"], subjects=a["subjects"][keep],
+        expressions=a["expressions"][keep] if "expressions" in a else None,
+        expression_names=tuple(str(s) for s in a["expression_names"]) if "expression_names" in a else (),
+        subject_names=tuple(names), paths=tuple(str(p) for p in a["paths"][keep]),
+        options=dict(scale=scale, seed=seed, test_fraction=test_fraction),
+    )
+    return split_dataset(ds, split, test_fraction, seed)
+
+
+def load_npz_dataset(path, split: str = "train", *, scale: float = 1.0, seed: int = 0,
+                     test_fraction: float = DEFAULT_TEST_FRACTION) -> MeshDataset:
+    """One ``.npz`` of registered meshes (see the module docstring).
+
+    Raises:
+        ValueError: naming the file, for a missing or unreadable file, a missing key, wrong shapes or
+            NaN/inf coordinates.
+    """
+    path = Path(path)
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            data = {k: z[k] for k in z.files}
+    except Exception as exc:
+        raise ValueError(f"{path}: cannot read ({type(exc).__name__}: {exc})") from exc
+    for key in ("vertices", "faces", "subjects"):
+        if key not in data:
+            raise ValueError(f"{path}: missing array {key!r} (have {sorted(data)})")
+    v = data["vertices"]
+    if v.ndim != 3 or v.shape[2] != 3 or v.shape[0] == 0:
+        raise ValueError(f"{path}: 'vertices' must be (N, V, 3) with N > 0, got {v.shape}")
+    if not np.all(np.isfinite(v)):
+        bad = int(np.flatnonzero(~np.isfinite(v).all(axis=(1, 2)))[0])
+        raise ValueError(f"{path}: 'vertices' of mesh {bad} contain NaN or inf")
+    try:
+        faces = check_faces(data["faces"], v.shape[1], name=f"{path}: 'faces'")
+    except ValueError as exc:
+        raise ValueError(str(exc)) from None
+    subjects = np.asarray(data["subjects"])
+    if subjects.shape != (v.shape[0],) or not np.issubdtype(subjects.dtype, np.integer):
+        raise ValueError(f"{path}: 'subjects' must be ({v.shape[0]},) integers, got {subjects.shape} {subjects.dtype}")
+    optional = {}
+    for key in ("shape_params", "pose_params", "expressions"):
+        if key in data:
+            a = data[key]
+            if a.shape[0] != v.shape[0]:
+                raise ValueError(f"{path}: {key!r} has {a.shape[0]} rows, 'vertices' has {v.shape[0]}")
+            optional[key] = (a.astype(np.int64) if key == "expressions" else a.reshape(len(a), -1).astype(np.float32))
+    # subject ids as given may be sparse; re-index them 0..S-1 in sorted order
+    ids, subjects = np.unique(subjects, return_inverse=True)
+    names = [str(i) for i in ids]
+    keep = _drop_single_mesh_subjects(subjects, names, str(path))
+    ds = MeshDataset(
+        name=str(path),
+        description=f"registered meshes from {path} ({v.shape[0]} meshes, {len(ids)} subjects)",
+        vertices=centre(np.asarray(v[keep], dtype=np.float64) * scale), faces=faces, subjects=subjects[keep].astype(np.int64),
+        subject_names=tuple(names), options=dict(scale=scale, seed=seed, test_fraction=test_fraction),
+        **{k: a[keep] for k, a in optional.items()},
+    )
+    return split_dataset(ds, split, test_fraction, seed)
