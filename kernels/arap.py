@@ -41,17 +41,30 @@ def rotation_from_covariance(s: Any):
     ``wp.svd3`` returns ``U`` and ``V`` with determinant +1 and puts the sign of ``det S`` on the
     smallest singular value, which is exactly the textbook reflection fix (flip ``U``'s column of the
     smallest singular value where ``det(V U^T) < 0``) already applied, so ``V U^T`` is always a
-    rotation. For ``S = 0`` (a cell collapsed to a point, in the rest or the guess) ``wp.svd3`` returns
-    some arbitrary rotation; the identity is returned instead, as NumPy's SVD gives, never NaN.
+    rotation.
+
+    ``wp.svd3`` runs a fixed number of Jacobi sweeps; in float32 its backward error reaches 1e-4..4e-3
+    of ``|S|`` on near-planar cells (``sigma_2 / sigma_1 ~ 1e-2``), which moves ``R`` by up to 2e-2.
+    Where the factors do not reproduce ``S`` to 1e-6 the SVD is redone in float64 (a fraction of a
+    percent of the cells; in float64 the check never fires). Always running it in float64 would cost
+    twice as much on the CPU. For ``S = 0`` (a cell collapsed to a point) ``wp.svd3`` returns an
+    arbitrary rotation; the identity is returned instead, never NaN.
     """
-    if wp.ddot(s, s) == s.dtype(0.0):
+    n2 = wp.ddot(s, s)
+    if n2 == s.dtype(0.0):
         return wp.identity(n=3, dtype=s.dtype)
-    sd = wp.mat33d(s)
-    u = wp.mat33d()
-    sigma = wp.vec3d()
-    v = wp.mat33d()
-    wp.svd3(sd, u, sigma, v)
-    return type(s)(v * wp.transpose(u))
+    u = type(s)()
+    sigma = wp.get_diag(s)
+    v = type(s)()
+    wp.svd3(s, u, sigma, v)
+    e = u * wp.diag(sigma) * wp.transpose(v) - s
+    if wp.ddot(e, e) > s.dtype(1.0e-12) * n2:
+        ud = wp.mat33d()
+        sd = wp.vec3d()
+        vd = wp.mat33d()
+        wp.svd3(wp.mat33d(s), ud, sd, vd)
+        return type(s)(vd * wp.transpose(ud))
+    return v * wp.transpose(u)
 
 
 @wp.kernel(enable_backward=False)

@@ -34,7 +34,34 @@ from __future__ import annotations
 
 from typing import Any
 
+import numpy as np
 import warp as wp
+
+# Neighbours per vertex held in the fixed-width (unrolled) part of the CG's adjacency: triangle meshes
+# have mean degree ~6; registered body meshes rarely exceed 8.
+ELL_WIDTH = wp.constant(8)
+
+
+def ell_adjacency(indptr: np.ndarray, indices: np.ndarray, width: int = 8):
+    """Split a CSR one-ring into ELL + overflow CSR for :func:`cg_direction_matvec`.
+
+    Returns ``ell (width, V)``, ``ell_diag (V,)`` (degree + number of self-padded slots) and the overflow
+    ``extra_indptr (V + 1,)``, ``extra_indices`` (int32 numpy arrays).
+    """
+    V = len(indptr) - 1
+    deg = np.diff(indptr)
+    ell = np.tile(np.arange(V, dtype=np.int32), (width, 1))
+    slot = np.arange(len(indices)) - np.repeat(indptr[:-1], deg)  # position of each entry in its row
+    row = np.repeat(np.arange(V), deg)
+    head = slot < width
+    ell[slot[head], row[head]] = indices[head]
+    extra_count = np.maximum(deg - width, 0)
+    extra_indptr = np.concatenate([[0], np.cumsum(extra_count)]).astype(np.int32)
+    extra_indices = np.ascontiguousarray(indices[~head], dtype=np.int32)
+    if len(extra_indices) == 0:
+        extra_indices = np.zeros(1, dtype=np.int32)  # Warp arrays must not be empty to be indexed
+    ell_diag = (deg + np.maximum(width - deg, 0)).astype(np.int32)
+    return ell, ell_diag, extra_indptr, extra_indices
 
 
 @wp.func
@@ -117,8 +144,10 @@ def cg_initial_residual(
 def cg_direction_matvec(
     z: wp.array2d(dtype=Any),
     inv_diag: wp.array2d(dtype=Any),
-    indptr: wp.array(dtype=wp.int32),
-    indices: wp.array(dtype=wp.int32),
+    ell: wp.array2d(dtype=wp.int32),
+    ell_diag: wp.array(dtype=wp.int32),
+    extra_indptr: wp.array(dtype=wp.int32),
+    extra_indices: wp.array(dtype=wp.int32),
     rz: wp.array2d(dtype=Any),
     rr: wp.array2d(dtype=Any),
     bb: wp.array(dtype=Any),
@@ -136,6 +165,12 @@ def cg_direction_matvec(
     iteration instead of two, and ``p``, ``q`` are updated in place (no thread reads another's ``p``).
     Rounding makes ``q`` drift from ``L_ff p`` by ~``k`` ulps, far below ``tol`` in the iteration
     counts seen here (tens).
+
+    The one-ring comes as ELL (see :func:`ell_adjacency`): ``ell (ELL_WIDTH, V)`` holds the first
+    ``ELL_WIDTH`` neighbours of each vertex, padded with the vertex itself, and ``ell_diag[i] = deg_i +
+    padding`` cancels the padding; the rare neighbours beyond it are in the CSR ``extra_*``. The fixed,
+    unrolled gather is ~1.7x faster than a CSR row loop on the CPU, and ``(ELL_WIDTH, V)`` keeps the
+    index loads coalesced on CUDA.
     """
     b, t = wp.tid()
     zero = z[b, 0] - z[b, 0]
@@ -150,10 +185,12 @@ def cg_direction_matvec(
         zi = z[b, i]
         # Dirichlet neighbours have z = 0, so the sum runs over free neighbours only.
         nsum = zero
-        for e in range(indptr[i], indptr[i + 1]):
-            nsum += z[b, indices[e]]
+        for e in range(ELL_WIDTH):
+            nsum += z[b, ell[e, i]]
+        for e in range(extra_indptr[i], extra_indptr[i + 1]):
+            nsum += z[b, extra_indices[e]]
         pi = zi + wp.cw_mul(beta, p[b, i])
-        qi = zi * inv_diag.dtype(indptr[i + 1] - indptr[i]) - nsum + wp.cw_mul(beta, q[b, i])
+        qi = zi * inv_diag.dtype(ell_diag[i]) - nsum + wp.cw_mul(beta, q[b, i])
         p[b, i] = pi
         q[b, i] = qi
         acc += wp.cw_mul(pi, qi)

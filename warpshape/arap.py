@@ -164,6 +164,12 @@ class ARAPSolver:
         self._indices_t = torch.as_tensor(t.adj_indices.astype(np.int32), device=self.device)
         self._indptr = _warp.to_warp(self._indptr_t)
         self._indices = _warp.to_warp(self._indices_t)
+        from warpshape.kernels.cg import ELL_WIDTH, ell_adjacency
+
+        # The CG's gather runs on a fixed-width copy of the one-ring (kernels/cg.py explains why).
+        self._ell_t = [torch.as_tensor(a, device=self.device)
+                       for a in ell_adjacency(t.adj_indptr, t.adj_indices, int(ELL_WIDTH))]
+        self._ell = [_warp.to_warp(a) for a in self._ell_t]
         deg = t.degrees.astype(np.float64)
         self._inv_deg = torch.as_tensor(np.divide(1.0, deg, out=np.zeros_like(deg), where=deg > 0),
                                         device=self.device)
@@ -276,17 +282,18 @@ class ARAPSolver:
             wp.launch(K.assemble_rhs, dims, inputs=[x_w, w["rotations"], ip, ix], outputs=[w["rhs"]],
                       device=dev, stream=stream)
             t0 = phase("rhs", t0)
-            its[it], res[it] = self._cg(w, y_w, inv_diag_w, tol2, max_iter, cg_dims, dev, stream)
-            t0 = phase("cg", t0)
+            its[it], res[it] = self._cg(w, y_w, inv_diag_w, tol2, max_iter, cg_dims, dev, stream, phase)
+            t0 = time.perf_counter()
         self.last_stats = ARAPStats(its, res, float(tol), max_iter, time.perf_counter() - start, phases)
         _warn_unconverged(self.last_stats)
         return y
 
-    def _cg(self, w, y_w, inv_diag_w, tol2, max_iter, dims, dev, stream):
+    def _cg(self, w, y_w, inv_diag_w, tol2, max_iter, dims, dev, stream, phase):
         import warp as wp
 
         from warpshape.kernels import cg as C
 
+        t0 = time.perf_counter()
         rz, rr, pq, bb = w["rz"], w["rr"], w["pq"], w["bb"]
         for a in (rz, rr, pq, bb):
             a.zero_()
@@ -295,20 +302,25 @@ class ARAPSolver:
         ip, ix = self._indptr, self._indices
         wp.launch(C.cg_initial_residual, dims, inputs=[y_w, w["rhs"], inv_diag_w, ip, ix, T],
                   outputs=[w["r"], w["z"], p, q, rz, rr, bb], device=dev, stream=stream)
+        t0 = phase("cg: initial residual", t0)
         bb_h = None
         k = 0
         while True:
             if k % self.check_every == 0 or k == max_iter:
                 if bb_h is None:
                     bb_h = bb.numpy().astype(np.float64)
-                if np.all(rr[k].numpy() <= float(tol2) * bb_h) or k == max_iter:
+                stop = bool(np.all(rr[k].numpy() <= float(tol2) * bb_h)) or k == max_iter
+                t0 = phase("cg: convergence checks (host)", t0)
+                if stop:
                     break
             # p = z + beta p, q = L_ff p, p . q
-            wp.launch(C.cg_direction_matvec, dims, inputs=[w["z"], inv_diag_w, ip, ix, rz, rr, bb, tol2, k, T],
+            wp.launch(C.cg_direction_matvec, dims, inputs=[w["z"], inv_diag_w, *self._ell, rz, rr, bb, tol2, k, T],
                       outputs=[p, q, pq], device=dev, stream=stream)
+            t0 = phase("cg: direction + matvec", t0)
             # x += alpha p, r -= alpha q, z = r / deg, r . z, r . r
             wp.launch(C.cg_update, dims, inputs=[p, q, inv_diag_w, rz, rr, pq, bb, tol2, k, T],
                       outputs=[y_w, w["r"], w["z"]], device=dev, stream=stream)
+            t0 = phase("cg: update", t0)
             k += 1
         # Per system: the first iteration at which it met the tolerance (it took no steps after).
         hist = rr.numpy()[: k + 1].astype(np.float64)  # (k + 1, B, 3)

@@ -1,0 +1,227 @@
+"""One ARAP iteration on a training batch: warpshape (Warp) against the NumPy reference, the authors'
+release style and libigl. Run by hand; never part of the test suite.
+
+    pip install libigl        # benchmark only, not a warpshape dependency
+    python benchmarks/bench_arap.py [--batch 64] [--vertices 6890] [--anchors 0.05] [--repeats 3]
+
+Inputs: a closed mesh of about 6,900 vertices made on the spot (an icosphere, simplified by quadric
+edge collapse and stretched into a body-sized ellipsoid, 1.7 units tall), a batch of guesses that are
+bent, twisted and noisy versions of it, and 5 % random anchors drawn per sample (as in training, where
+they change every batch). Every peer solves the same problem from the same inputs:
+
+* ``warpshape``: :class:`warpshape.arap.ARAPSolver`, float32 (the trainer's dtype) and float64, CG to
+  the default ``tol = 1e-6``; also ``tol = 1e-4`` to show what accuracy costs.
+* ``numpy reference``: ``arap(..., backend="numpy")``: NumPy SVD, SciPy sparse LU (SuperLU via
+  ``factorized``), one factorisation per distinct anchor set, so per sample here.
+* ``release style``: what the authors' release does per training step (method.md): per mesh, NumPy
+  SVDs and a fresh factorisation of the Dirichlet-restricted Laplacian, in a Python loop. The release
+  used CHOLMOD; SciPy's ``splu`` stands in (scikit-sparse is not installed here), so its factorisation
+  time is SuperLU's, not CHOLMOD's.
+* ``libigl``: ``igl.arap_precomputation`` + ``igl.arap_solve`` with ``max_iter = 1``, precomputed per
+  sample (the anchors change per sample), and the variant that reuses one precomputation (fixed
+  anchors, not what training needs). libigl uses cotangent weights, so its result differs from the
+  uniform-weight ARAP of the paper; only its time is compared.
+
+Prints milliseconds per mesh, ratios, the per-kernel split of the Warp step and the CG iterations.
+Single-threaded everywhere: Warp runs a CPU launch on one thread, and NumPy/SciPy/libigl here do not
+thread these operations.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import time
+import warnings
+
+import numpy as np
+import torch
+
+
+def make_mesh(num_vertices: int):
+    """Closed ellipsoid of ``num_vertices`` vertices: ``(V, 3)`` float64, ``(F, 3)`` int64."""
+    import fast_simplification
+    import trimesh
+
+    level = max(3, math.ceil(math.log(max(num_vertices - 2, 1) / 10, 4)))
+    sphere = trimesh.creation.icosphere(subdivisions=level)
+    target = 2 * num_vertices - 4  # closed genus-0 triangle mesh: F = 2V - 4
+    v, f = fast_simplification.simplify(
+        np.asarray(sphere.vertices, np.float32), np.asarray(sphere.faces, np.int32),
+        target_reduction=1.0 - target / len(sphere.faces),
+    )
+    v = v.astype(np.float64) * np.array([0.25, 0.15, 0.85])
+    return v, f.astype(np.int64)
+
+
+def make_batch(v: np.ndarray, batch: int, anchor_fraction: float, seed: int = 0):
+    """Rest, guesses (random bend + twist + noise) and per-sample anchors, as float64 tensors."""
+    g = torch.Generator().manual_seed(seed)
+    x = torch.as_tensor(v).expand(batch, *v.shape).contiguous()
+    z = (x[..., 2] - x[..., 2].min()) / 1.7  # 0..1 along the long axis
+    bend = 0.8 * (torch.rand(batch, 1, generator=g, dtype=x.dtype) - 0.5) * z
+    twist = 1.5 * (torch.rand(batch, 1, generator=g, dtype=x.dtype) - 0.5) * z
+    y = x.clone()
+    c, s = torch.cos(twist), torch.sin(twist)
+    y[..., 0], y[..., 1] = c * x[..., 0] - s * x[..., 1], s * x[..., 0] + c * x[..., 1]
+    c, s = torch.cos(bend), torch.sin(bend)
+    y0, y2 = y[..., 0].clone(), y[..., 2].clone()
+    y[..., 0], y[..., 2] = c * y0 + s * y2, -s * y0 + c * y2
+    y += 0.005 * torch.randn(y.shape, generator=g, dtype=y.dtype)
+    k = max(1, int(round(anchor_fraction * v.shape[0])))
+    anchors = torch.stack([torch.randperm(v.shape[0], generator=g)[:k] for _ in range(batch)])
+    return x, y, anchors
+
+
+def release_style(rest: np.ndarray, guess: np.ndarray, faces: np.ndarray, anchors: np.ndarray) -> np.ndarray:
+    """The release's per-step loop: per mesh, NumPy SVDs and a fresh sparse factorisation."""
+    import scipy.sparse as sp
+    from scipy.sparse.linalg import splu
+
+    V = rest.shape[1]
+    i = np.concatenate([faces[:, 0], faces[:, 1], faces[:, 2]])
+    j = np.concatenate([faces[:, 1], faces[:, 2], faces[:, 0]])
+    adj = sp.coo_matrix((np.ones(len(i)), (i, j)), shape=(V, V))
+    adj = ((adj + adj.T) > 0).astype(np.float64).tocsr()
+    src, dst = adj.nonzero()
+    lap = (sp.diags(np.asarray(adj.sum(1)).ravel()) - adj).tocsr()
+    out = guess.copy()
+    for b in range(rest.shape[0]):
+        x, y = rest[b], guess[b]
+        cov = np.zeros((V, 3, 3))
+        np.add.at(cov, src, (x[dst] - x[src])[:, :, None] * (y[dst] - y[src])[:, None, :])
+        u, _, vt = np.linalg.svd(cov)
+        rot = np.swapaxes(vt, 1, 2) @ np.swapaxes(u, 1, 2)
+        neg = np.linalg.det(rot) < 0
+        u[neg, :, 2] *= -1
+        rot[neg] = np.swapaxes(vt[neg], 1, 2) @ np.swapaxes(u[neg], 1, 2)
+        rhs = np.zeros((V, 3))
+        np.add.at(rhs, src, 0.5 * np.einsum("eab,eb->ea", rot[src] + rot[dst], x[src] - x[dst]))
+        fixed = np.zeros(V, dtype=bool)
+        fixed[anchors[b]] = True
+        free = ~fixed
+        lu = splu(lap[free][:, free].tocsc())  # CHOLMOD in the release
+        out[b, free] = lu.solve(rhs[free] - lap[free][:, fixed] @ y[fixed])
+    return out
+
+
+def libigl_per_sample(rest, guess, faces, anchors):
+    import igl
+
+    out = np.empty_like(guess)
+    for b in range(rest.shape[0]):
+        data = igl.ARAPData()
+        data.max_iter = 1
+        a = np.ascontiguousarray(anchors[b], dtype=np.int32)
+        igl.arap_precomputation(rest[b], faces, 3, a, data)
+        out[b] = igl.arap_solve(np.ascontiguousarray(guess[b, a]), data, guess[b])
+    return out
+
+
+def libigl_reuse(rest, guess, faces, anchors):
+    import igl
+
+    data = igl.ARAPData()
+    data.max_iter = 1
+    a = np.ascontiguousarray(anchors[0], dtype=np.int32)
+    igl.arap_precomputation(rest[0], faces, 3, a, data)
+    out = np.empty_like(guess)
+    for b in range(rest.shape[0]):
+        out[b] = igl.arap_solve(np.ascontiguousarray(guess[b, a]), data, guess[b])
+    return out
+
+
+def timed(fn, repeats: int):
+    """Best of ``repeats`` wall times (seconds) and the last result; the machine is shared, so best."""
+    best, out = math.inf, None
+    for _ in range(repeats):
+        t = time.perf_counter()
+        out = fn()
+        best = min(best, time.perf_counter() - t)
+    return best, out
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--batch", type=int, default=64)
+    parser.add_argument("--vertices", type=int, default=6890)
+    parser.add_argument("--anchors", type=float, default=0.05, help="anchor fraction per sample")
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--skip-slow", action="store_true", help="skip the release-style and libigl peers")
+    args = parser.parse_args(argv)
+
+    from warpshape.arap import ARAPSolver, arap
+
+    v, f = make_mesh(args.vertices)
+    B, V = args.batch, v.shape[0]
+    rest, guess, anchors = make_batch(v, B, args.anchors)
+    diag = float(np.linalg.norm(v.max(0) - v.min(0)))
+    print(f"mesh: V = {V}, F = {len(f)}, batch B = {B}, anchors {anchors.shape[1]} per sample "
+          f"({100 * anchors.shape[1] / V:.1f} %), one ARAP iteration, CPU: {torch.get_num_threads()} torch threads")
+
+    rows: list[tuple[str, float]] = []
+    warp_runs = {}
+    for dtype, tol in ((torch.float32, 1e-6), (torch.float64, 1e-6), (torch.float32, 1e-4)):
+        solver = ARAPSolver(f, V, "cpu")
+        x, y = rest.to(dtype), guess.to(dtype)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # the warm-up is a 2-mesh batch (compiles the kernels)
+            solver(x[:2], y[:2], anchors[:2], tol=tol)
+        sec, out = timed(lambda: solver(x, y, anchors, tol=tol), args.repeats)
+        name = f"warpshape warp {str(dtype).split('.')[-1]} tol={tol:g}"
+        rows.append((name, sec))
+        warp_runs[name] = (out, solver.last_stats)
+
+    # Per-kernel split of the default configuration (float32, tol 1e-6), unfused local step.
+    solver = ARAPSolver(f, V, "cpu", fused_local_step=False)
+    x32, y32 = rest.float(), guess.float()
+    solver(x32[:2], y32[:2], anchors[:2])
+    solver.profile = True
+    solver(x32, y32, anchors)
+    split = solver.last_stats.phases
+
+    sec, ref = timed(lambda: arap(rest, guess, f, anchors, backend="numpy"), 1)
+    rows.append(("numpy reference (SciPy LU per anchor set)", sec))
+    ref_shared_sec, _ = timed(lambda: arap(rest, guess, f, anchors[0], backend="numpy"), 1)
+    rows.append(("numpy reference, shared anchors (one LU)", ref_shared_sec))
+    if not args.skip_slow:
+        r_np, g_np, a_np = rest.numpy(), guess.numpy(), anchors.numpy()
+        sec, rel = timed(lambda: release_style(r_np, g_np, f, a_np), 1)
+        rows.append(("release style (NumPy SVD + splu per mesh)", sec))
+        assert np.abs(rel - ref.numpy()).max() < 1e-8 * diag, "release-style loop disagrees with the reference"
+        try:
+            import igl  # noqa: F401
+
+            sec, _ = timed(lambda: libigl_per_sample(r_np, g_np, f, a_np), 1)
+            rows.append(("libigl, precomputation per sample", sec))
+            sec, _ = timed(lambda: libigl_reuse(r_np, g_np, f, a_np), 1)
+            rows.append(("libigl, one precomputation reused", sec))
+        except ImportError:
+            print("libigl not installed (pip install libigl): skipped")
+
+    per_mesh = {name: 1e3 * sec / B for name, sec in rows}
+    print(f"\n{'peer':48s} {'ms/mesh':>9s}")
+    for name, ms in per_mesh.items():
+        print(f"{name:48s} {ms:9.2f}")
+    print("\nratios (peer time / warpshape time, per mesh):")
+    peers = [n for n in per_mesh if not n.startswith("warpshape")]
+    ours = [n for n in per_mesh if n.startswith("warpshape")]
+    print(f"{'':48s} " + " ".join(f"{n.split('warp ')[1]:>16s}" for n in ours))
+    for p in peers:
+        print(f"{p:48s} " + " ".join(f"{per_mesh[p] / per_mesh[o]:15.1f}x" for o in ours))
+
+    print("\nwarpshape accuracy against the reference (max vertex distance / bbox diagonal) and CG iterations:")
+    for name, (out, st) in warp_runs.items():
+        err = float((out.double() - ref).norm(dim=-1).max()) / diag
+        it = st.cg_iterations
+        print(f"  {name:36s} err {err:.2e}   CG iterations min/mean/max {it.min()}/{it.mean():.1f}/{it.max()}"
+              f"   worst residual {st.residuals.max():.2e}")
+
+    total = sum(split.values())
+    print(f"\nwarp step split (float32, tol 1e-6, unfused local step, synchronised per launch), B = {B}:")
+    for k, sec in split.items():
+        print(f"  {k:34s} {1e3 * sec:8.1f} ms  {1e3 * sec / B:6.2f} ms/mesh  {100 * sec / total:5.1f} %")
+
+
+if __name__ == "__main__":
+    main()
