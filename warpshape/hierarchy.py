@@ -106,40 +106,52 @@ def build_hierarchy(vertices, faces, factors=(4, 4, 4, 4), use_cache: bool = Tru
 
 def _coarsen(fine: Level, target: int) -> Level:
     """Collapse ``fine`` to exactly ``target`` vertices and build ``D`` and ``U``."""
-    import fast_simplification
-
     n = fine.num_vertices
     needed = n - target
     if needed == 0:
         kept = np.arange(n)
         faces = fine.faces.copy()
     else:
-        # Ask the decimator for a little more than needed, then replay just enough of its collapses:
-        # it targets faces, not vertices, and a closed surface has about two faces per vertex.
-        target_faces = max(4, int(2 * target * 0.9) - 4)
-        _, _, collapses = fast_simplification.simplify(
-            fine.vertices, fine.faces.astype(np.int32), target_count=target_faces, return_collapses=True, agg=7
-        )
-        collapses = np.asarray(collapses, dtype=np.int64)
-        # A vertex whose faces all degenerate (a collapsed cap) drops out of the surface, so replay
-        # fewer collapses until exactly ``target`` vertices keep faces.
-        count = needed
-        for _ in range(16):
-            if count > len(collapses):
+        kept, faces = None, None
+        # Decimation runs differ with their aggressiveness; on small meshes one collapse can strand two
+        # vertices at once and skip the exact count, so a few runs are tried before giving up.
+        for agg in (7, 5, 9, 3):
+            found = _replay_to_count(fine, target, agg)
+            if found is not None:
+                kept, faces = found
                 break
-            kept, faces = _replay(n, fine.faces, collapses[:count])
-            if len(kept) == target:
-                break
-            count -= target - len(kept)
-        if count > len(collapses) or len(kept) != target:
-            raise ValueError(
-                f"quadric simplification of {n} vertices could not reach {target} vertices"
-            )
+        if kept is None:
+            raise ValueError(f"quadric simplification of {n} vertices could not reach exactly {target} vertices")
     coarse_vertices = fine.vertices[kept]
     m = len(kept)
     down = sp.csr_matrix((np.ones(m), (np.arange(m), kept)), shape=(m, n))
     up = _barycentric_upsampling(fine.vertices, coarse_vertices, faces)
     return Level(coarse_vertices, faces, down, up, kept)
+
+
+def _replay_to_count(fine: Level, target: int, agg: float):
+    """Replay a prefix of one decimation run's collapses that leaves exactly ``target`` vertices."""
+    import fast_simplification
+
+    n = fine.num_vertices
+    # Ask the decimator for more than needed (it targets faces, not vertices; a closed surface has
+    # about two faces per vertex), then replay just enough of its collapses.
+    target_faces = max(4, int(2 * target * 0.9) - 4)
+    _, _, collapses = fast_simplification.simplify(
+        fine.vertices, fine.faces.astype(np.int32), target_count=target_faces, return_collapses=True, agg=agg
+    )
+    collapses = np.asarray(collapses, dtype=np.int64)
+    # A vertex whose faces all degenerate (a collapsed cap) drops out of the surface, so fewer
+    # collapses than n - target may be needed; the count of survivors falls monotonically with them.
+    lo, hi = 0, len(collapses)
+    while lo < hi:  # smallest prefix leaving <= target vertices
+        mid = (lo + hi) // 2
+        if len(_replay(n, fine.faces, collapses[:mid])[0]) <= target:
+            hi = mid
+        else:
+            lo = mid + 1
+    kept, faces = _replay(n, fine.faces, collapses[:lo])
+    return (kept, faces) if len(kept) == target else None
 
 
 def _replay(n: int, faces: np.ndarray, collapses: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -1,0 +1,245 @@
+"""Training: the loss falls, the four variants run, resume reproduces, checkpoints survive, DDP agrees."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+from warpshape.datasets import load
+from warpshape.model import ModelConfig, ShapePoseAutoencoder, load_model
+from warpshape.train.losses import ConsistencyLoss, augment
+from warpshape.train.trainer import TrainConfig, Trainer, TrainingDiverged, read_checkpoint
+
+TINY = dict(num_shapes=6, num_poses=4, vertices=500, test_fraction=0.34)
+SMALL_MODEL = ModelConfig(shape_dim=4, pose_dim=8, shape_channels=(4, 8, 8), pose_channels=(8, 8, 16),
+                          decoder_channels=(16, 8, 8), factors=(4, 4, 4), hops=(2, 1, 1), dilation=(1, 1, 1))
+
+
+@pytest.fixture(scope="module")
+def data():
+    return load("smal", split="train", quiet=True, **TINY), load("smal", split="test", quiet=True, **TINY)
+
+
+def make_trainer(data, out, **kw):
+    train, val = data
+    torch.manual_seed(0)
+    model = ShapePoseAutoencoder(train.vertices.mean(0), train.faces, SMALL_MODEL)
+    cfg = TrainConfig(**{"epochs": 2, "batch_size": 4, "val_pairs": 8, **kw})
+    return Trainer(model, train, val, cfg, out, device="cpu", quiet=True)
+
+
+def test_loss_falls(data, tmp_path):
+    t = make_trainer(data, tmp_path, lr=2e-3)
+    gen = torch.Generator().manual_seed(0)
+    timings = dict.fromkeys(("data", "forward", "arap", "backward", "optimizer"), 0.0)
+    batch = t.sampler.triplets(0)[:4]
+    losses = [t.step(batch, gen, timings)["loss"] for _ in range(12)]
+    assert losses[-1] < 0.7 * losses[0]
+    assert timings["arap"] > 0 and all(v >= 0 for v in timings.values())
+
+
+@pytest.mark.parametrize("variant", ["full", "no-arap", "no-self-consistency", "supervised"])
+def test_variants_run_and_log(data, tmp_path, variant):
+    t = make_trainer(data, tmp_path, epochs=1, variant=variant)
+    history = t.fit(log=lambda s: None)
+    rec = history[0]
+    assert np.isfinite(rec["loss"]) and rec["val_pose_transfer_mm"] > 0
+    assert (rec["loss_self"] == 0) == (variant == "no-self-consistency")
+    assert (rec["arap_share"] > 0) == (variant == "full")
+    lines = [json.loads(x) for x in (tmp_path / "metrics.jsonl").read_text().splitlines()]
+    assert lines == [json.loads(json.dumps(rec))]
+    for key in ("epoch", "loss", "loss_cross", "loss_self", "seconds", "arap_share", "val_pose_transfer_mm"):
+        assert key in lines[0]
+
+
+def test_numpy_arap_backend_matches_warp(data, tmp_path):
+    a = make_trainer(data, tmp_path / "a", epochs=1).fit(log=lambda s: None)
+    b = make_trainer(data, tmp_path / "b", epochs=1, arap_backend="numpy").fit(log=lambda s: None)
+    assert abs(a[0]["loss"] - b[0]["loss"]) < 1e-4 * a[0]["loss"]
+
+
+def test_resume_reproduces_losses(data, tmp_path):
+    full = make_trainer(data, tmp_path / "full", epochs=3).fit(log=lambda s: None)
+    part = make_trainer(data, tmp_path / "part", epochs=3)
+    part.fit(log=lambda s: None, until=1)
+    resumed = make_trainer(data, tmp_path / "part", epochs=3)
+    resumed.resume()
+    assert resumed.epoch == 1
+    history = resumed.fit(log=lambda s: None)
+    for a, b in zip(full, history):
+        for key in ("loss", "loss_cross", "loss_self", "val_pose_transfer_mm"):
+            assert a[key] == b[key], (key, a[key], b[key])
+    assert len((tmp_path / "part" / "metrics.jsonl").read_text().splitlines()) == 3
+    # Other settings are refused rather than silently mixed.
+    other = make_trainer(data, tmp_path / "part", epochs=4, lr=5e-4)
+    with pytest.raises(ValueError, match="lr"):
+        other.resume()
+
+
+def test_checkpoint_survives_a_kill_mid_write(data, tmp_path, monkeypatch):
+    t = make_trainer(data, tmp_path, epochs=1)
+    t.fit(log=lambda s: None)
+    before = (tmp_path / "checkpoint.pt").read_bytes()
+
+    def dying_save(obj, fh, *a, **k):
+        fh.write(b"PK\x03\x04 half a checkpoint")
+        raise KeyboardInterrupt  # stands for the process being killed mid-write
+
+    monkeypatch.setattr(torch, "save", dying_save)
+    with pytest.raises(KeyboardInterrupt):
+        t.save()
+    monkeypatch.undo()
+    assert (tmp_path / "checkpoint.pt").read_bytes() == before
+    assert read_checkpoint(tmp_path / "checkpoint.pt")["epoch"] == 1
+    assert not [p for p in tmp_path.iterdir() if p.name.endswith(".tmp")]
+
+
+def test_load_model_round_trip(data, tmp_path):
+    t = make_trainer(data, tmp_path, epochs=1)
+    t.fit(log=lambda s: None)
+    model = load_model(tmp_path / "checkpoint.pt")
+    x = torch.as_tensor(data[1].vertices[:3])
+    t.model.eval()
+    with torch.no_grad():
+        torch.testing.assert_close(model(x), t.model(x), rtol=0, atol=0)
+        beta, theta = model.encode(x)
+        assert beta.shape == (3, 4) and theta.shape == (3, 8)
+        torch.testing.assert_close(model.transfer(x, x.flip(0)), model.decode(beta, theta.flip(0)))
+    with pytest.raises(ValueError, match="topology"):
+        model.encode(x[:, :-1])
+    with pytest.raises(ValueError, match="no such checkpoint"):
+        load_model(tmp_path / "nothing.pt")
+    (tmp_path / "broken.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(ValueError, match="not a readable checkpoint"):
+        load_model(tmp_path / "broken.pt")
+
+
+def test_nan_loss_stops_and_keeps_checkpoint(data, tmp_path):
+    t = make_trainer(data, tmp_path, epochs=2)
+    t.fit(log=lambda s: None, until=1)
+    good = (tmp_path / "checkpoint.pt").read_bytes()
+    with torch.no_grad():
+        t.model.decoder.head.bias.fill_(float("nan"))
+    with pytest.raises(TrainingDiverged, match="not finite"):
+        t.fit(log=lambda s: None)
+    t.config.variant = "no-self-consistency"  # the check on the loss itself
+    with pytest.raises(TrainingDiverged, match="loss is not finite"):
+        t.fit(log=lambda s: None)
+    assert (tmp_path / "checkpoint.pt").read_bytes() == good
+
+
+def test_supervised_needs_a_generator(data, tmp_path):
+    train, val = data
+    plain = train.subset(np.arange(len(train)))
+    plain.generator = None
+    model = ShapePoseAutoencoder(train.vertices.mean(0), train.faces, SMALL_MODEL)
+    with pytest.raises(ValueError, match="supervised variant needs a parametric dataset"):
+        Trainer(model, plain, None, TrainConfig(variant="supervised", batch_size=4), tmp_path)
+    with pytest.raises(ValueError, match="larger than the training set"):
+        Trainer(model, train, None, TrainConfig(batch_size=len(train) + 1), tmp_path)
+    with pytest.raises(ValueError, match="unknown variant"):
+        TrainConfig(variant="half")
+
+
+def test_augmentation_is_one_scale_plus_small_noise():
+    x = torch.randn(4, 50, 3)
+    y = augment(x, torch.Generator().manual_seed(1))
+    # Fit y = s x + n: one scale for the batch, noise in [0, 0.01).
+    s = float((x * y).sum() / (x * x).sum())
+    n = y - s * x
+    assert 0.7 <= s <= 1.3
+    assert n.min() > -1e-3 and n.max() < 0.011
+
+
+def _ddp_worker(rank, world, port, x1, x2, a1, a2, state, out):
+    import torch.distributed as dist
+
+    os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port))
+    dist.init_process_group("gloo", rank=rank, world_size=world)
+    train = load("smal", split="train", quiet=True, **TINY)
+    model = ShapePoseAutoencoder(train.vertices.mean(0), train.faces, SMALL_MODEL)
+    model.load_state_dict(state)
+    ddp = torch.nn.parallel.DistributedDataParallel(ConsistencyLoss(model))
+    sl = slice(rank, None, world)
+    lc, ls = ddp(x1[sl], x2[sl], a1[sl], a2[sl])
+    (0.5 * lc + 0.5 * ls).backward()
+    if rank == 0:
+        torch.save({k: p.grad for k, p in model.named_parameters()}, out)
+    dist.destroy_process_group()
+
+
+def test_ddp_two_processes_average_to_the_joint_batch(data, tmp_path):
+    import socket
+
+    import torch.multiprocessing as mp
+
+    train, _ = data
+    torch.manual_seed(0)
+    model = ShapePoseAutoencoder(train.vertices.mean(0), train.faces, SMALL_MODEL)
+    x = torch.as_tensor(train.vertices[:8])
+    x1, x2 = x[:4], x[4:]
+    a1, a2 = augment(x1), augment(x2)
+    lc, ls = ConsistencyLoss(model)(x1, x2, a1, a2)
+    (0.5 * lc + 0.5 * ls).backward()
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    out = tmp_path / "grads.pt"
+    state = {k: v.clone() for k, v in model.state_dict().items()}
+    mp.spawn(_ddp_worker, args=(2, port, x1, x2, a1, a2, state, str(out)), nprocs=2, join=True)
+    grads = torch.load(out)
+    for name, p in model.named_parameters():
+        torch.testing.assert_close(grads[name], p.grad, rtol=1e-4, atol=1e-7)
+
+
+def _cli(*args, env_extra=None, timeout=600):
+    env = {**os.environ, **(env_extra or {})}
+    return subprocess.run([sys.executable, "-m", "warpshape.train", *args], capture_output=True, text=True,
+                          timeout=timeout, env=env)
+
+
+def test_cli_bad_arguments(tmp_path):
+    tiny = ["--num-shapes", "6", "--num-poses", "4", "--vertices", "500", "--quiet", "--out", str(tmp_path)]
+    cases = [
+        (["--dataset", "nonsense"], "not a dataset name"),
+        (["--dataset", str(tmp_path / "missing_folder")], "missing_folder"),
+        (["--dataset", "smal", "--variant", "half", *tiny], "unknown variant"),
+        (["--dataset", "smal", "--batch-size", "100000", *tiny], "larger than the training set"),
+        (["--dataset", "smal", "--epochs", "0", *tiny], "--epochs must be >= 1"),
+    ]
+    for args, message in cases:
+        r = _cli(*args)
+        assert r.returncode == 2, (args, r.stderr)
+        assert message in r.stderr, (args, r.stderr)
+        assert "Traceback" not in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
+
+
+def test_cli_trains_and_resumes(tmp_path):
+    args = ["--dataset", "smal", "--num-shapes", "6", "--num-poses", "4", "--vertices", "500",
+            "--test-fraction", "0.34", "--batch-size", "8", "--quiet", "--out", str(tmp_path),
+            "--shape-dim", "4", "--pose-dim", "8"]
+    r = _cli(*args, "--epochs", "1")
+    assert r.returncode == 0, r.stderr
+    assert "not SMAL" in r.stdout and "epoch 1" in r.stdout
+    r = _cli(*args, "--epochs", "2", "--resume")
+    assert r.returncode == 0, r.stderr
+    lines = (tmp_path / "metrics.jsonl").read_text().splitlines()
+    assert [json.loads(x)["epoch"] for x in lines] == [1, 2]
+    assert "epoch 1 " not in r.stdout and "epoch 2" in r.stdout
+
+
+def test_torchrun_two_cpu_processes(tmp_path):
+    args = ["--dataset", "smal", "--num-shapes", "6", "--num-poses", "4", "--vertices", "500",
+            "--test-fraction", "0.34", "--batch-size", "8", "--quiet", "--out", str(tmp_path),
+            "--epochs", "1", "--device", "cpu"]
+    r = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", "2",
+                        "-m", "warpshape.train", *args], capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert "x 2 processes" in r.stdout
+    assert read_checkpoint(tmp_path / "checkpoint.pt")["epoch"] == 1

@@ -1,0 +1,63 @@
+"""The paper's losses (Sec. 3.2-3.3) as one module, so DistributedDataParallel sees one forward pass.
+
+With shape encoder ``f_beta``, pose encoder ``f_theta``, decoder ``g`` and augmentation ``T``:
+
+* cross-consistency: ``y21 = g(f_beta(x2), f_theta(T(x1)))``, ``L_C = L1(y21, x1)``;
+* self-consistency: ``y12 = g(f_beta(x1), f_theta(T(proxy')))``, ``L_S = L1(y12, x2)``, where ``proxy'``
+  (x3's shape in x2's pose, refined by ARAP) is built beforehand without gradient.
+
+L1 is the mean absolute difference over all coordinates.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+SCALE_RANGE = (0.7, 1.3)  # release: one scale factor per batch
+NOISE_AMPLITUDE = 0.01  # release: uniform noise in [0, 0.01) per coordinate (metres)
+
+
+def augment(x: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
+    """The pose encoder's augmentation ``T(x) = s x + 0.01 U[0, 1)``.
+
+    Args:
+        x: ``(B, V, 3)`` meshes in metres.
+        generator: torch generator on ``x``'s device (reproducible training), or ``None``.
+
+    Returns:
+        ``(B, V, 3)``: one scale ``s ~ U(0.7, 1.3)`` for the whole batch, noise per coordinate.
+    """
+    lo, hi = SCALE_RANGE
+    s = lo + (hi - lo) * torch.rand((), generator=generator, device=x.device, dtype=x.dtype)
+    noise = torch.rand(x.shape, generator=generator, device=x.device, dtype=x.dtype)
+    return x * s + NOISE_AMPLITUDE * noise
+
+
+def l1(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Mean absolute difference over every coordinate (the paper's L1)."""
+    return (a - b).abs().mean()
+
+
+class ConsistencyLoss(nn.Module):
+    """``forward(x1, x2, x1_aug, proxy_aug) -> (L_C, L_S)``; ``L_S`` is zero when ``proxy_aug`` is None.
+
+    Args:
+        model: a :class:`~warpshape.model.ShapePoseAutoencoder`.
+
+    Shapes: every input ``(B, V, 3)``; ``x1_aug = T(x1)`` and ``proxy_aug = T(proxy')`` are the pose
+    encoder's (augmented) inputs, drawn by the caller so that the randomness stays outside the module.
+    """
+
+    def __init__(self, model: nn.Module):
+        super().__init__()
+        self.model = model
+
+    def forward(self, x1, x2, x1_aug, proxy_aug=None):
+        m = self.model
+        y21 = m.decode(m.encode_shape(x2), m.encode_pose(x1_aug))
+        loss_cross = l1(y21, x1)
+        if proxy_aug is None:
+            return loss_cross, torch.zeros_like(loss_cross)
+        y12 = m.decode(m.encode_shape(x1), m.encode_pose(proxy_aug))
+        return loss_cross, l1(y12, x2)

@@ -1,0 +1,405 @@
+"""The training loop of the paper: triplets, cross- and self-consistency, one ARAP step per batch.
+
+:meth:`Trainer.step` is the paper's training step (``shared/reference/method.md``). An epoch's triplets,
+augmentation noise and ARAP anchors all come from generators seeded by ``(seed, epoch, rank)``, so a run
+resumed from an epoch's checkpoint repeats the uninterrupted run exactly on CPU. Under ``torchrun`` the
+loss module runs in DistributedDataParallel and every rank trains on its share of each global batch.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.distributed as dist
+
+from warpshape.cache import atomic_write
+from warpshape.datasets import TripletSampler
+from warpshape.evaluation import pose_transfer_errors, pose_transfer_pairs
+from warpshape.progress import Progress
+
+from .losses import ConsistencyLoss, augment
+
+VARIANTS = ("full", "no-arap", "no-self-consistency", "supervised")
+CHECKPOINT_FORMAT = "warpshape-checkpoint-1"
+
+# Schedules. "paper": the release (200 epochs, batch 64, AdamW 1e-3, cosine warm restarts every 50
+# epochs down to 1e-5, stepped every iteration). "quick": one cosine cycle sized to train the default
+# dataset on a 2-core CPU in about a quarter of an hour.
+PRESETS = {
+    "quick": dict(epochs=12, batch_size=16, lr=1e-3, eta_min=1e-5, restart_epochs=None),
+    "paper": dict(epochs=200, batch_size=64, lr=1e-3, eta_min=1e-5, restart_epochs=50),
+}
+
+
+class TrainingDiverged(RuntimeError):
+    """The loss became NaN or inf; the last good checkpoint is kept."""
+
+
+@dataclass
+class TrainConfig:
+    """Settings of a training run.
+
+    Attributes:
+        epochs, batch_size, lr, eta_min: schedule (``batch_size`` is the global batch over all ranks).
+        restart_epochs: cosine warm-restart period in epochs (``None``: one cycle over the run).
+        variant: ``"full"``, ``"no-arap"``, ``"no-self-consistency"`` or ``"supervised"`` (Table 1).
+        arap_backend: ``"warp"`` or ``"numpy"``.
+        anchor_fraction: range of the share of ARAP anchors, drawn per batch (release: 1-10 %).
+        seed: seeds triplets, augmentation, anchors and the initial weights.
+        val_pairs: held-out pose-transfer pairs evaluated per epoch (parametric data only).
+    """
+
+    epochs: int = 12
+    batch_size: int = 16
+    lr: float = 1e-3
+    eta_min: float = 1e-5
+    restart_epochs: int | None = None
+    variant: str = "full"
+    arap_backend: str = "warp"
+    anchor_fraction: tuple[float, float] = (0.01, 0.10)
+    seed: int = 0
+    val_pairs: int = 64
+
+    def __post_init__(self):
+        if self.variant not in VARIANTS:
+            raise ValueError(f"unknown variant {self.variant!r}; expected one of {', '.join(VARIANTS)}")
+        if self.arap_backend not in ("warp", "numpy"):
+            raise ValueError(f"unknown ARAP backend {self.arap_backend!r}; expected warp or numpy")
+        if self.epochs < 1 or self.batch_size < 1 or not self.lr > 0:
+            raise ValueError("epochs and batch size must be >= 1 and the learning rate > 0")
+        self.anchor_fraction = tuple(float(x) for x in self.anchor_fraction)
+        lo, hi = self.anchor_fraction
+        if not 0 < lo <= hi <= 1:
+            raise ValueError(f"anchor_fraction must satisfy 0 < lo <= hi <= 1, got {self.anchor_fraction}")
+
+
+def _seed(*parts: int) -> int:
+    return int(np.random.SeedSequence([int(p) for p in parts]).generate_state(1, np.uint64)[0] >> 1)
+
+
+class Trainer:
+    """Trains a :class:`~warpshape.model.ShapePoseAutoencoder` on a training set of triplets.
+
+    Args:
+        model: the autoencoder (moved to ``device``).
+        train_set: :class:`~warpshape.datasets.MeshDataset` to train on.
+        val_set: held-out subjects for ``val_pose_transfer_mm`` (parametric data), or ``None``.
+        config: :class:`TrainConfig`.
+        out_dir: where ``checkpoint.pt`` and ``metrics.jsonl`` go.
+        device: torch device (default: CUDA if torch sees one, else CPU; per rank under torchrun).
+        dataset_info: ``{"name": ..., "options": ...}`` saved with checkpoints, checked on resume.
+        quiet: no progress bar.
+    """
+
+    def __init__(self, model, train_set, val_set, config: TrainConfig, out_dir, device=None,
+                 dataset_info: dict | None = None, quiet: bool = False):
+        self.config = config
+        self.out_dir = Path(out_dir)
+        self.quiet = quiet
+        self.rank, self.world = (dist.get_rank(), dist.get_world_size()) if dist.is_initialized() else (0, 1)
+        self.device = torch.device(device) if device is not None else default_device()
+        if config.variant == "supervised" and not train_set.parametric:
+            raise ValueError(
+                f"{train_set.name}: the supervised variant needs a parametric dataset (with generate()); "
+                "this one has none"
+            )
+        if config.batch_size > len(train_set):
+            raise ValueError(f"batch size {config.batch_size} is larger than the training set ({len(train_set)} meshes)")
+        if config.batch_size < self.world:
+            raise ValueError(f"batch size {config.batch_size} is smaller than the number of processes ({self.world})")
+        self.model = model.to(self.device)
+        self.train_set, self.val_set = train_set, val_set
+        self.dataset_info = dataset_info or {"name": train_set.name, "options": train_set.options}
+        self.sampler = TripletSampler(train_set.subjects, seed=config.seed)
+        self.data = torch.as_tensor(train_set.vertices, device=self.device)
+        self.loss_module = ConsistencyLoss(self.model)
+        if self.world > 1:
+            ids = [self.device.index] if self.device.type == "cuda" else None
+            self.loss_module = torch.nn.parallel.DistributedDataParallel(self.loss_module, device_ids=ids)
+        self.optimizer = torch.optim.AdamW(self.model.parameters(), lr=config.lr, weight_decay=0.0)
+        steps = self.steps_per_epoch
+        period = (config.restart_epochs or config.epochs) * steps
+        self.scheduler = torch.optim.lr_scheduler.CosineAnnealingWarmRestarts(
+            self.optimizer, T_0=max(1, period), eta_min=config.eta_min
+        )
+        self.arap = None
+        if config.variant == "full" and config.arap_backend == "warp":
+            from warpshape.arap import ARAPSolver
+
+            self.arap = ARAPSolver(train_set.faces, train_set.num_vertices, self.device)
+        self.faces = torch.as_tensor(train_set.faces)
+        self.epoch = 0  # epochs completed
+        self.history: list[dict] = []
+        self.val_pairs = None
+        if val_set is not None and val_set.parametric and config.val_pairs > 0 and val_set.num_subjects >= 2:
+            self.val_pairs = pose_transfer_pairs(val_set.subjects, config.val_pairs, seed=config.seed)
+
+    # ------------------------------------------------------------------------------------------
+    @property
+    def steps_per_epoch(self) -> int:
+        n, b = len(self.train_set), self.config.batch_size
+        full, rest = divmod(n, b)
+        return full + (1 if rest >= self.world else 0)
+
+    def _batches(self, epoch: int):
+        for batch in self.sampler.batches(epoch, self.config.batch_size):
+            if len(batch) >= self.world:  # a last batch too small to give every rank a mesh is dropped
+                yield batch[self.rank :: self.world]
+
+    def _anchors(self, batch: int, generator: torch.Generator) -> torch.Tensor:
+        """``(B, K)`` per-sample random anchors, ``K`` a share in ``anchor_fraction`` drawn per batch."""
+        lo, hi = self.config.anchor_fraction
+        v = self.train_set.num_vertices
+        frac = lo + (hi - lo) * torch.rand((), generator=generator, device=self.device).item()
+        k = max(1, int(round(frac * v)))
+        return torch.rand((batch, v), generator=generator, device=self.device).argsort(dim=1)[:, :k]
+
+    def _proxy(self, idx: np.ndarray, x2, x3, generator, timings: dict) -> torch.Tensor | None:
+        """``proxy'``: x3's shape in x2's pose (decoded, then ARAP-refined), or the ground truth."""
+        variant = self.config.variant
+        if variant == "no-self-consistency":
+            return None
+        if variant == "supervised":
+            ds = self.train_set
+            mesh = ds.generate(ds.shape_params[idx[:, 2]], ds.pose_params[idx[:, 1]])
+            return torch.as_tensor(mesh, device=self.device)
+        m = self.model
+        with torch.no_grad():
+            proxy = m.decode(m.encode_shape(x3), m.encode_pose(augment(x2, generator)))
+            if not bool(torch.isfinite(proxy).all()):
+                # Parameters are the same on every rank, so every rank stops here together.
+                raise TrainingDiverged(
+                    f"the decoded proxy is not finite at epoch {self.epoch + 1}; stopping, the last good "
+                    "checkpoint is kept"
+                )
+            if variant == "full":
+                t = time.perf_counter()
+                anchors = self._anchors(len(idx), generator)
+                if self.arap is not None:
+                    proxy = self.arap(x3, proxy, anchors, iterations=1)
+                else:
+                    from warpshape.arap import arap
+
+                    proxy = arap(x3, proxy, self.faces, anchors, iterations=1, backend="numpy")
+                _sync(self.device)
+                timings["arap"] += time.perf_counter() - t
+        return proxy
+
+    def step(self, idx: np.ndarray, generator: torch.Generator, timings: dict) -> dict:
+        """One training step on triplets ``idx (B, 3)``; returns this rank's losses."""
+        t0 = time.perf_counter()
+        x1, x2, x3 = (self.data[torch.as_tensor(idx[:, k], device=self.device)] for k in range(3))
+        t1 = time.perf_counter()
+        timings["data"] += t1 - t0
+        arap_before = timings["arap"]
+        proxy = self._proxy(idx, x2, x3, generator, timings)
+        x1_aug = augment(x1, generator)
+        proxy_aug = None if proxy is None else augment(proxy, generator)
+        loss_cross, loss_self = self.loss_module(x1, x2, x1_aug, proxy_aug)
+        loss = 0.5 * loss_cross + 0.5 * loss_self
+        _sync(self.device)
+        t2 = time.perf_counter()
+        timings["forward"] += (t2 - t1) - (timings["arap"] - arap_before)
+        finite = torch.isfinite(loss.detach()).to(torch.float32)
+        if self.world > 1:
+            dist.all_reduce(finite, op=dist.ReduceOp.MIN)
+        if finite.item() < 1:
+            raise TrainingDiverged(
+                f"loss is not finite at epoch {self.epoch + 1} (cross {loss_cross.item():.4g}, "
+                f"self {loss_self.item():.4g}); stopping, the last good checkpoint is kept"
+            )
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        _sync(self.device)
+        t3 = time.perf_counter()
+        timings["backward"] += t3 - t2
+        self.optimizer.step()
+        self.scheduler.step()
+        _sync(self.device)
+        timings["optimizer"] += time.perf_counter() - t3
+        return {"loss": loss.item(), "loss_cross": loss_cross.item(), "loss_self": loss_self.item()}
+
+    def train_epoch(self) -> dict:
+        epoch = self.epoch + 1
+        self.model.train()
+        generator = torch.Generator(device=self.device)
+        generator.manual_seed(_seed(self.config.seed, epoch, self.rank))
+        timings = dict.fromkeys(("data", "forward", "arap", "backward", "optimizer"), 0.0)
+        sums = dict.fromkeys(("loss", "loss_cross", "loss_self"), 0.0)
+        steps = 0
+        start = time.perf_counter()
+        bar = Progress(self.steps_per_epoch, desc=f"epoch {epoch}/{self.config.epochs}",
+                       quiet=True if (self.quiet or self.rank) else None)
+        with bar:
+            for idx in self._batches(epoch):
+                t = time.perf_counter()
+                losses = self.step(idx, generator, timings)
+                for k in sums:
+                    sums[k] += losses[k]
+                steps += 1
+                bar.desc = (f"epoch {epoch}/{self.config.epochs} loss {sums['loss'] / steps:.4f} "
+                            f"{time.perf_counter() - t:.2f}s/step")
+                bar.update()
+        seconds = time.perf_counter() - start
+        means = torch.tensor([sums[k] / max(steps, 1) for k in sums], dtype=torch.float64)
+        if self.world > 1:
+            dist.all_reduce(means)
+            means /= self.world
+        record = {"epoch": epoch, **{k: float(v) for k, v in zip(sums, means)}, "seconds": seconds,
+                  "steps": steps, "lr": self.optimizer.param_groups[0]["lr"]}
+        step_total = sum(timings.values())
+        record["arap_share"] = timings["arap"] / step_total if step_total else 0.0
+        record["step_seconds"] = {k: v / max(steps, 1) for k, v in timings.items()}
+        if self.arap is not None and self.arap.last_stats is not None:
+            record["arap_cg_iterations"] = float(np.mean(self.arap.last_stats.cg_iterations))
+        self.epoch = epoch
+        return record
+
+    @torch.no_grad()
+    def validate(self) -> dict:
+        if self.val_pairs is None:
+            return {}
+        self.model.eval()
+        err = pose_transfer_errors(self.model, self.val_set, self.val_pairs, device=self.device)
+        return {"val_pose_transfer_mm": float(err.mean())}
+
+    def fit(self, log=print, until: int | None = None) -> list[dict]:
+        """Train until ``config.epochs`` (or ``until``) epochs are done, with a checkpoint and a metrics
+        line after each."""
+        writer = _tensorboard(self.out_dir) if self.rank == 0 else None
+        last = self.config.epochs if until is None else min(until, self.config.epochs)
+        while self.epoch < last:
+            record = self.train_epoch()
+            if self.rank == 0:
+                record.update(self.validate())
+                self.history.append(record)
+                self.save()
+                _append_jsonl(self.out_dir / "metrics.jsonl", record)
+                if writer is not None:
+                    for key in ("loss", "loss_cross", "loss_self", "val_pose_transfer_mm", "arap_share"):
+                        if key in record:
+                            writer.add_scalar(key, record[key], record["epoch"])
+                    writer.flush()
+                log(_summary(record))
+            if self.world > 1:
+                dist.barrier()
+        return self.history
+
+    # ------------------------------------------------------------------------------------------
+    def checkpoint(self) -> dict:
+        return {
+            "format": CHECKPOINT_FORMAT,
+            "epoch": self.epoch,
+            "model": self.model.state_dict(),
+            "model_export": _tensors(self.model.export()),
+            "optimizer": self.optimizer.state_dict(),
+            "scheduler": self.scheduler.state_dict(),
+            "train_config": dataclasses.asdict(self.config),
+            "dataset": self.dataset_info,
+            "history": self.history,
+            "rng": {"torch": torch.get_rng_state()},
+        }
+
+    def save(self) -> Path:
+        """Write ``checkpoint.pt`` atomically (temporary file, fsync, rename)."""
+        path = self.out_dir / "checkpoint.pt"
+        with atomic_write(path) as fh:
+            torch.save(self.checkpoint(), fh)
+        return path
+
+    def resume(self, path=None) -> None:
+        """Continue from ``checkpoint.pt`` in ``out_dir`` (or ``path``)."""
+        path = Path(path) if path else self.out_dir / "checkpoint.pt"
+        ckpt = read_checkpoint(path)
+        if ckpt["dataset"] != _jsonable(self.dataset_info):
+            raise ValueError(f"{path}: was trained on {ckpt['dataset']}, not on {_jsonable(self.dataset_info)}")
+        saved = {k: v for k, v in ckpt["train_config"].items() if k != "epochs"}
+        now = {k: v for k, v in _jsonable(dataclasses.asdict(self.config)).items() if k != "epochs"}
+        if _jsonable(saved) != now:
+            diff = sorted(k for k in now if _jsonable(saved).get(k) != now[k])
+            raise ValueError(f"{path}: settings differ from the checkpoint's ({', '.join(diff)}); "
+                             "resume with the same settings")
+        self.model.load_state_dict(ckpt["model"])
+        self.optimizer.load_state_dict(ckpt["optimizer"])
+        self.scheduler.load_state_dict(ckpt["scheduler"])
+        torch.set_rng_state(ckpt["rng"]["torch"])
+        self.epoch = int(ckpt["epoch"])
+        self.history = list(ckpt["history"])
+        if self.rank == 0:
+            # metrics.jsonl holds exactly the checkpoint's epochs (a kill may have left a later line).
+            with atomic_write(self.out_dir / "metrics.jsonl", "w") as fh:
+                for record in self.history:
+                    fh.write(json.dumps(record) + "\n")
+
+
+def read_checkpoint(path) -> dict:
+    """Load a training checkpoint (tensors and plain values only: ``weights_only`` safe)."""
+    path = Path(path)
+    if not path.is_file():
+        raise ValueError(f"{path}: no checkpoint to resume from")
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:
+        raise ValueError(f"{path}: not a readable checkpoint ({type(exc).__name__}: {exc})") from exc
+    if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
+        raise ValueError(f"{path}: not a warpshape training checkpoint")
+    return ckpt
+
+
+def default_device() -> torch.device:
+    if dist.is_initialized() and torch.cuda.is_available():
+        return torch.device("cuda", int(os.environ.get("LOCAL_RANK", 0)))
+    return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+
+
+def _sync(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def _tensors(obj):
+    """NumPy arrays -> tensors, recursively (so checkpoints load with ``weights_only=True``)."""
+    if isinstance(obj, np.ndarray):
+        return torch.from_numpy(np.ascontiguousarray(obj))
+    if isinstance(obj, dict):
+        return {k: _tensors(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return type(obj)(_tensors(v) for v in obj)
+    return obj
+
+
+def _jsonable(obj):
+    return json.loads(json.dumps(obj, default=str))
+
+
+def _append_jsonl(path: Path, record: dict) -> None:
+    with open(path, "a") as fh:
+        fh.write(json.dumps(record) + "\n")
+        fh.flush()
+        os.fsync(fh.fileno())
+
+
+def _summary(r: dict) -> str:
+    parts = [f"epoch {r['epoch']}", f"loss {r['loss']:.5f}", f"cross {r['loss_cross']:.5f}",
+             f"self {r['loss_self']:.5f}", f"{r['seconds']:.1f}s", f"arap {100 * r['arap_share']:.1f}%"]
+    if "val_pose_transfer_mm" in r:
+        parts.append(f"val pose transfer {r['val_pose_transfer_mm']:.2f} mm")
+    return "  ".join(parts)
+
+
+def _tensorboard(out_dir: Path):
+    try:
+        from torch.utils.tensorboard import SummaryWriter
+    except Exception:  # tensorboard is optional
+        return None
+    return SummaryWriter(str(out_dir / "tensorboard"))
+
+
+__all__ = ["PRESETS", "VARIANTS", "TrainConfig", "Trainer", "TrainingDiverged", "read_checkpoint"]
