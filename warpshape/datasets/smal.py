@@ -34,13 +34,17 @@ CHUNK = 64  # meshes generated per step (bounds the temporaries to ~100 MB)
 
 
 def _chunked(generate, shape_params, pose_params, desc=None, quiet=None) -> np.ndarray:
-    """Run ``generate`` over chunks of rows; returns ``(M, V, 3)`` float32."""
-    out = []
+    """Run ``generate`` over chunks of rows; returns ``(M, V, 3)`` float32 (filled in place, so the
+    paper-sized set needs its 0.75 GB once, not twice)."""
+    out = None
     with Progress(len(shape_params), desc=desc or "", quiet=True if desc is None else quiet) as bar:
         for s in range(0, len(shape_params), CHUNK):
-            out.append(generate(shape_params[s : s + CHUNK], pose_params[s : s + CHUNK]))
-            bar.update(len(out[-1]))
-    return np.concatenate(out) if out else np.zeros((0, 0, 3), np.float32)
+            chunk = generate(shape_params[s : s + CHUNK], pose_params[s : s + CHUNK])
+            if out is None:
+                out = np.empty((len(shape_params),) + chunk.shape[1:], dtype=np.float32)
+            out[s : s + len(chunk)] = chunk
+            bar.update(len(chunk))
+    return out
 
 
 def load_smal(
