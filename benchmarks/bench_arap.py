@@ -131,6 +131,48 @@ def libigl_reuse(rest, guess, faces, anchors):
     return out
 
 
+def warp_optim_cg(rest, guess, faces, anchors, meshes: int = 2):
+    """``warp.optim.linear.cg`` (Jacobi) on the same global-step systems, per mesh and coordinate.
+
+    Only the CG is timed (the right-hand sides come from the reference); a few meshes suffice, it is slow
+    on the CPU. Returns (seconds per mesh, iteration counts).
+    """
+    import scipy.sparse as sp
+    import warp as wp
+    import warp.sparse as wsp
+    from warp.optim.linear import cg, preconditioner
+
+    from warpshape import _warp
+    from warpshape.arap import _reference_operators, _reference_rhs, _reference_rotations
+
+    _warp.init()
+    adj, src, dst, scatter = _reference_operators(faces, rest.shape[1])
+    lap = (sp.diags(np.asarray(adj.sum(1)).ravel()) - adj).tocsr()
+    total, iterations = 0.0, []
+    for b in range(meshes):
+        fixed = np.zeros(rest.shape[1], dtype=bool)
+        fixed[anchors[b]] = True
+        free = ~fixed
+        x, y = rest[b], guess[b]
+        rhs = _reference_rhs(x, _reference_rotations(x, y, src, dst, scatter), src, dst, scatter)[free]
+        rhs = rhs - lap[free][:, fixed] @ y[fixed]
+        m = lap[free][:, free].tocoo()
+        A = wsp.bsr_zeros(m.shape[0], m.shape[1], block_type=wp.float32)
+        wsp.bsr_set_from_triplets(A, wp.array(m.row.astype(np.int32)), wp.array(m.col.astype(np.int32)),
+                                  wp.array(m.data.astype(np.float32)))
+        M = preconditioner(A, "diag")
+        for c in range(3):
+            b_w = wp.array(np.ascontiguousarray(rhs[:, c], dtype=np.float32))
+            if b == 0 and c == 0:
+                cg(A, b_w, wp.array(np.ascontiguousarray(y[free, c], dtype=np.float32)), tol=1e-6, M=M)  # compile
+            x_w = wp.array(np.ascontiguousarray(y[free, c], dtype=np.float32))
+            t = time.perf_counter()
+            it, _, _ = cg(A, b_w, x_w, tol=1e-6, maxiter=2000, M=M)
+            total += time.perf_counter() - t
+            iterations.append(int(it))
+    return total / meshes, iterations
+
+
 def timed(fn, repeats: int):
     """Best of ``repeats`` wall times (seconds) and the last result; the machine is shared, so best."""
     best, out = math.inf, None
@@ -198,6 +240,7 @@ def main(argv=None):
             rows.append(("libigl, one precomputation reused", sec))
         except ImportError:
             print("libigl not installed (pip install libigl): skipped")
+        optim_sec, optim_its = warp_optim_cg(r_np, g_np, f, a_np)
 
     per_mesh = {name: 1e3 * sec / B for name, sec in rows}
     print(f"\n{'peer':48s} {'ms/mesh':>9s}")
@@ -216,6 +259,12 @@ def main(argv=None):
         it = st.cg_iterations
         print(f"  {name:36s} err {err:.2e}   CG iterations min/mean/max {it.min()}/{it.mean():.1f}/{it.max()}"
               f"   worst residual {st.residuals.max():.2e}")
+
+    if not args.skip_slow:
+        cg_ours = sum(v for k, v in split.items() if k.startswith("cg")) / B
+        print(f"\nwarp.optim.linear.cg (Jacobi, float32, per mesh and coordinate, CG only, 2 meshes): "
+              f"{1e3 * optim_sec:.1f} ms/mesh, iterations {min(optim_its)}-{max(optim_its)}; "
+              f"warpshape's batched CG: {1e3 * cg_ours:.2f} ms/mesh ({optim_sec / cg_ours:.0f}x faster)")
 
     total = sum(split.values())
     print(f"\nwarp step split (float32, tol 1e-6, unfused local step, synchronised per launch), B = {B}:")

@@ -86,6 +86,22 @@ def test_warp_matches_reference(mesh, dtype, per_sample):
     assert out.arap_stats.converged and out.arap_stats.cg_iterations.max() > 0
 
 
+def test_ell_adjacency_holds_the_one_ring(capsule):
+    """The CG's fixed-width gather: the capsule's poles (degree 16) exercise the overflow part."""
+    from warpshape.kernels.cg import ell_adjacency
+    from warpshape.mesh import Template
+
+    t = Template.from_faces(capsule[1], len(capsule[0]))
+    assert t.degrees.max() > 8
+    ell, ell_diag, extra_ptr, extra_idx = ell_adjacency(t.adj_indptr, t.adj_indices, 8)
+    for i in range(t.num_vertices):
+        slots = ell[:, i]
+        pads = int((slots == i).sum())
+        got = sorted([int(j) for j in slots if j != i] + list(extra_idx[extra_ptr[i] : extra_ptr[i + 1]]))
+        assert got == sorted(t.neighbours(i).tolist())
+        assert ell_diag[i] == t.degrees[i] + pads
+
+
 def test_rotations_are_proper_and_match_numpy():
     """wp.svd3's sign convention: ``V U^T`` must be the reflection-fixed Kabsch rotation."""
     import warp as wp
@@ -184,6 +200,10 @@ def test_solver_reuse_and_stats(sphere):
     st = solver.last_stats
     assert st.cg_iterations.shape == (1, 3, 3) and st.residuals.shape == (1, 3, 3)
     assert np.all(st.residuals <= 1e-6) and np.all(st.cg_iterations > 0)
+    # The unfused local step (S stored, then the SVD kernel) computes the same thing.
+    solver.fused_local_step = False
+    c = solver(rest, guess, _anchors(rest.shape[1], 3, True, seed=2))
+    assert torch.allclose(b, c, atol=1e-6, rtol=0)
 
 
 def test_nonconvergence_warns(capsule):

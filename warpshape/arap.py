@@ -74,7 +74,7 @@ def _as_tensor(x, name: str) -> torch.Tensor:
     return x
 
 
-def _check_points(rest, guess, num_vertices: int):
+def _check_points(rest, guess, num_vertices: int | None):
     rest = _as_tensor(rest, "rest")
     guess = _as_tensor(guess, "guess")
     for name, t in (("rest", rest), ("guess", guess)):
@@ -88,7 +88,7 @@ def _check_points(rest, guess, num_vertices: int):
         raise ValueError(f"rest and guess differ in dtype: {rest.dtype} vs {guess.dtype}")
     if rest.device != guess.device:
         raise ValueError(f"rest and guess are on different devices: {rest.device} vs {guess.device}")
-    if rest.shape[-2] != num_vertices:
+    if num_vertices is not None and rest.shape[-2] != num_vertices:
         raise ValueError(f"rest/guess have {rest.shape[-2]} vertices, the faces need {num_vertices}")
     if rest.ndim == 3 and rest.shape[0] == 0:
         raise ValueError("rest/guess: empty batch")
@@ -153,7 +153,7 @@ class ARAPSolver:
         _warp.init()
         self.template = Template.from_faces(faces, num_vertices)
         self.num_vertices = int(num_vertices)
-        self.device = torch.device(device)
+        self.device = torch.empty(0, device=device).device  # "cuda" -> "cuda:0", as tensors report it
         self.threads_per_mesh = threads_per_mesh
         self.check_every = max(1, int(check_every))
         self.fused_local_step = bool(fused_local_step)
@@ -199,7 +199,7 @@ class ARAPSolver:
             rows = max(max_iter + 1, w["history"] if w else 0)
             w = {
                 "history": rows,
-                "covariances": wp.empty(shape, dtype=mat, device=dev),
+                "covariances": None,  # only the unfused local step stores S
                 "rotations": wp.empty(shape, dtype=mat, device=dev),
                 "rhs": wp.empty(shape, dtype=vec, device=dev),
                 "r": wp.empty(shape, dtype=vec, device=dev),
@@ -230,9 +230,6 @@ class ARAPSolver:
     def _solve(self, rest, guess, anchors: np.ndarray, iterations: int, tol: float, max_iter: int) -> torch.Tensor:
         import warp as wp
 
-        from warpshape.kernels import arap as K
-        from warpshape.kernels import cg as C
-
         start = time.perf_counter()
         phases: dict = {}
         B, V = rest.shape[0], rest.shape[1]
@@ -252,7 +249,6 @@ class ARAPSolver:
         y_w = _warp.to_warp(y, dtype=vec)
         tol2 = scalar(tol * tol)
         dims, cg_dims = (B, V), (B, self._threads(dev, B))
-        ip, ix = self._indptr, self._indices
 
         def phase(name, t0):
             if self.profile:
@@ -264,29 +260,40 @@ class ARAPSolver:
 
         its = np.zeros((iterations, B, 3), dtype=np.int64)
         res = np.zeros((iterations, B, 3), dtype=np.float64)
-        for it in range(iterations):
-            t0 = time.perf_counter()
-            # Local step: best rotation of every cell.
-            if self.fused_local_step:
-                wp.launch(K.fit_rotations_fused, dims, inputs=[x_w, y_w, ip, ix], outputs=[w["rotations"]],
-                          device=dev, stream=stream)
-                t0 = phase("local step (S and R, fused)", t0)
-            else:
-                wp.launch(K.accumulate_covariances, dims, inputs=[x_w, y_w, ip, ix], outputs=[w["covariances"]],
-                          device=dev, stream=stream)
-                t0 = phase("covariances", t0)
-                wp.launch(K.fit_rotations, dims, inputs=[w["covariances"]], outputs=[w["rotations"]],
-                          device=dev, stream=stream)
-                t0 = phase("svd rotations", t0)
-            # Global step: right-hand side, then CG warm-started from the current iterate.
-            wp.launch(K.assemble_rhs, dims, inputs=[x_w, w["rotations"], ip, ix], outputs=[w["rhs"]],
-                      device=dev, stream=stream)
-            t0 = phase("rhs", t0)
-            its[it], res[it] = self._cg(w, y_w, inv_diag_w, tol2, max_iter, cg_dims, dev, stream, phase)
-            t0 = time.perf_counter()
+        with wp.ScopedStream(stream):  # memsets and host reads too follow torch's stream (no-op on CPU)
+            for it in range(iterations):
+                self._iterate(w, x_w, y_w, inv_diag_w, tol2, max_iter, dims, cg_dims, dev, stream, phase, its, res, it)
         self.last_stats = ARAPStats(its, res, float(tol), max_iter, time.perf_counter() - start, phases)
         _warn_unconverged(self.last_stats)
         return y
+
+    def _iterate(self, w, x_w, y_w, inv_diag_w, tol2, max_iter, dims, cg_dims, dev, stream, phase, its, res, it):
+        """One local + global step on the whole batch, ``y_w`` updated in place."""
+        import warp as wp
+
+        from warpshape.kernels import arap as K
+
+        ip, ix = self._indptr, self._indices
+        t0 = time.perf_counter()
+        # Local step: best rotation of every cell.
+        if self.fused_local_step:
+            wp.launch(K.fit_rotations_fused, dims, inputs=[x_w, y_w, ip, ix], outputs=[w["rotations"]],
+                      device=dev, stream=stream)
+            t0 = phase("local step (S and R, fused)", t0)
+        else:
+            if w["covariances"] is None:
+                w["covariances"] = wp.empty_like(w["rotations"])
+            wp.launch(K.accumulate_covariances, dims, inputs=[x_w, y_w, ip, ix], outputs=[w["covariances"]],
+                      device=dev, stream=stream)
+            t0 = phase("covariances", t0)
+            wp.launch(K.fit_rotations, dims, inputs=[w["covariances"]], outputs=[w["rotations"]],
+                      device=dev, stream=stream)
+            t0 = phase("svd rotations", t0)
+        # Global step: right-hand side, then CG warm-started from the current iterate.
+        wp.launch(K.assemble_rhs, dims, inputs=[x_w, w["rotations"], ip, ix], outputs=[w["rhs"]],
+                  device=dev, stream=stream)
+        t0 = phase("rhs", t0)
+        its[it], res[it] = self._cg(w, y_w, inv_diag_w, tol2, max_iter, cg_dims, dev, stream, phase)
 
     def _cg(self, w, y_w, inv_diag_w, tol2, max_iter, dims, dev, stream, phase):
         import warp as wp
@@ -484,16 +491,16 @@ def arap(rest, guess, faces, anchors, iterations: int = 1, backend: str = "warp"
     """
     if backend not in BACKENDS:
         raise ValueError(f"backend: expected one of {BACKENDS}, got {backend!r}")
+    rest, guess = _check_points(rest, guess, None)
     f = check_faces(faces)
-    rest = _as_tensor(rest, "rest")
-    v = rest.shape[-2] if rest.ndim >= 2 else 0
+    v = rest.shape[-2]
     if int(f.max()) >= v:
         raise ValueError(f"faces: index {int(f.max())} out of range for {v} vertices in rest/guess")
     if backend == "warp":
-        out = _solver_for(f, v, rest.device)(rest, guess, anchors, iterations, tol, max_iter)
-        out.arap_stats = _SOLVERS[(Template.from_faces(f, v).key, str(rest.device))].last_stats
+        solver = _solver_for(f, v, rest.device)
+        out = solver(rest, guess, anchors, iterations, tol, max_iter)
+        out.arap_stats = solver.last_stats
         return out
-    rest, guess = _check_points(rest, guess, v)
     batched = rest.ndim == 3
     a = _check_anchors(anchors, rest.shape[0] if batched else 1, v, batched)
     iterations, tol, max_iter = _check_options(iterations, tol, max_iter)
