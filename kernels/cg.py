@@ -20,7 +20,8 @@ One CG iteration is two launches over the whole batch, with no host round trip:
 Scalars live in history arrays ``(max_iter + 1, B)`` of vec3 (row ``k`` = iteration ``k``), zeroed once per
 solve, so no launch has to clear an accumulator that another launch is still reading. A system whose
 residual is at or below ``tol`` relative to its right-hand side takes zero steps from then on (its
-``alpha`` is 0); the host only looks at the history every few iterations to stop early.
+``alpha`` is 0), and a mesh whose three systems have all converged is skipped; the host only looks at
+the history every few iterations to stop early.
 
 Reductions: a launch is ``(B, T)`` with ``T`` threads per mesh; thread ``t`` visits vertices
 ``t, t + T, t + 2T, ...`` (consecutive threads, consecutive vertices: coalesced on CUDA) and adds its
@@ -82,6 +83,16 @@ def active_systems(rr: Any, bb: Any, tol2: Any):
         if rr[c] > tol2 * bb[c]:
             out[c] = rr.dtype(1.0)
     return out
+
+
+@wp.func
+def mesh_converged(active: Any):
+    """True when all three systems of a mesh have converged: its threads then skip the iteration.
+
+    The skipped mesh's history rows stay 0, which keeps it inactive (``0 <= tol^2 ||f||^2``) in every
+    later iteration; its iteration count and residual are read at the row where it converged.
+    """
+    return active[0] == active.dtype(0.0) and active[1] == active.dtype(0.0) and active[2] == active.dtype(0.0)
 
 
 @wp.kernel(enable_backward=False)
@@ -173,10 +184,13 @@ def cg_direction_matvec(
     index loads coalesced on CUDA.
     """
     b, t = wp.tid()
+    active = active_systems(rr[k, b], bb[b], tol2)
+    if mesh_converged(active):
+        return
     zero = z[b, 0] - z[b, 0]
     beta = zero
     if k > 0:
-        beta = guarded_ratio(rz[k, b], rz[k - 1, b], active_systems(rr[k, b], bb[b], tol2))
+        beta = guarded_ratio(rz[k, b], rz[k - 1, b], active)
     acc = zero
     for i in range(t, z.shape[1], threads):
         d = inv_diag[b, i]
@@ -215,8 +229,11 @@ def cg_update(
 ):
     """``x += alpha p``, ``r -= alpha q``, ``z = r / deg`` with ``alpha = rz[k] / pq[k]``; fills row ``k + 1``."""
     b, t = wp.tid()
+    active = active_systems(rr[k, b], bb[b], tol2)
+    if mesh_converged(active):
+        return
     zero = x[b, 0] - x[b, 0]
-    alpha = guarded_ratio(rz[k, b], pq[k, b], active_systems(rr[k, b], bb[b], tol2))
+    alpha = guarded_ratio(rz[k, b], pq[k, b], active)
     acc_rz = zero
     acc_rr = zero
     for i in range(t, x.shape[1], threads):
