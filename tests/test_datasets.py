@@ -502,3 +502,15 @@ def test_progress_quiet_unless_terminal():
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         Progress(None, quiet=False, stream=io.StringIO()).update()
+
+
+def test_marching_tetrahedra_sphere():
+    import trimesh
+
+    axis = np.linspace(-1.5, 1.5, 41)
+    x, y, z = np.meshgrid(axis, axis, axis, indexing="ij")
+    v, f = Q.marching_tetrahedra(np.sqrt(x**2 + y**2 + z**2) - 1.0, (-1.5, -1.5, -1.5), axis[1] - axis[0])
+    m = trimesh.Trimesh(v, f, process=False)
+    assert m.is_watertight and m.is_winding_consistent and len(m.split(only_watertight=False)) == 1
+    assert abs(m.volume - 4 / 3 * np.pi) < 0.02 * 4 / 3 * np.pi  # outward facing, the right size
+    np.testing.assert_allclose(np.linalg.norm(v, axis=1), 1.0, atol=0.01)

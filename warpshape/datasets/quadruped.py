@@ -148,6 +148,8 @@ GRID_CELL = 0.01  # m, marching-tetrahedra cell size of the rest template
 TRUNCATE = 3 * GRID_CELL  # m, the template's field is exact only this close to the surface
 HEAT = 0.3  # bone-heat strength (Baran and Popovic use 1); lower spreads weights wider: less stretch
 SKIN_CUTOFF = 1e-4  # weights below this are dropped (keeps far bones from leaking in)
+RELAX_ITERATIONS = 10  # tangential smoothing passes after simplification
+RELAX_STEP = 0.5  # fraction of the way to the one-ring centroid per pass
 
 
 def joint_limits() -> tuple[np.ndarray, np.ndarray]:
@@ -242,13 +244,14 @@ BONES = _bones()
 # template surface
 # --------------------------------------------------------------------------------------------------
 def _capsule_coords(points: np.ndarray, bones: _Bones = BONES):
-    """Per point and bone: clamped axial parameter, signed distance to the capsule surface.
+    """Each point in each bone's frame, and its distance to the bone's capsule.
 
     Args:
-        points: ``(P, 3)`` float64.
+        points: ``(P, 3)`` float64 (m).
     Returns:
-        t_raw ``(P, S)`` axial parameter (0 at start, 1 at end, unclamped), radial ``(P, S, 3)``
-        offset from the axis, sdf ``(P, S)`` distance to the tapered capsule (negative inside).
+        t_raw ``(P, S)`` axial parameter (0 at the start, 1 at the end, not clamped), radial
+        ``(P, S, 3)`` offset from the bone's (infinite) axis line, sdf ``(P, S)`` distance to the
+        tapered capsule's surface (negative inside).
     """
     axis = bones.end - bones.start  # (S, 3)
     length2 = np.einsum("sk,sk->s", axis, axis)
@@ -341,10 +344,10 @@ def marching_tetrahedra(values: np.ndarray, origin, cell: float) -> tuple[np.nda
     tets = _kuhn_tets()  # (6, 4, 3)
     corners = cubes[:, None, None, :] + tets[None]  # (C, 6, 4, 3)
     nodes = idx[corners[..., 0], corners[..., 1], corners[..., 2]].reshape(-1, 4)  # (T, 4)
-    f = flat[nodes]
-    ins = f < 0
+    ins = flat[nodes] < 0
     count = ins.sum(axis=1)
-    nodes, f, ins, count = nodes[(count > 0) & (count < 4)], f[(count > 0) & (count < 4)], ins[(count > 0) & (count < 4)], count[(count > 0) & (count < 4)]
+    cut = (count > 0) & (count < 4)  # tetrahedra the surface passes through
+    nodes, ins, count = nodes[cut], ins[cut], count[cut]
     # inside corners first (stable), so each case has a fixed layout
     order = np.argsort(~ins, axis=1, kind="stable")
     n = np.take_along_axis(nodes, order, axis=1)
@@ -380,10 +383,6 @@ def marching_tetrahedra(values: np.ndarray, origin, cell: float) -> tuple[np.nda
     flip = np.einsum("fk,fk->f", normal, out - p.mean(axis=1)) < 0
     faces[flip] = faces[flip][:, ::-1]
     return verts, faces
-
-
-RELAX_ITERATIONS = 10
-RELAX_STEP = 0.5
 
 
 def _relax(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
@@ -512,6 +511,8 @@ class Quadruped:
 
     Args:
         num_vertices: target vertex count of the template (default 2500).
+        template: ``(rest_vertices, faces)`` from an earlier :func:`build_template` (a cached
+            dataset passes it, so the model matches the stored meshes exactly); built if ``None``.
 
     Attributes:
         faces: ``(F, 3)`` int64 template faces.
