@@ -71,7 +71,9 @@ class SpiralConv(nn.Module):
         self.out_channels = int(out_channels)
         self.num_vertices, self.seq_length = int(s.shape[0]), int(s.shape[1])
         self.backend = backend
-        if form == "auto":
+        if backend == "torch":
+            form = "gather"  # the reference is SpiralNet++'s index_select + Linear
+        elif form == "auto":
             form = "gather-sum" if out_channels < in_channels else "gather"
         self.form = form
         self.layer = nn.Linear(in_channels * self.seq_length, out_channels)

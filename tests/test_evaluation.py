@@ -1,0 +1,239 @@
+"""Evaluation metrics on hand-made cases, and the user-facing CLIs on a tiny trained model."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+from warpshape.datasets import load
+from warpshape.evaluation import (
+    axis_angle_to_quaternion,
+    evaluate,
+    pca_project,
+    pmd,
+    pose_transfer_errors,
+    pose_transfer_pairs,
+    retrieval_errors,
+    same_subject_pairs,
+)
+from warpshape.mesh import save_mesh
+from warpshape.model import ModelConfig, ShapePoseAutoencoder
+
+TINY = dict(num_shapes=6, num_poses=4, vertices=500, test_fraction=0.34)
+
+
+@pytest.fixture(scope="module")
+def test_set():
+    return load("smal", split="test", quiet=True, **TINY)
+
+
+class Oracle(torch.nn.Module):
+    """Looks meshes up in the dataset and answers with the generator's truth, plus a fixed offset."""
+
+    def __init__(self, ds, offset=(0.0, 0.0, 0.0)):
+        super().__init__()
+        self.ds = ds
+        self.w = torch.nn.Parameter(torch.zeros(1))
+        self.offset = torch.tensor(offset, dtype=torch.float32)
+
+    def _index(self, x):
+        flat = torch.as_tensor(self.ds.vertices).reshape(len(self.ds), -1)
+        return torch.cdist(x.reshape(len(x), -1), flat).argmin(dim=1).numpy()
+
+    def transfer(self, xa, xb):
+        a, b = self._index(xa), self._index(xb)
+        truth = self.ds.generate(self.ds.shape_params[a], self.ds.pose_params[b])
+        return torch.as_tensor(truth) + self.offset
+
+
+def test_pose_transfer_error_identity_and_offset(test_set):
+    pairs = pose_transfer_pairs(test_set.subjects, 10, seed=3)
+    assert np.all(test_set.subjects[pairs[:, 0]] != test_set.subjects[pairs[:, 1]])
+    np.testing.assert_array_equal(pairs, pose_transfer_pairs(test_set.subjects, 10, seed=3))
+    zero = pose_transfer_errors(Oracle(test_set), test_set, pairs)
+    assert np.abs(zero).max() < 1e-3  # float32 round-off only, in mm
+    # A rigid offset is removed by centring (the protocol compares centred meshes, no alignment) ...
+    shifted = pose_transfer_errors(Oracle(test_set, (0.003, 0.0, 0.004)), test_set, pairs)
+    assert np.abs(shifted).max() < 1e-3
+
+
+def test_pose_transfer_error_known_value(test_set):
+    class Bumped(Oracle):
+        def transfer(self, xa, xb):  # ... but a per-vertex displacement of 5 mm along alternating signs is not
+            out = super().transfer(xa, xb)
+            sign = torch.where(torch.arange(out.shape[1]) % 2 == 0, 1.0, -1.0)[None, :, None]
+            return out + 0.005 * sign * torch.tensor([1.0, 0.0, 0.0])
+
+    pairs = pose_transfer_pairs(test_set.subjects, 6, seed=1)
+    err = pose_transfer_errors(Bumped(test_set), test_set, pairs)
+    v = test_set.num_vertices
+    # Centring moves every vertex by the mean displacement (0 for even V, 5/V mm otherwise).
+    expected = 5.0 if v % 2 == 0 else 5.0 * (1 - 1 / v ** 2) ** 0.5
+    np.testing.assert_allclose(err, expected, rtol=0.02)
+
+
+def test_pmd_by_hand():
+    truth = np.random.default_rng(0).standard_normal((2, 50, 3))
+    assert np.allclose(pmd(truth + np.array([1.0, -2.0, 0.5]), truth), 0)  # bounding-box centred
+    pred = truth.copy()
+    inner = np.argsort(np.abs(truth[0, :, 1]))[0]  # not on the bounding box in y
+    pred[0, inner, 1] += 0.1
+    np.testing.assert_allclose(pmd(pred, truth), [0.01 / 150, 0.0], atol=1e-15)
+
+
+def test_retrieval_on_known_codes():
+    rng = np.random.default_rng(0)
+    shapes = rng.standard_normal((4, 3))
+    poses = rng.standard_normal((5, 6)) * 0.3
+    s_idx, p_idx = np.meshgrid(np.arange(4), np.arange(5), indexing="ij")
+    s_idx, p_idx = s_idx.ravel(), p_idx.ravel()
+    shape_params, pose_params = shapes[s_idx], poses[p_idx]
+    # Perfectly disentangled codes: by beta the same shape is found, by theta the same pose.
+    r = retrieval_errors(shape_params, pose_params, shape_params, pose_params)
+    assert r["by_beta"]["E_beta"] == 0 and r["by_theta"]["E_theta"] == 0
+    assert r["by_beta"]["E_theta"] > 0.1 and r["by_theta"]["E_beta"] > 0.1
+    # Restricted to other subjects, retrieval by beta cannot find the same shape.
+    r2 = retrieval_errors(shape_params, pose_params, shape_params, pose_params, subjects=s_idx)
+    assert r2["by_beta"]["E_beta"] > 0 and r2["by_theta"]["E_theta"] == 0
+    # Swapped codes swap the answers.
+    r3 = retrieval_errors(pose_params, shape_params, shape_params, pose_params)
+    assert r3["by_theta"]["E_beta"] == 0 and r3["by_beta"]["E_theta"] == 0
+
+
+def test_pca_dims_and_quaternions():
+    x = np.random.default_rng(1).standard_normal((30, 2)) @ np.random.default_rng(2).standard_normal((2, 8))
+    p = pca_project(x, 5)
+    assert p.shape == (30, 5)
+    d = lambda a: np.linalg.norm(a[:, None] - a[None], axis=-1)  # noqa: E731
+    np.testing.assert_allclose(d(p), d(x), atol=1e-9)  # rank-2 data: distances are kept
+    assert pca_project(x, 20).shape == (30, 8)
+    q = axis_angle_to_quaternion(np.array([[0, 0, 0], [np.pi / 2, 0, 0], [0, 0, -1.5 * np.pi]]))
+    np.testing.assert_allclose(q[0], [1, 0, 0, 0])
+    np.testing.assert_allclose(q[1], [np.cos(np.pi / 4), np.sin(np.pi / 4), 0, 0])
+    assert q[2, 0] >= 0 and np.isclose(np.linalg.norm(q[2]), 1)
+
+
+def test_same_subject_pairs(test_set):
+    pairs = same_subject_pairs(test_set.subjects, 20)
+    assert np.all(test_set.subjects[pairs[:, 0]] == test_set.subjects[pairs[:, 1]])
+    assert np.all(pairs[:, 0] != pairs[:, 1])
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    from warpshape.train.trainer import TrainConfig, Trainer
+
+    out = tmp_path_factory.mktemp("run")
+    train = load("smal", split="train", quiet=True, **TINY)
+    val = load("smal", split="test", quiet=True, **TINY)
+    torch.manual_seed(0)
+    cfg = ModelConfig(shape_dim=4, pose_dim=8, shape_channels=(4, 8, 8), pose_channels=(8, 8, 16),
+                      decoder_channels=(16, 8, 8), factors=(4, 4, 4), hops=(2, 1, 1), dilation=(1, 1, 1))
+    model = ShapePoseAutoencoder(train.vertices.mean(0), train.faces, cfg)
+    t = Trainer(model, train, val, TrainConfig(epochs=1, batch_size=8, val_pairs=8), out, device="cpu",
+                dataset_info={"name": "smal", "options": TINY}, quiet=True)
+    t.fit(log=lambda s: None)
+    return out / "checkpoint.pt", model.eval(), val
+
+
+def test_evaluate_report(trained):
+    _, model, val = trained
+    report = evaluate(model, val, num_pairs=8)
+    for key in ("pose_transfer_mm", "pmd", "reconstruction_mm", "cross_reconstruction_mm", "retrieval"):
+        assert key in report, key
+    assert report["pose_transfer_mm"]["pairs"] == 8
+    assert report["pose_transfer_mm"]["median"] <= report["pose_transfer_mm"]["p90"]
+    assert report["retrieval"]["pca_dims"] == [4, 8]
+    plain = val.subset(np.arange(len(val)))
+    plain.generator = None
+    report = evaluate(model, plain, num_pairs=8)
+    assert "pose_transfer_mm" not in report and "generate" in report["skipped"]["pose_transfer_mm"]
+    assert "cross_reconstruction_mm" in report
+
+
+def _run(tool, *args):
+    code = f"import sys; from warpshape.apps import {tool}; sys.exit({tool}(sys.argv[1:]))"
+    return subprocess.run([sys.executable, "-c", code, *args], capture_output=True, text=True, timeout=300)
+
+
+def test_cli_eval_transfer_interpolate_retrieve(trained, tmp_path):
+    ckpt, model, val = trained
+    faces = val.faces
+    for i in range(3):
+        save_mesh(tmp_path / "in" / f"m{i}.obj", val.vertices[i], faces)
+    save_mesh(tmp_path / "motion" / "a.ply", val.vertices[4], faces)
+    save_mesh(tmp_path / "motion" / "b.ply", val.vertices[5], faces)
+
+    r = _run("eval_main", "--checkpoint", str(ckpt), "--json", str(tmp_path / "r.json"), "--pairs", "8")
+    assert r.returncode == 0, r.stderr
+    assert "pose transfer (mm)" in r.stdout
+    report = json.loads((tmp_path / "r.json").read_text())
+    assert report["pose_transfer_mm"]["mean"] > 0
+
+    r = _run("transfer_main", "--checkpoint", str(ckpt), "--shape", str(tmp_path / "in" / "m0.obj"),
+             "--pose", str(tmp_path / "in" / "m1.obj"), "-o", str(tmp_path / "out.obj"))
+    assert r.returncode == 0, r.stderr
+    from warpshape.mesh import load_mesh
+
+    v, f = load_mesh(tmp_path / "out.obj")
+    with torch.no_grad():
+        x = torch.as_tensor(val.vertices[[0, 1]])
+        expect = model.transfer(x[:1], x[1:])[0]
+    np.testing.assert_allclose(v, (expect - expect.mean(0)).numpy(), atol=1e-5)
+    np.testing.assert_array_equal(f, faces)
+
+    r = _run("transfer_main", "--checkpoint", str(ckpt), "--shape", str(tmp_path / "in" / "m0.obj"),
+             "--pose", str(tmp_path / "motion"), "-o", str(tmp_path / "seq" / "out.obj"))
+    assert r.returncode == 0, r.stderr
+    assert sorted(p.name for p in (tmp_path / "seq").iterdir()) == ["out_0000.obj", "out_0001.obj"]
+
+    r = _run("interpolate_main", "--checkpoint", str(ckpt), "--from", str(tmp_path / "in" / "m0.obj"),
+             "--to", str(tmp_path / "in" / "m2.obj"), "--what", "pose", "--steps", "4", "-o", str(tmp_path / "interp"))
+    assert r.returncode == 0, r.stderr
+    steps = sorted((tmp_path / "interp").iterdir())
+    assert len(steps) == 4
+    with torch.no_grad():
+        auto = model(torch.as_tensor(val.vertices[:1]))[0]
+    np.testing.assert_allclose(load_mesh(steps[0])[0], (auto - auto.mean(0)).numpy(), atol=1e-5)
+
+    r = _run("retrieve_main", "--checkpoint", str(ckpt), "--query", str(tmp_path / "in" / "m0.obj"),
+             "--by", "shape", "--k", "3")
+    assert r.returncode == 0, r.stderr
+    rows = r.stdout.strip().splitlines()[1:]
+    assert len(rows) == 3 and "subject" in rows[0]
+    assert float(rows[0].split()[1]) < 1e-4  # the query is in the test split: it finds itself first
+
+    r = _run("retrieve_main", "--checkpoint", str(ckpt), "--query", str(tmp_path / "in" / "m0.obj"),
+             "--by", "pose", "--folder", str(tmp_path / "motion"), "--k", "5")
+    assert r.returncode == 0, r.stderr
+    assert len(r.stdout.strip().splitlines()) == 3
+
+
+def test_cli_topology_and_argument_errors(trained, tmp_path):
+    ckpt, _, val = trained
+    import trimesh
+
+    other = trimesh.creation.icosphere(subdivisions=2)
+    save_mesh(tmp_path / "other.obj", other.vertices, other.faces)
+    save_mesh(tmp_path / "ok.obj", val.vertices[0], val.faces)
+    save_mesh(tmp_path / "flipped.obj", val.vertices[0], val.faces[:, ::-1])
+    cases = [
+        (["--shape", str(tmp_path / "other.obj"), "--pose", str(tmp_path / "ok.obj")], "has 162 vertices; the model's template has 500"),
+        (["--shape", str(tmp_path / "ok.obj"), "--pose", str(tmp_path / "flipped.obj")], "faces differ"),
+        (["--shape", str(tmp_path / "ok.obj"), "--pose", str(tmp_path / "nothing")], "no such file or folder"),
+        (["--shape", str(tmp_path / "ok.obj"), "--pose", str(tmp_path / "ok.obj"), "-o", str(tmp_path / "x.txt")], "output must end"),
+    ]
+    for extra, message in cases:
+        args = ["--checkpoint", str(ckpt), *extra]
+        if "-o" not in extra:
+            args += ["-o", str(tmp_path / "o.obj")]
+        r = _run("transfer_main", *args)
+        assert r.returncode == 2 and message in r.stderr, (extra, r.stderr)
+        assert "Traceback" not in r.stderr
+    r = _run("eval_main", "--checkpoint", str(tmp_path / "missing.pt"))
+    assert r.returncode == 2 and "no such checkpoint" in r.stderr

@@ -1,0 +1,318 @@
+"""What users do with a trained model, as functions and command-line tools.
+
+- ``warpshape-eval``: the paper's metrics on a dataset split (:func:`warpshape.evaluation.evaluate`).
+- ``warpshape-transfer``: the shape of one mesh in the pose of another (or of every mesh of a motion).
+- ``warpshape-interpolate``: linear paths in the shape code (pose fixed) or the pose code (shape fixed).
+- ``warpshape-retrieve``: the meshes of a dataset or folder nearest to a query by shape or by pose.
+
+Input meshes must have the model's template topology (same vertex count and faces, in the same order);
+they are centred before encoding, and results are written centred, in the model's units (metres).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from .cache import atomic_write
+from .mesh import MESH_SUFFIXES, list_mesh_files, load_mesh, save_mesh
+
+
+class UsageError(ValueError):
+    """A bad argument or input file; the CLIs print it on one line and exit with code 2."""
+
+
+# --------------------------------------------------------------------------------------------------
+# library functions
+# --------------------------------------------------------------------------------------------------
+def read_template_mesh(path, model, scale: float = 1.0) -> np.ndarray:
+    """Read a mesh that must share ``model``'s template topology; return it centred, ``(V, 3)`` float32.
+
+    Raises:
+        ValueError: naming the file, if it is unreadable or its vertex count or faces differ from the
+            template's (registered meshes share one topology).
+    """
+    v, f = load_mesh(path)
+    expect_v, expect_f = model.num_vertices, model.faces.cpu().numpy()
+    if len(v) != expect_v:
+        raise ValueError(f"{path}: has {len(v)} vertices; the model's template has {expect_v} "
+                         f"(meshes must be registered to the template: same vertices, same faces)")
+    if f.shape != expect_f.shape or not np.array_equal(f, expect_f):
+        raise ValueError(f"{path}: its faces differ from the model's template ({len(expect_f)} faces); "
+                         "meshes must be registered to the template")
+    v = v * np.float32(scale)
+    return v - v.mean(axis=0, keepdims=True)
+
+
+def _device(model):
+    return next(model.parameters()).device
+
+
+@torch.no_grad()
+def transfer(model, shape_mesh: np.ndarray, pose_meshes: np.ndarray) -> np.ndarray:
+    """``shape_mesh (V, 3)`` in each pose of ``pose_meshes (P, V, 3)`` -> ``(P, V, 3)`` float32, centred."""
+    dev = _device(model)
+    pose = torch.as_tensor(np.asarray(pose_meshes, dtype=np.float32), device=dev)
+    shape = torch.as_tensor(np.asarray(shape_mesh, dtype=np.float32), device=dev)[None].expand(len(pose), -1, -1)
+    out = model.transfer(shape.contiguous(), pose)
+    return (out - out.mean(dim=1, keepdim=True)).cpu().numpy()
+
+
+@torch.no_grad()
+def interpolate(model, start: np.ndarray, end: np.ndarray, what: str, steps: int) -> np.ndarray:
+    """Meshes along a straight line in one code, the other code held at ``start``'s.
+
+    Args:
+        start, end: ``(V, 3)`` meshes.
+        what: ``"shape"`` (interpolate beta, keep start's theta) or ``"pose"`` (theta, keep start's beta).
+        steps: number of meshes ``S >= 2``, including both ends.
+
+    Returns:
+        ``(S, V, 3)`` float32, centred.
+    """
+    if what not in ("shape", "pose"):
+        raise ValueError(f"what must be 'shape' or 'pose', got {what!r}")
+    if steps < 2:
+        raise ValueError(f"steps must be >= 2, got {steps}")
+    dev = _device(model)
+    x = torch.as_tensor(np.stack([start, end]).astype(np.float32), device=dev)
+    beta, theta = model.encode(x)
+    t = torch.linspace(0, 1, steps, device=dev)[:, None]
+    if what == "shape":
+        b, th = beta[0] + t * (beta[1] - beta[0]), theta[0].expand(steps, -1)
+    else:
+        b, th = beta[0].expand(steps, -1), theta[0] + t * (theta[1] - theta[0])
+    out = model.decode(b.contiguous(), th.contiguous())
+    return (out - out.mean(dim=1, keepdim=True)).cpu().numpy()
+
+
+@torch.no_grad()
+def retrieve(model, query: np.ndarray, gallery: np.ndarray, by: str, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """Indices and code distances of the ``k`` gallery meshes nearest to ``query`` by ``"shape"`` or ``"pose"``.
+
+    Args:
+        query: ``(V, 3)``; gallery: ``(N, V, 3)``.
+
+    Returns:
+        ``(k,)`` int64 indices into ``gallery``, nearest first, and their ``(k,)`` float64 distances.
+    """
+    from .evaluation import encode_all
+
+    if by not in ("shape", "pose"):
+        raise ValueError(f"by must be 'shape' or 'pose', got {by!r}")
+    qb, qt = encode_all(model, np.asarray(query, dtype=np.float32)[None])
+    gb, gt = encode_all(model, gallery)
+    q, g = (qb, gb) if by == "shape" else (qt, gt)
+    d = np.linalg.norm(g - q, axis=1)
+    order = np.argsort(d, kind="stable")[: max(1, int(k))]
+    return order, d[order]
+
+
+# --------------------------------------------------------------------------------------------------
+# command-line tools
+# --------------------------------------------------------------------------------------------------
+def _parser(prog: str, description: str) -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog=prog, description=description)
+    p.add_argument("--checkpoint", required=True, help="checkpoint.pt written by warpshape-train (or its folder)")
+    p.add_argument("--device", default="cpu", help="cpu (default), cuda, cuda:1 ...")
+    return p
+
+
+def _run_cli(parser: argparse.ArgumentParser, body, argv) -> int:
+    args = parser.parse_args(argv)
+    try:
+        return body(args) or 0
+    except (UsageError, ValueError, ImportError) as exc:
+        parser.exit(2, f"{parser.prog}: error: {exc}\n")
+
+
+def _model(args):
+    from .model import load_model
+
+    try:
+        device = torch.device(args.device)
+    except RuntimeError as exc:
+        raise UsageError(f"--device {args.device!r}: {exc}") from None
+    return load_model(args.checkpoint, device=device)
+
+
+def _checkpoint_dataset(args, split: str):
+    """The dataset named on the command line, else the one the checkpoint was trained on."""
+    from .datasets import load
+    from .train.trainer import read_checkpoint
+
+    if getattr(args, "dataset", None):
+        return load(args.dataset, split=split, quiet=True)
+    ckpt = read_checkpoint(Path(args.checkpoint) / "checkpoint.pt" if Path(args.checkpoint).is_dir() else args.checkpoint)
+    info = ckpt["dataset"]
+    return load(info["name"], split=split, quiet=True, **info.get("options", {}))
+
+
+def _png(path: Path, draw) -> None:
+    draw(path)
+    print(f"wrote {path}")
+
+
+def eval_main(argv=None) -> int:
+    """``warpshape-eval --checkpoint CK [--dataset D] [--split test] [--json OUT]``."""
+    p = _parser("warpshape-eval", "Evaluate a trained model with the paper's protocols (pose transfer, PMD, "
+                "reconstruction, retrieval).")
+    p.add_argument("--dataset", default=None, help="dataset name or path (default: the checkpoint's)")
+    p.add_argument("--split", default="test", choices=("train", "test", "all"), help="split (default test)")
+    p.add_argument("--pairs", type=int, default=256, help="pose-transfer pairs, both directions (default 256)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the pair draw (default 0)")
+    p.add_argument("--json", default=None, help="also write the report as JSON here")
+
+    def body(args):
+        from .evaluation import evaluate, format_report
+
+        if args.pairs < 2:
+            raise UsageError("--pairs must be >= 2")
+        model = _model(args)
+        ds = _checkpoint_dataset(args, args.split)
+        report = evaluate(model, ds, num_pairs=args.pairs, seed=args.seed, device=_device(model))
+        report["checkpoint"] = str(args.checkpoint)
+        print(format_report(report))
+        if args.json:
+            with atomic_write(args.json, "w") as fh:
+                json.dump(report, fh, indent=2)
+            print(f"wrote {args.json}")
+
+    return _run_cli(p, body, argv)
+
+
+def _mesh_inputs(spec: list[str]) -> list[Path]:
+    """Mesh files from a list of files and/or folders (folders: all meshes inside, sorted)."""
+    out: list[Path] = []
+    for s in spec:
+        path = Path(s)
+        if path.is_dir():
+            found = list_mesh_files(path)
+            if not found:
+                raise UsageError(f"{path}: no {'/'.join(MESH_SUFFIXES)} files in this folder")
+            out += found
+        elif path.is_file():
+            out.append(path)
+        else:
+            raise UsageError(f"{path}: no such file or folder")
+    return out
+
+
+def _numbered(out: Path, count: int) -> list[Path]:
+    if count == 1:
+        return [out]
+    return [out.with_name(f"{out.stem}_{i:04d}{out.suffix}") for i in range(count)]
+
+
+def transfer_main(argv=None) -> int:
+    """``warpshape-transfer --checkpoint CK --shape A.obj --pose B.obj [more or a folder] -o OUT.obj``."""
+    p = _parser("warpshape-transfer", "Write the shape of one mesh in the pose of another; with several pose "
+                "meshes (or a folder: a motion) a numbered sequence OUT_0000.obj, OUT_0001.obj, ...")
+    p.add_argument("--shape", required=True, help="mesh giving the shape (template topology)")
+    p.add_argument("--pose", required=True, nargs="+", help="mesh(es) or folder(s) giving the pose(s)")
+    p.add_argument("-o", "--output", required=True, help="output mesh (.obj, .ply or .off)")
+    p.add_argument("--scale", type=float, default=1.0, help="factor from the files' units to metres (default 1)")
+    p.add_argument("--png", default=None, help="also draw shape, poses and results to this PNG")
+
+    def body(args):
+        out = Path(args.output)
+        if out.suffix.lower() not in MESH_SUFFIXES:
+            raise UsageError(f"{out}: output must end in one of {', '.join(MESH_SUFFIXES)}")
+        model = _model(args)
+        shape = read_template_mesh(args.shape, model, args.scale)
+        pose_paths = _mesh_inputs(args.pose)
+        poses = np.stack([read_template_mesh(q, model, args.scale) for q in pose_paths])
+        results = transfer(model, shape, poses)
+        faces = model.faces.cpu().numpy()
+        for path, mesh in zip(_numbered(out, len(results)), results):
+            save_mesh(path, mesh, faces)
+        print(f"wrote {len(results)} mesh{'es' if len(results) > 1 else ''}: shape of {args.shape} in the pose of "
+              f"{len(pose_paths)} mesh{'es' if len(pose_paths) > 1 else ''} -> {_numbered(out, len(results))[0]}"
+              + (" ..." if len(results) > 1 else ""))
+        if args.png:
+            from .render import pose_transfer_grid
+
+            _png(Path(args.png), lambda path: pose_transfer_grid(shape[None], poses, results[None], faces, path))
+
+    return _run_cli(p, body, argv)
+
+
+def interpolate_main(argv=None) -> int:
+    """``warpshape-interpolate --checkpoint CK --from A.obj --to B.obj --what shape|pose --steps 8 -o DIR``."""
+    p = _parser("warpshape-interpolate", "Interpolate linearly in the shape code (pose of --from kept) or in the "
+                "pose code (shape of --from kept); writes DIR/step_000.obj ...")
+    p.add_argument("--from", dest="start", required=True, help="start mesh (template topology)")
+    p.add_argument("--to", dest="end", required=True, help="end mesh (template topology)")
+    p.add_argument("--what", required=True, choices=("shape", "pose"), help="which code to interpolate")
+    p.add_argument("--steps", type=int, default=8, help="meshes including both ends (default 8)")
+    p.add_argument("-o", "--output", required=True, help="output folder")
+    p.add_argument("--format", default="obj", choices=("obj", "ply", "off"), help="mesh format (default obj)")
+    p.add_argument("--scale", type=float, default=1.0, help="factor from the files' units to metres (default 1)")
+    p.add_argument("--png", default=None, help="also draw the strip to this PNG")
+
+    def body(args):
+        if args.steps < 2:
+            raise UsageError("--steps must be >= 2")
+        model = _model(args)
+        a = read_template_mesh(args.start, model, args.scale)
+        b = read_template_mesh(args.end, model, args.scale)
+        meshes = interpolate(model, a, b, args.what, args.steps)
+        faces = model.faces.cpu().numpy()
+        out = Path(args.output)
+        for i, mesh in enumerate(meshes):
+            save_mesh(out / f"step_{i:03d}.{args.format}", mesh, faces)
+        print(f"wrote {len(meshes)} meshes interpolating {args.what} to {out}/")
+        if args.png:
+            from .render import interpolation_strip
+
+            _png(Path(args.png), lambda path: interpolation_strip(meshes, faces, path, label=f"{args.what} interpolation"))
+
+    return _run_cli(p, body, argv)
+
+
+def retrieve_main(argv=None) -> int:
+    """``warpshape-retrieve --checkpoint CK --query Q.obj --by shape|pose --k 5 [--dataset D | --folder F]``."""
+    p = _parser("warpshape-retrieve", "List the meshes nearest to a query by shape code or by pose code, over a "
+                "dataset split (default: the checkpoint's dataset, test split) or a folder of meshes.")
+    p.add_argument("--query", required=True, help="query mesh (template topology)")
+    p.add_argument("--by", required=True, choices=("shape", "pose"), help="which code to compare")
+    p.add_argument("--k", type=int, default=5, help="how many neighbours (default 5)")
+    p.add_argument("--dataset", default=None, help="dataset name or path to search (default: the checkpoint's)")
+    p.add_argument("--split", default="test", choices=("train", "test", "all"), help="dataset split (default test)")
+    p.add_argument("--folder", default=None, help="search the meshes of this folder instead of a dataset")
+    p.add_argument("--scale", type=float, default=1.0, help="factor from the files' units to metres (default 1)")
+    p.add_argument("--png", default=None, help="also draw the query and its neighbours to this PNG")
+
+    def body(args):
+        if args.k < 1:
+            raise UsageError("--k must be >= 1")
+        model = _model(args)
+        query = read_template_mesh(args.query, model, args.scale)
+        if args.folder:
+            paths = _mesh_inputs([args.folder])
+            gallery = np.stack([read_template_mesh(q, model, args.scale) for q in paths])
+            names = [str(q) for q in paths]
+        else:
+            ds = _checkpoint_dataset(args, args.split)
+            gallery = ds.vertices
+            names = list(ds.paths) if ds.paths else [f"{ds.name}[{i}] subject {int(s)}" for i, s in enumerate(ds.subjects)]
+        idx, dist = retrieve(model, query, gallery, args.by, min(args.k, len(gallery)))
+        print(f"{'rank':>4s}  {'distance':>10s}  mesh")
+        for r, (i, d) in enumerate(zip(idx, dist), 1):
+            print(f"{r:4d}  {d:10.4f}  {names[i]}")
+        if args.png:
+            from .render import retrieval_rows
+
+            _png(Path(args.png), lambda path: retrieval_rows(query[None], gallery[idx][None], model.faces.cpu().numpy(),
+                                                             path, distances=dist[None]))
+
+    return _run_cli(p, body, argv)
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(eval_main())
