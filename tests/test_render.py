@@ -1,0 +1,183 @@
+"""Pictures: PNGs are written, not blank, sized by their layout; bad input is refused; the CLI."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+matplotlib = pytest.importorskip("matplotlib")
+trimesh = pytest.importorskip("trimesh")
+
+from warpshape import render  # noqa: E402
+from warpshape.mesh import save_mesh  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def sphere():
+    m = trimesh.creation.icosphere(subdivisions=2, radius=0.3)
+    return np.asarray(m.vertices, dtype=np.float32), np.asarray(m.faces, dtype=np.int64)
+
+
+def _poses(v, n, seed=0):
+    """``n`` squashed, stretched copies of ``v``: distinct meshes of one topology."""
+    rng = np.random.default_rng(seed)
+    return np.stack([v * rng.uniform(0.6, 1.4, size=3).astype(np.float32) for _ in range(n)])
+
+
+def _image(path):
+    import matplotlib.image as mpimg
+
+    assert path.is_file() and path.stat().st_size > 1000
+    return mpimg.imread(path)[..., :3]
+
+
+def _not_blank(img):
+    """The picture has content: pixels vary, and a fair share differ from the panel/background grey."""
+    assert img.std() > 0.03
+    background = np.array(render.PANEL_COLOR)
+    drawn = np.abs(img - background).max(axis=-1) > 0.08
+    white = (img > 0.98).all(axis=-1)
+    assert (drawn & ~white).mean() > 0.02
+
+
+def test_render_mesh_draws_shaded_faces(sphere):
+    v, f = sphere
+    drawn = render.render_mesh(v, f)
+    fig = drawn.ax.figure
+    fig.canvas.draw()
+    img = np.asarray(fig.canvas.buffer_rgba())[..., :3] / 255.0
+    _not_blank(img)
+    # Lambert shading: the lit and the unlit side of a sphere differ clearly.
+    mesh_pixels = img[np.abs(img - np.array(render.PANEL_COLOR)).max(axis=-1) > 0.1]
+    assert np.ptp(mesh_pixels.mean(axis=-1)) > 0.3
+    assert drawn.mappable is None
+
+
+def test_vertex_values_give_a_colorbar_mappable(sphere):
+    v, f = sphere
+    drawn = render.render_mesh(v, f, vertex_values=1000 * np.abs(v[:, 0]), view="smal")
+    assert drawn.mappable is not None
+    assert drawn.mappable.norm.vmin == 0.0
+
+
+def test_view_basis_is_orthonormal_and_quadruped_faces_right():
+    b = render.View().basis()
+    np.testing.assert_allclose(b @ b.T, np.eye(3), atol=1e-12)
+    side = render.View(azimuth=0, elevation=0).basis()
+    np.testing.assert_allclose(side[0], [1, 0, 0], atol=1e-12)  # forward (+x) to the screen's right
+    np.testing.assert_allclose(side[1], [0, 1, 0], atol=1e-12)  # up (+y) up the screen
+    with pytest.raises(ValueError, match="perpendicular"):
+        render.View(up="y", forward="-y").basis()
+    with pytest.raises(ValueError, match="axis"):
+        render.View(up="w").basis()
+
+
+def test_pose_transfer_grid_size_scales_with_rows_and_cols(tmp_path, sphere):
+    v, f = sphere
+    small = render.pose_transfer_grid(_poses(v, 1), _poses(v, 2), _poses(v, 2)[None], f, tmp_path / "a" / "g1.png")
+    big_poses = _poses(v, 3, seed=1)
+    big = render.pose_transfer_grid(_poses(v, 3), big_poses, np.stack([big_poses] * 3), f, tmp_path / "g2.png",
+                                    ground_truth=np.stack([big_poses * 1.01] * 3), title="grid")
+    a, b = _image(small), _image(big)
+    _not_blank(a)
+    _not_blank(b)
+    assert b.shape[0] > a.shape[0] * 1.4 and b.shape[1] > a.shape[1] * 1.2
+
+
+def test_interpolation_and_retrieval_write_pngs(tmp_path, sphere):
+    v, f = sphere
+    strip = render.interpolation_strip(_poses(v, 5), f, tmp_path / "strip.png", label="shape")
+    two = render.interpolation_strip(np.stack([_poses(v, 5), _poses(v, 5, 2)]), f, tmp_path / "two.png",
+                                     label=["shape", "pose"])
+    rows = render.retrieval_rows(_poses(v, 2), np.stack([_poses(v, 3), _poses(v, 3, 3)]), f,
+                                 tmp_path / "ret.png", distances=np.ones((2, 3)))
+    for p in (strip, two, rows):
+        _not_blank(_image(p))
+    assert _image(two).shape[0] > 1.6 * _image(strip).shape[0]
+    assert not list(tmp_path.glob(".*.tmp"))  # atomic writes leave no temporary files
+
+
+def test_training_curves(tmp_path):
+    lines = [{"epoch": e, "loss": 1 / e, "loss_cross": 0.9 / e, "loss_self": 1.1 / e, "seconds": 2.0,
+              "arap_share": 0.1, **({"val_pose_transfer_mm": 50 / e} if e % 2 else {})} for e in range(1, 6)]
+    metrics = tmp_path / "run" / "metrics.jsonl"
+    metrics.parent.mkdir()
+    metrics.write_text("\n".join(json.dumps(x) for x in lines) + "\n")
+    with_val = _image(render.training_curves(metrics, tmp_path / "c.png"))
+    metrics.write_text("\n".join(json.dumps({k: x[k] for k in x if k != "val_pose_transfer_mm"}) for x in lines))
+    without = _image(render.training_curves(metrics, tmp_path / "c2.png"))
+    assert with_val.std() > 0.03 and without.std() > 0.03
+    assert with_val.shape[1] > without.shape[1]  # a second panel for the held-out error
+    metrics.write_text("{not json\n")
+    with pytest.raises(ValueError, match="JSON"):
+        render.training_curves(metrics, tmp_path / "c3.png")
+
+
+def test_bad_input_raises(tmp_path, sphere):
+    v, f = sphere
+    p = tmp_path / "x.png"
+    with pytest.raises(ValueError, match="out of range"):
+        render.render_mesh(v, f + len(v))
+    bad = v.copy()
+    bad[3, 1] = np.nan
+    with pytest.raises(ValueError, match="NaN"):
+        render.render_mesh(bad, f)
+    with pytest.raises(ValueError, match="vertex_values"):
+        render.render_mesh(v, f, vertex_values=np.zeros(len(v) - 1))
+    with pytest.raises(ValueError, match="results"):
+        render.pose_transfer_grid(_poses(v, 2), _poses(v, 3), _poses(v, 3)[None], f, p)
+    with pytest.raises(ValueError, match="pose_sources"):
+        render.pose_transfer_grid(_poses(v, 1), _poses(v, 2)[:, :-1], _poses(v, 2)[None], f, p)
+    with pytest.raises(ValueError, match="shape_titles"):
+        render.pose_transfer_grid(_poses(v, 1), _poses(v, 2), _poses(v, 2)[None], f, p, shape_titles=["a", "b"])
+    with pytest.raises(ValueError, match="distances"):
+        render.retrieval_rows(_poses(v, 1), _poses(v, 2)[None], f, p, distances=np.ones((1, 3)))
+    with pytest.raises(ValueError, match="preset"):
+        render.interpolation_strip(_poses(v, 2), f, p, view="fish")
+    assert not p.exists()
+
+
+def _cli(*args):
+    return subprocess.run([sys.executable, "-m", "warpshape.render", *map(str, args)],
+                          capture_output=True, text=True, timeout=120)
+
+
+def test_cli_mesh_row_and_curves(tmp_path, sphere):
+    v, f = sphere
+    files = []
+    for i, m in enumerate(_poses(v, 2)):
+        files.append(tmp_path / f"m{i}.{('obj', 'ply')[i]}")
+        save_mesh(files[-1], m, f)
+    out = tmp_path / "pics" / "row.png"
+    r = _cli(*files, "-o", out, "--azimuth", "10", "--up", "z", "--forward", "x")
+    assert r.returncode == 0, r.stderr
+    _not_blank(_image(out))
+    metrics = tmp_path / "metrics.jsonl"
+    metrics.write_text(json.dumps({"epoch": 1, "loss": 0.2, "loss_cross": 0.1, "loss_self": 0.3, "seconds": 1}))
+    r = _cli("--curves", metrics, "-o", tmp_path / "curves.png")
+    assert r.returncode == 0, r.stderr
+    assert (tmp_path / "curves.png").stat().st_size > 1000
+
+
+@pytest.mark.parametrize("args", [
+    [],  # no -o
+    ["-o", "x.png"],  # nothing to draw
+    ["missing.obj", "-o", "x.png"],
+    ["--curves", "missing.jsonl", "-o", "x.png"],
+    ["--checkpoint", "missing.pt", "-o", "x.png"],
+    ["--checkpoint", "missing.pt", "--grid", "0", "-o", "x.png"],
+    ["a.obj", "--curves", "m.jsonl", "-o", "x.png"],
+    ["--curves", "m.jsonl", "-o", "x.jpg"],
+    ["--curves", "m.jsonl", "--view", "fish", "-o", "x.png"],
+])
+def test_cli_bad_arguments_exit_2_with_one_line(tmp_path, args):
+    r = subprocess.run([sys.executable, "-m", "warpshape.render", *args], capture_output=True, text=True,
+                       timeout=120, cwd=tmp_path)
+    assert r.returncode == 2
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("warpshape-render: error:"), r.stderr
+    assert "Traceback" not in r.stderr
