@@ -75,9 +75,9 @@ def _run(args, parser) -> int:
     import torch.distributed as dist
 
     from warpshape.datasets import dataset_options, load
-    from warpshape.model import ModelConfig, ShapePoseAutoencoder
+    from warpshape.model import ModelConfig
 
-    from .trainer import TrainConfig, Trainer, TrainingDiverged, default_device
+    from .trainer import TrainConfig, Trainer, TrainingDiverged, build_model, default_device
 
     world = int(os.environ.get("WORLD_SIZE", "1"))
     if world > 1 and not dist.is_initialized():
@@ -122,15 +122,13 @@ def _run(args, parser) -> int:
         out = Path(args.out or Path(DEFAULT_OUT) / Path(str(args.dataset)).name)
         if rank == 0:
             out.mkdir(parents=True, exist_ok=True)
-        torch.manual_seed(args.seed)
         faces_model = args.dataset == "faces"
         model_config = ModelConfig(
             shape_dim=args.shape_dim or (4 if faces_model else 16),
             pose_dim=args.pose_dim or (4 if faces_model else 112),
             kernels=args.kernels,
         )
-        template = train_set.vertices.mean(axis=0)
-        model = ShapePoseAutoencoder(template, train_set.faces, model_config)
+        model = build_model(train_set, model_config, args.seed)
         info = {"name": str(args.dataset), "options": {k: v for k, v in options.items() if k != "quiet"}}
         try:
             trainer = Trainer(model, train_set, val_set, config, out, device=device, dataset_info=info,

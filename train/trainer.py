@@ -339,6 +339,17 @@ class Trainer:
                     fh.write(json.dumps(record) + "\n")
 
 
+def build_model(train_set, model_config=None, seed: int = 0):
+    """A fresh autoencoder on ``train_set``'s topology, its hierarchy built from the mean training mesh.
+
+    The initial weights depend only on ``seed``.
+    """
+    from warpshape.model import ShapePoseAutoencoder
+
+    torch.manual_seed(seed)
+    return ShapePoseAutoencoder(train_set.vertices.mean(axis=0), train_set.faces, model_config)
+
+
 def read_checkpoint(path) -> dict:
     """Load a training checkpoint (tensors and plain values only: ``weights_only`` safe)."""
     path = Path(path)
@@ -402,4 +413,4 @@ def _tensorboard(out_dir: Path):
     return SummaryWriter(str(out_dir / "tensorboard"))
 
 
-__all__ = ["PRESETS", "VARIANTS", "TrainConfig", "Trainer", "TrainingDiverged", "read_checkpoint"]
+__all__ = ["PRESETS", "VARIANTS", "TrainConfig", "Trainer", "TrainingDiverged", "build_model", "read_checkpoint"]

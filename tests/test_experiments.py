@@ -1,0 +1,61 @@
+"""warpshape-experiment: the tables are written, finished runs are not trained again, folds cover classes."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from warpshape.datasets import load
+from warpshape.experiments import main
+from warpshape.mesh import save_mesh
+
+TINY = ["--num-shapes", "6", "--num-poses", "4", "--vertices", "500", "--test-fraction", "0.34",
+        "--epochs", "1", "--batch-size", "8", "--pairs", "8", "--val-pairs", "4"]
+
+
+def test_table1_then_table2_reuse_runs(tmp_path, capsys):
+    out = tmp_path / "t"
+    assert main(["table1", "--dataset", "smal", *TINY, "--out", str(out)]) == 0
+    table = (out / "table1.md").read_text()
+    for variant, paper in (("full", "19.43"), ("no-arap", "20.27"), ("no-self-consistency", "23.83"),
+                           ("supervised", "15.44")):
+        row = next(line for line in table.splitlines() if line.startswith(f"| {variant} |"))
+        assert row.endswith(f"| {paper} |")
+        assert float(row.split("|")[2]) > 0
+    results = json.loads((out / "table1.json").read_text())["results"]
+    assert set(results) == {"full", "no-arap", "no-self-consistency", "supervised"}
+    stamp = (out / "full" / "checkpoint.pt").stat().st_mtime_ns
+    capsys.readouterr()
+    assert main(["table2", "--dataset", "smal", *TINY, "--out", str(out)]) == 0
+    log = capsys.readouterr().out
+    assert "already trained" in log and "epoch 1 " not in log
+    assert (out / "full" / "checkpoint.pt").stat().st_mtime_ns == stamp  # not trained again
+    t2 = (out / "table2.md").read_text()
+    assert "without PCA" in t2 and "with PCA (5, 15)" in t2 and "paper (AMASS)" in t2
+
+
+def test_extrapolation_on_a_coma_layout_folder(tmp_path):
+    # A COMA-style folder root/<subject>/<expression>/*.ply with two expression classes.
+    ds = load("smal", split="all", quiet=True, num_shapes=4, num_poses=4, vertices=500)
+    root = tmp_path / "coma"
+    for i, (v, s) in enumerate(zip(ds.vertices, ds.subjects)):
+        expression = "open" if i % 4 < 2 else "closed"
+        save_mesh(root / f"s{s}" / expression / f"{i:03d}.ply", v, ds.faces)
+    out = tmp_path / "x"
+    assert main(["extrapolation", "--dataset", str(root), "--epochs", "1", "--batch-size", "4", "--out", str(out)]) == 0
+    report = json.loads((out / "extrapolation.json").read_text())
+    assert set(report["folds"]) == {"open", "closed"}
+    assert all(f["meshes"] == 8 and f["mean_mm"] > 0 for f in report["folds"].values())
+    assert np.isclose(report["average_mm"], np.mean([f["mean_mm"] for f in report["folds"].values()]))
+    assert "| **average** |" in (out / "extrapolation.md").read_text()
+
+
+def test_bad_arguments(tmp_path):
+    with pytest.raises(SystemExit) as e:
+        main(["table1", "--dataset", "nonsense", "--out", str(tmp_path)])
+    assert e.value.code == 2
+    with pytest.raises(SystemExit) as e:
+        main(["extrapolation", "--dataset", "smal", *TINY, "--out", str(tmp_path)])
+    assert e.value.code == 2

@@ -1,0 +1,226 @@
+"""``warpshape-experiment``: the paper's tables, reproduced on data warpshape can make.
+
+- ``table1``: trains the four variants of Table 1 (full, no-arap, no-self-consistency, supervised) with
+  one seed and schedule, evaluates pose transfer for each, and writes ``table1.md`` / ``table1.json``
+  beside the paper's AMASS numbers.
+- ``table2``: retrieval by shape code and by pose code (with and without PCA) from the full model.
+- ``extrapolation``: COMA's leave-one-expression-class-out protocol (12 folds, 4 + 4 latent dimensions)
+  on a dataset with expression classes (``faces``), reconstruction error on each held-out class.
+
+Runs resume: a variant or fold whose checkpoint has all its epochs is evaluated, not trained again; one
+that stopped midway continues from its last epoch.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from .cache import atomic_write
+
+PAPER_TABLE1_MM = {"full": 19.43, "no-arap": 20.27, "no-self-consistency": 23.83, "supervised": 15.44}
+PAPER_GDVAE_MM = 54.44
+PAPER_TABLE2 = {  # AMASS, (E_beta, E_theta) retrieving by beta / by theta
+    "GDVAE": {"by_beta": (2.80, 1.47), "by_theta": (4.71, 1.44)},
+    "ours, with PCA": {"by_beta": (0.34, 1.23), "by_theta": (2.14, 0.87)},
+    "ours, without PCA": {"by_beta": (0.14, 0.94), "by_theta": (0.92, 0.76)},
+}
+PAPER_TABLE3_MM = {"ours": 1.28, "Jiang et al.": 1.64, "FLAME": 2.00}
+
+
+def train_or_resume(train_set, val_set, out_dir: Path, config, model_config, dataset_info: dict, device,
+                    log=print, quiet: bool = True):
+    """Train one run in ``out_dir``, continuing from its checkpoint if there is one; return the model."""
+    from .train.trainer import Trainer, build_model
+
+    model = build_model(train_set, model_config, config.seed)
+    trainer = Trainer(model, train_set, val_set, config, out_dir, device=device, dataset_info=dataset_info,
+                      quiet=quiet)
+    if (out_dir / "checkpoint.pt").is_file():
+        trainer.resume()
+        if trainer.epoch >= config.epochs:
+            log(f"{out_dir}: already trained ({trainer.epoch} epochs), not trained again")
+    if trainer.epoch < config.epochs:
+        trainer.fit(log=log)
+    return trainer.model.eval()
+
+
+def _write(path: Path, text: str) -> None:
+    with atomic_write(path, "w") as fh:
+        fh.write(text)
+
+
+def table1(args, train_set, val_set, info, schedule, model_config, device, log) -> dict:
+    from .evaluation import evaluate
+    from .train.trainer import TrainConfig
+
+    results = {}
+    for variant in ("full", "no-arap", "no-self-consistency", "supervised"):
+        if variant == "supervised" and not train_set.parametric:
+            log(f"supervised: skipped, {train_set.name} has no generator")
+            continue
+        log(f"== {variant}")
+        config = TrainConfig(**schedule, variant=variant, seed=args.seed, val_pairs=args.val_pairs)
+        model = train_or_resume(train_set, val_set, args.out / variant, config, model_config, info, device, log)
+        report = evaluate(model, val_set, num_pairs=args.pairs, seed=args.seed, device=device)
+        results[variant] = report
+        _write(args.out / variant / "eval.json", json.dumps(report, indent=2))
+    rows = ["| variant | pose transfer (mm), mean | median | p90 | paper, AMASS (mm) |", "|---|---:|---:|---:|---:|"]
+    for variant, report in results.items():
+        pt = report.get("pose_transfer_mm")
+        cells = [f"{pt[k]:.2f}" for k in ("mean", "median", "p90")] if pt else ["n/a"] * 3
+        rows.append(f"| {variant} | " + " | ".join(cells) + f" | {PAPER_TABLE1_MM[variant]:.2f} |")
+    rows.append(f"| GDVAE (paper only) | | | | {PAPER_GDVAE_MM:.2f} |")
+    text = (f"# Table 1: pose transfer on {train_set.description}\n\n"
+            f"Test split: {len(val_set)} meshes of {val_set.num_subjects} held-out subjects; "
+            f"{results and next(iter(results.values())).get('pose_transfer_mm', {}).get('pairs', 0)} pairs "
+            f"of different subjects, both directions; schedule {schedule}, seed {args.seed}.\n"
+            "The paper's numbers are on AMASS (SMPL+H humans) and are shown for orientation only.\n\n"
+            + "\n".join(rows) + "\n")
+    _write(args.out / "table1.md", text)
+    _write(args.out / "table1.json", json.dumps({"dataset": info, "schedule": schedule, "results": results}, indent=2))
+    return {"markdown": text, "results": results}
+
+
+def table2(args, train_set, val_set, info, schedule, model_config, device, log) -> dict:
+    from .evaluation import evaluate
+    from .train.trainer import TrainConfig
+
+    config = TrainConfig(**schedule, variant="full", seed=args.seed, val_pairs=args.val_pairs)
+    # The full model of table1 is the same run: share its folder so neither trains twice.
+    model = train_or_resume(train_set, val_set, args.out / "full", config, model_config, info, device, log)
+    report = evaluate(model, val_set, num_pairs=args.pairs, seed=args.seed, device=device)
+    if "retrieval" not in report:
+        raise ValueError(f"{train_set.name}: {report['skipped']['retrieval']}")
+    r = report["retrieval"]
+    rows = ["| method | by beta: E_beta | by beta: E_theta | by theta: E_beta | by theta: E_theta |",
+            "|---|---:|---:|---:|---:|"]
+    for label, key in (("warpshape, without PCA", "raw"), (f"warpshape, with PCA {tuple(r['pca_dims'])}", "pca"),
+                       ("warpshape, without PCA, other subjects only", "raw_other_subjects"),
+                       ("warpshape, with PCA, other subjects only", "pca_other_subjects")):
+        if key in r:
+            x = r[key]
+            rows.append(f"| {label} | {x['by_beta']['E_beta']:.3f} | {x['by_beta']['E_theta']:.3f} | "
+                        f"{x['by_theta']['E_beta']:.3f} | {x['by_theta']['E_theta']:.3f} |")
+    for label, x in PAPER_TABLE2.items():
+        rows.append(f"| paper (AMASS): {label} | {x['by_beta'][0]:.2f} | {x['by_beta'][1]:.2f} | "
+                    f"{x['by_theta'][0]:.2f} | {x['by_theta'][1]:.2f} |")
+    text = (f"# Table 2: retrieval on {val_set.description} (test split, {len(val_set)} meshes)\n\n"
+            "E_beta: L2 distance of the ground-truth shape parameters of a query and the mesh retrieved; "
+            "E_theta: the same for the ground-truth joint rotations as unit quaternions. Disentangled codes "
+            "give low E_beta and high E_theta by beta, and the reverse by theta. The paper's numbers are "
+            "SMPL parameters on AMASS and compare in direction only.\n\n" + "\n".join(rows) + "\n")
+    _write(args.out / "table2.md", text)
+    _write(args.out / "table2.json", json.dumps({"dataset": info, "retrieval": r}, indent=2))
+    return {"markdown": text, "retrieval": r}
+
+
+def extrapolation(args, all_set, info, schedule, model_config, device, log) -> dict:
+    from .evaluation import reconstruction_errors
+    from .train.trainer import TrainConfig
+
+    if all_set.expressions is None:
+        raise ValueError(f"{all_set.name}: no expression classes; the extrapolation protocol needs a dataset "
+                         "with them (faces, or a COMA-layout folder)")
+    classes = np.unique(all_set.expressions)
+    names = list(all_set.expression_names) or [str(c) for c in classes]
+    results = {}
+    for c in classes:
+        name = names[int(c)] if int(c) < len(names) else str(c)
+        log(f"== fold {int(c) + 1}/{len(classes)}: {name} held out")
+        held = all_set.expressions == c
+        train_set = all_set.subset(np.flatnonzero(~held), split="train")
+        test_set = all_set.subset(np.flatnonzero(held), split="test")
+        config = TrainConfig(**schedule, variant=args.variant, seed=args.seed, val_pairs=0)
+        fold_info = {**info, "fold": name}
+        model = train_or_resume(train_set, None, args.out / f"fold_{int(c):02d}", config, model_config, fold_info,
+                                device, log)
+        err = reconstruction_errors(model, test_set.vertices, device=device)
+        results[name] = {"mean_mm": float(err.mean()), "median_mm": float(np.median(err)), "meshes": int(held.sum())}
+    mean = float(np.mean([r["mean_mm"] for r in results.values()]))
+    rows = ["| held-out expression | reconstruction (mm), mean | median | meshes |", "|---|---:|---:|---:|"]
+    rows += [f"| {k} | {r['mean_mm']:.2f} | {r['median_mm']:.2f} | {r['meshes']} |" for k, r in results.items()]
+    rows.append(f"| **average** | **{mean:.2f}** | | |")
+    paper = ", ".join(f"{k} {v:.2f}" for k, v in PAPER_TABLE3_MM.items())
+    text = (f"# Table 3: expression extrapolation on {all_set.description}\n\n"
+            f"{len(classes)} folds, each trained without one expression class and evaluated on it; latent "
+            f"{model_config.shape_dim} + {model_config.pose_dim}. Paper (COMA, average mm): {paper}.\n\n"
+            + "\n".join(rows) + "\n")
+    _write(args.out / "extrapolation.md", text)
+    _write(args.out / "extrapolation.json", json.dumps({"dataset": info, "average_mm": mean, "folds": results}, indent=2))
+    return {"markdown": text, "average_mm": mean, "folds": results}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from .datasets import add_dataset_arguments
+    from .train.trainer import PRESETS
+
+    p = argparse.ArgumentParser(prog="warpshape-experiment", description=__doc__.split("\n\n")[0],
+                                conflict_handler="resolve")
+    p.add_argument("experiment", choices=("table1", "table2", "extrapolation"), help="which table to reproduce")
+    add_dataset_arguments(p)
+    p.add_argument("--preset", choices=sorted(PRESETS), default="quick",
+                   help="training schedule per run (quick: minutes on a CPU; paper: the release's)")
+    p.add_argument("--epochs", type=int, default=None, help="epochs per run (default: the preset's)")
+    p.add_argument("--batch-size", type=int, default=None, help="batch size (default: the preset's)")
+    p.add_argument("--seed", type=int, default=0, help="one seed for every run (default 0)")
+    p.add_argument("--out", default=None, help="folder of the runs and tables (default experiments/<name>_<dataset>)")
+    p.add_argument("--device", default=None, help="cpu, cuda ... (default: cuda if available)")
+    p.add_argument("--pairs", type=int, default=256, help="pose-transfer pairs for evaluation (default 256)")
+    p.add_argument("--val-pairs", type=int, default=64, help="pairs for the per-epoch validation (default 64)")
+    p.add_argument("--variant", default="full", help="extrapolation: the variant to train per fold (default full)")
+    return p
+
+
+def main(argv=None) -> int:
+    from .datasets import dataset_options, load
+    from .model import ModelConfig
+    from .train.trainer import PRESETS, VARIANTS, default_device
+
+    parser = build_parser()
+    args = parser.parse_args(argv)
+
+    def fail(msg):
+        parser.exit(2, f"{parser.prog}: error: {msg}\n")
+
+    if args.variant not in VARIANTS:
+        fail(f"unknown variant {args.variant!r} (choose from {', '.join(VARIANTS)})")
+    schedule = dict(PRESETS[args.preset])
+    for key in ("epochs", "batch_size"):
+        value = getattr(args, key)
+        if value is not None:
+            if value < 1:
+                fail(f"--{key.replace('_', '-')} must be >= 1")
+            schedule[key] = value
+    options = dataset_options(args)
+    options.pop("preset", None)
+    if args.preset == "paper" and args.dataset == "smal":
+        options["preset"] = "paper"
+    args.out = Path(args.out or Path("experiments") / f"{args.experiment}_{Path(str(args.dataset)).name}")
+    device = torch.device(args.device) if args.device else default_device()
+    faces_like = args.experiment == "extrapolation" or args.dataset == "faces"
+    model_config = ModelConfig(shape_dim=4 if faces_like else 16, pose_dim=4 if faces_like else 112)
+    info = {"name": str(args.dataset), "options": options}
+    try:
+        if args.experiment == "extrapolation":
+            out = extrapolation(args, load(args.dataset, split="all", quiet=True, **options), info, schedule,
+                                model_config, device, print)
+        else:
+            train_set = load(args.dataset, split="train", quiet=True, **options)
+            val_set = load(args.dataset, split="test", quiet=True, **options)
+            run = table1 if args.experiment == "table1" else table2
+            out = run(args, train_set, val_set, info, schedule, model_config, device, print)
+    except (ValueError, ImportError) as exc:
+        fail(str(exc))
+    print(out["markdown"])
+    print(f"wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
