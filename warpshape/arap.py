@@ -148,9 +148,10 @@ class ARAPSolver:
 
     def __init__(self, faces, num_vertices: int, device="cpu", threads_per_mesh: int | None = None,
                  check_every: int = 4, fused_local_step: bool = True):
-        import warpshape.kernels.arap as _k_arap  # noqa: F401  (imported here: Warp starts on first use)
+        _warp.init()  # before the kernel modules are imported, so Warp starts quietly
+        import warpshape.kernels.arap  # noqa: F401
+        import warpshape.kernels.cg  # noqa: F401
 
-        _warp.init()
         self.template = Template.from_faces(faces, num_vertices)
         self.num_vertices = int(num_vertices)
         self.device = torch.empty(0, device=device).device  # "cuda" -> "cuda:0", as tensors report it
