@@ -17,7 +17,7 @@ from warpshape.mesh import save_mesh  # noqa: E402
 
 
 @pytest.fixture(scope="module")
-def sphere():
+def ball():
     m = trimesh.creation.icosphere(subdivisions=2, radius=0.3)
     return np.asarray(m.vertices, dtype=np.float32), np.asarray(m.faces, dtype=np.int64)
 
@@ -44,8 +44,8 @@ def _not_blank(img):
     assert (drawn & ~white).mean() > 0.02
 
 
-def test_render_mesh_draws_shaded_faces(sphere):
-    v, f = sphere
+def test_render_mesh_draws_shaded_faces(ball):
+    v, f = ball
     drawn = render.render_mesh(v, f)
     fig = drawn.ax.figure
     fig.canvas.draw()
@@ -57,8 +57,8 @@ def test_render_mesh_draws_shaded_faces(sphere):
     assert drawn.mappable is None
 
 
-def test_vertex_values_give_a_colorbar_mappable(sphere):
-    v, f = sphere
+def test_vertex_values_give_a_colorbar_mappable(ball):
+    v, f = ball
     drawn = render.render_mesh(v, f, vertex_values=1000 * np.abs(v[:, 0]), view="smal")
     assert drawn.mappable is not None
     assert drawn.mappable.norm.vmin == 0.0
@@ -76,8 +76,8 @@ def test_view_basis_is_orthonormal_and_quadruped_faces_right():
         render.View(up="w").basis()
 
 
-def test_pose_transfer_grid_size_scales_with_rows_and_cols(tmp_path, sphere):
-    v, f = sphere
+def test_pose_transfer_grid_size_scales_with_rows_and_cols(tmp_path, ball):
+    v, f = ball
     small = render.pose_transfer_grid(_poses(v, 1), _poses(v, 2), _poses(v, 2)[None], f, tmp_path / "a" / "g1.png")
     big_poses = _poses(v, 3, seed=1)
     big = render.pose_transfer_grid(_poses(v, 3), big_poses, np.stack([big_poses] * 3), f, tmp_path / "g2.png",
@@ -88,8 +88,8 @@ def test_pose_transfer_grid_size_scales_with_rows_and_cols(tmp_path, sphere):
     assert b.shape[0] > a.shape[0] * 1.4 and b.shape[1] > a.shape[1] * 1.2
 
 
-def test_interpolation_and_retrieval_write_pngs(tmp_path, sphere):
-    v, f = sphere
+def test_interpolation_and_retrieval_write_pngs(tmp_path, ball):
+    v, f = ball
     strip = render.interpolation_strip(_poses(v, 5), f, tmp_path / "strip.png", label="shape")
     two = render.interpolation_strip(np.stack([_poses(v, 5), _poses(v, 5, 2)]), f, tmp_path / "two.png",
                                      label=["shape", "pose"])
@@ -117,8 +117,8 @@ def test_training_curves(tmp_path):
         render.training_curves(metrics, tmp_path / "c3.png")
 
 
-def test_bad_input_raises(tmp_path, sphere):
-    v, f = sphere
+def test_bad_input_raises(tmp_path, ball):
+    v, f = ball
     p = tmp_path / "x.png"
     with pytest.raises(ValueError, match="out of range"):
         render.render_mesh(v, f + len(v))
@@ -146,8 +146,8 @@ def _cli(*args):
                           capture_output=True, text=True, timeout=120)
 
 
-def test_cli_mesh_row_and_curves(tmp_path, sphere):
-    v, f = sphere
+def test_cli_mesh_row_and_curves(tmp_path, ball):
+    v, f = ball
     files = []
     for i, m in enumerate(_poses(v, 2)):
         files.append(tmp_path / f"m{i}.{('obj', 'ply')[i]}")
@@ -174,10 +174,43 @@ def test_cli_mesh_row_and_curves(tmp_path, sphere):
     ["--curves", "m.jsonl", "-o", "x.jpg"],
     ["--curves", "m.jsonl", "--view", "fish", "-o", "x.png"],
 ])
-def test_cli_bad_arguments_exit_2_with_one_line(tmp_path, args):
-    r = subprocess.run([sys.executable, "-m", "warpshape.render", *args], capture_output=True, text=True,
-                       timeout=120, cwd=tmp_path)
+def test_cli_bad_arguments_exit_2_with_one_line(tmp_path, monkeypatch, capsys, args):
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(SystemExit) as exit_:
+        render.main(args)
+    assert exit_.value.code == 2
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("warpshape-render: error:"), lines
+
+
+def test_cli_bad_argument_in_a_subprocess_has_no_traceback(tmp_path):
+    r = _cli("--curves", tmp_path / "missing.jsonl", "-o", tmp_path / "x.png")
     assert r.returncode == 2
-    lines = r.stderr.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("warpshape-render: error:"), r.stderr
-    assert "Traceback" not in r.stderr
+    assert r.stderr.strip().count("\n") == 0 and "no such metrics file" in r.stderr, r.stderr
+
+
+def test_scale_each_fills_panels(tmp_path, ball):
+    v, f = ball
+    sizes = np.stack([v * 0.1, v * 3.0])
+    shared = _image(render.mesh_row([(m, f) for m in sizes], tmp_path / "s.png"))
+    each = _image(render.mesh_row([(m, f) for m in sizes], tmp_path / "e.png", scale="each"))
+    grey = lambda img: (np.abs(img - np.array(render.PANEL_COLOR)).max(axis=-1) > 0.1).mean()  # noqa: E731
+    assert grey(each) > grey(shared) * 1.2  # the small sphere now fills its panel too
+    with pytest.raises(ValueError, match="scale"):
+        render.mesh_row([(v, f)], tmp_path / "x.png", scale="big")
+
+
+def test_cli_pose_transfer_grid_from_a_checkpoint(tmp_path):
+    from warpshape.train.cli import main as train
+
+    run = tmp_path / "run"
+    assert train(["--dataset", "smal", "--num-shapes", "6", "--num-poses", "4", "--vertices", "500",
+                  "--test-fraction", "0.34", "--batch-size", "8", "--epochs", "1", "--quiet",
+                  "--shape-dim", "4", "--pose-dim", "8", "--out", str(run)]) == 0
+    out = tmp_path / "grid.png"
+    r = _cli("--checkpoint", run, "--grid", "2", "-o", out)
+    assert r.returncode == 0, r.stderr
+    img = _image(out)
+    _not_blank(img)
+    # 3 x 3 panels (margins included) and a colour bar: the true meshes exist for this dataset.
+    assert img.shape[0] > 3 * render.PANEL_INCHES * render.DPI * 0.9

@@ -442,15 +442,33 @@ def _save(fig, path) -> Path:
     return path
 
 
-def _shared_window(meshes: Sequence[np.ndarray], view: View, shadow: bool = True) -> tuple[float, float]:
-    return _window([_screen_points(m, view, shadow) for m in meshes])
+class _Windows:
+    """The window (width, height in metres) each panel of a figure shows.
+
+    ``scale="shared"``: one window for all, so sizes compare; ``"each"``: every mesh fills its panel
+    (for data whose sizes differ so much that the small ones become specks), at the shared aspect.
+    """
+
+    def __init__(self, meshes: Sequence[np.ndarray], view: View, scale: str):
+        if scale not in ("shared", "each"):
+            raise ValueError(f"scale: expected 'shared' or 'each', got {scale!r}")
+        self.view, self.scale = view, scale
+        self.shared = _window([_screen_points(m, view, True) for m in meshes])
+
+    def __call__(self, mesh: np.ndarray) -> tuple[float, float]:
+        if self.scale == "shared":
+            return self.shared
+        w, h = _window([_screen_points(mesh, self.view, True)])
+        aspect = self.shared[1] / self.shared[0]
+        return (w, w * aspect) if h < w * aspect else (h / aspect, h)
 
 
 def _error_mm(results: np.ndarray, truth: np.ndarray) -> np.ndarray:
     return 1000.0 * np.linalg.norm(results - truth, axis=-1)
 
 
-def mesh_row(meshes, path, titles=None, *, view=None, color=None, title: str | None = None) -> Path:
+def mesh_row(meshes, path, titles=None, *, view=None, color=None, title: str | None = None,
+             scale: str = "shared") -> Path:
     """Meshes side by side at one scale; each may have its own topology.
 
     Args:
@@ -458,8 +476,12 @@ def mesh_row(meshes, path, titles=None, *, view=None, color=None, title: str | N
         path: the PNG to write (parent folders are created; written atomically).
         titles: one caption per mesh (default none).
         view: a :class:`View` or preset name (default the quadruped's).
+        scale: ``"shared"`` (default): every panel at one metric scale, so sizes compare;
+            ``"each"``: every mesh fills its panel.
         color: one colour for all meshes (default warpshape's clay).
         title: a line above the row.
+        scale: ``"shared"`` (default): every panel at one metric scale, so sizes compare;
+            ``"each"``: every mesh fills its panel.
 
     Returns:
         ``path`` as a ``Path``.
@@ -476,16 +498,16 @@ def mesh_row(meshes, path, titles=None, *, view=None, color=None, title: str | N
         v = _meshes(vertices, f"meshes[{i}] vertices", ())
         checked.append((v, _faces(faces, len(v))))
     titles = _titles(titles, len(checked), "titles", lambda i: "")
-    window = _shared_window([v for v, _ in checked], view)
-    sheet = _Sheet(1, len(checked), window, title=title)
+    window = _Windows([v for v, _ in checked], view, scale)
+    sheet = _Sheet(1, len(checked), window.shared, title=title)
     for i, (v, f) in enumerate(checked):
-        render_mesh(v, f, sheet.panel(0, i, titles[i]), view, color=color, window=window)
+        render_mesh(v, f, sheet.panel(0, i, titles[i]), view, color=color, window=window(v))
     return sheet.save(path)
 
 
 def pose_transfer_grid(shape_sources, pose_sources, results, faces, path, *, shape_titles=None,
                        pose_titles=None, title: str | None = None, ground_truth=None, view=None,
-                       vmax_mm: float | None = None) -> Path:
+                       vmax_mm: float | None = None, scale: str = "shared") -> Path:
     """The paper's Fig. 5: a grid of pose transfers, sources on the margins.
 
     Args:
@@ -499,6 +521,8 @@ def pose_transfer_grid(shape_sources, pose_sources, results, faces, path, *, sha
         ground_truth: optional ``(R, C, V, 3)`` true meshes; the results are then coloured by
             per-vertex distance to them in mm (shared colour bar) and captioned with its mean.
         view: a :class:`View` or preset name (default the quadruped's).
+        scale: ``"shared"`` (default): every panel at one metric scale, so sizes compare;
+            ``"each"``: every mesh fills its panel.
         vmax_mm: top of the error colour scale (default the 99th percentile of the errors).
 
     Returns:
@@ -518,15 +542,15 @@ def pose_transfer_grid(shape_sources, pose_sources, results, faces, path, *, sha
     shape_titles = _titles(shape_titles, R, "shape_titles", lambda i: f"shape {i + 1}")
     pose_titles = _titles(pose_titles, C, "pose_titles", lambda i: f"pose {i + 1}")
 
-    window = _shared_window(list(shapes) + list(poses) + list(res.reshape(-1, V, 3)), view)
-    sheet = _Sheet(R + 1, C + 1, window, title=title, colorbar=errors is not None)
+    window = _Windows(list(shapes) + list(poses) + list(res.reshape(-1, V, 3)), view, scale)
+    sheet = _Sheet(R + 1, C + 1, window.shared, title=title, colorbar=errors is not None)
     corner = sheet.panel(0, 0, color="white")
     corner.text(0.5, 0.5, "rows: shape\ncolumns: pose\ncell: shape of its row\nin pose of its column",
                 transform=corner.transAxes, ha="center", va="center", fontsize=7.5, color="0.25")
     _hide_frame(corner)
     for c in range(C):
         render_mesh(poses[c], f, sheet.panel(0, c + 1, pose_titles[c]), view, color=SOURCE_COLOR,
-                    window=window, background=MARGIN_COLOR)
+                    window=window(poses[c]), background=MARGIN_COLOR)
     vmax = None
     if errors is not None:
         # The 99th percentile, not the maximum: one wild vertex would wash every other cell out.
@@ -534,12 +558,12 @@ def pose_transfer_grid(shape_sources, pose_sources, results, faces, path, *, sha
     mappable = None
     for r in range(R):
         render_mesh(shapes[r], f, sheet.panel(r + 1, 0, shape_titles[r]), view, color=SOURCE_COLOR,
-                    window=window, background=MARGIN_COLOR)
+                    window=window(shapes[r]), background=MARGIN_COLOR)
         for c in range(C):
             caption = None if errors is None else f"{errors[r, c].mean():.1f} mm"
             drawn = render_mesh(res[r, c], f, sheet.panel(r + 1, c + 1, caption), view,
                                 vertex_values=None if errors is None else errors[r, c], vmin=0.0, vmax=vmax,
-                                window=window)
+                                window=window(res[r, c]))
             mappable = drawn.mappable or mappable
     if mappable is not None:
         sheet.colorbar(mappable, "per-vertex error (mm)", "max" if float(errors.max()) > vmax else "neither")
@@ -554,7 +578,7 @@ def _hide_frame(ax) -> None:
 
 
 def interpolation_strip(meshes, faces, path, label=None, *, step_labels=None, title: str | None = None,
-                        view=None) -> Path:
+                        view=None, scale: str = "shared") -> Path:
     """The paper's Fig. 6: meshes along a latent path, endpoints in the source colour.
 
     Args:
@@ -566,6 +590,8 @@ def interpolation_strip(meshes, faces, path, label=None, *, step_labels=None, ti
         step_labels: ``S`` captions under the panels (default ``t = 0.00 ... 1.00``).
         title: a line above the strip.
         view: a :class:`View` or preset name (default the quadruped's).
+        scale: ``"shared"`` (default): every panel at one metric scale, so sizes compare;
+            ``"each"``: every mesh fills its panel.
 
     Returns:
         ``path`` as a ``Path``. All panels share one metric scale.
@@ -582,14 +608,15 @@ def interpolation_strip(meshes, faces, path, label=None, *, step_labels=None, ti
     else:
         labels = _titles(label, rows, "label", lambda i: "")
     steps = _titles(step_labels, S, "step_labels", lambda i: f"t = {i / max(S - 1, 1):.2f}")
-    window = _shared_window(list(m.reshape(-1, V, 3)), view)
+    window = _Windows(list(m.reshape(-1, V, 3)), view, scale)
     left = 0.08 + (0.35 if any(labels) else 0.0)
-    sheet = _Sheet(rows, S, window, title=title, left=left)
+    sheet = _Sheet(rows, S, window.shared, title=title, left=left)
     for r in range(rows):
         for s in range(S):
             ax = sheet.panel(r, s, steps[s])
             end = s in (0, S - 1)
-            render_mesh(m[r, s], f, ax, view, color=SOURCE_COLOR if end else RESULT_COLOR, window=window)
+            render_mesh(m[r, s], f, ax, view, color=SOURCE_COLOR if end else RESULT_COLOR,
+                        window=window(m[r, s]))
             if s == 0 and labels[r]:
                 ax.text(-0.08, 0.5, labels[r], transform=ax.transAxes, rotation=90, ha="right", va="center",
                         fontsize=9, clip_on=False)
@@ -597,7 +624,7 @@ def interpolation_strip(meshes, faces, path, label=None, *, step_labels=None, ti
 
 
 def retrieval_rows(queries, results, faces, path, distances=None, *, query_titles=None,
-                   title: str | None = None, view=None) -> Path:
+                   title: str | None = None, view=None, scale: str = "shared") -> Path:
     """The paper's Fig. 4: each row a query (source colour) then its ``K`` nearest meshes.
 
     Args:
@@ -609,6 +636,8 @@ def retrieval_rows(queries, results, faces, path, distances=None, *, query_title
         query_titles: ``Q`` captions for the queries (default "query q").
         title: a line above the rows (e.g. "nearest by shape code").
         view: a :class:`View` or preset name (default the quadruped's).
+        scale: ``"shared"`` (default): every panel at one metric scale, so sizes compare;
+            ``"each"``: every mesh fills its panel.
 
     Returns:
         ``path`` as a ``Path``. All panels share one metric scale.
@@ -627,15 +656,15 @@ def retrieval_rows(queries, results, faces, path, distances=None, *, query_title
         if not np.all(np.isfinite(d)):
             raise ValueError("distances: contains NaN or inf")
     query_titles = _titles(query_titles, Q, "query_titles", lambda i: f"query {i + 1}")
-    window = _shared_window(list(q) + list(res.reshape(-1, V, 3)), view)
-    sheet = _Sheet(Q, K + 1, window, title=title)
+    window = _Windows(list(q) + list(res.reshape(-1, V, 3)), view, scale)
+    sheet = _Sheet(Q, K + 1, window.shared, title=title)
     sheet.gap = 0.06
     for i in range(Q):
-        render_mesh(q[i], f, sheet.panel(i, 0, query_titles[i]), view, color=SOURCE_COLOR, window=window,
+        render_mesh(q[i], f, sheet.panel(i, 0, query_titles[i]), view, color=SOURCE_COLOR, window=window(q[i]),
                     background=MARGIN_COLOR)
         for k in range(K):
             caption = f"#{k + 1}" + ("" if d is None else f"  d = {d[i, k]:.3g}")
-            render_mesh(res[i, k], f, sheet.panel(i, k + 1, caption), view, window=window)
+            render_mesh(res[i, k], f, sheet.panel(i, k + 1, caption), view, window=window(res[i, k]))
     return sheet.save(path)
 
 
@@ -768,6 +797,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--elevation", type=float, default=None, help="degrees above the ground (-90..90)")
     p.add_argument("--up", default=None, help="the meshes' up axis: x, y, z, -x, -y or -z")
     p.add_argument("--forward", default=None, help="the meshes' forward axis (perpendicular to --up)")
+    p.add_argument("--scale", default="shared", choices=("shared", "each"),
+                   help="shared (default): all panels at one metric scale, so sizes compare; "
+                        "each: every mesh fills its panel")
     p.add_argument("--titles", nargs="+", default=None, metavar="TITLE",
                    help="captions for the MESH files (default their file names)")
     p.add_argument("--title", default=None, help="a line above the picture")
@@ -821,7 +853,7 @@ def _mesh_files(args) -> Path:
     if len(titles) != len(args.meshes):
         raise ValueError(f"--titles: {len(titles)} titles for {len(args.meshes)} meshes")
     meshes = [load_mesh(m) for m in args.meshes]
-    return mesh_row(meshes, args.output, titles, view=view, title=args.title)
+    return mesh_row(meshes, args.output, titles, view=view, title=args.title, scale=args.scale)
 
 
 def _pick_subjects(ds, n: int) -> list[int]:
@@ -849,6 +881,8 @@ def _checkpoint_grid(args) -> Path:
     path = Path(args.checkpoint)
     if path.is_dir():
         path = path / "checkpoint.pt"
+    if not path.is_file():
+        raise ValueError(f"{path}: no such checkpoint")
     info = read_checkpoint(path).get("dataset") or {}
     if "name" not in info:
         raise ValueError(f"{path}: the checkpoint does not say which dataset it was trained on")
@@ -890,7 +924,7 @@ def _checkpoint_grid(args) -> Path:
         shapes, poses, results, ds.faces, args.output,
         shape_titles=[f"{_subject_name(d, i)} ({d.split})" for d, i in rows],
         pose_titles=[f"{_subject_name(ds, i)}, mesh {i}" for i in cols],
-        title=title, ground_truth=truth, view=view)
+        title=title, ground_truth=truth, view=view, scale=args.scale)
 
 
 if __name__ == "__main__":
