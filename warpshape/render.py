@@ -800,8 +800,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--scale", default="shared", choices=("shared", "each"),
                    help="shared (default): all panels at one metric scale, so sizes compare; "
                         "each: every mesh fills its panel")
-    p.add_argument("--titles", nargs="+", default=None, metavar="TITLE",
-                   help="captions for the MESH files (default their file names)")
+    p.add_argument("--titles", default=None, metavar="A,B,...",
+                   help="comma-separated captions for the MESH files (default their file names)")
     p.add_argument("--title", default=None, help="a line above the picture")
     return p
 
@@ -849,7 +849,7 @@ def _mesh_files(args) -> Path:
     from .mesh import load_mesh
 
     view = _view_from(args, "smal")
-    titles = args.titles if args.titles is not None else [Path(m).name for m in args.meshes]
+    titles = args.titles.split(",") if args.titles is not None else [Path(m).name for m in args.meshes]
     if len(titles) != len(args.meshes):
         raise ValueError(f"--titles: {len(titles)} titles for {len(args.meshes)} meshes")
     meshes = [load_mesh(m) for m in args.meshes]
