@@ -1,0 +1,719 @@
+"""warpshape-profile: where the time goes, kernel family by kernel family, against torch and NumPy.
+
+    warpshape-profile [--device cpu|cuda] [--vertices N] [--batch B] [--channels C] [--repeat R]
+                      [--json OUT.json] [--train-step] [--fresh-cache]
+
+Every Warp kernel family of warpshape is timed next to its counterparts on the same inputs and device:
+
+==========================  =====================================  ============================================
+op                          warp                                   torch / numpy counterpart
+==========================  =====================================  ============================================
+spiral gather fwd           ``kernels/spiral.py`` gather           ``index_select`` (SpiralNet++) / ``np.take``
+spiral gather bwd           CSR product with the inverse gather    ``index_add_`` (what autograd of
+                                                                   ``index_select`` runs) / SciPy CSR product
+spiral gather fwd+bwd       autograd through ``spiral_gather``     autograd through ``index_select``
+pool D / pool U             ``kernels/sparse.py`` CSR product      ``torch.sparse.mm`` / SciPy CSR product
+edge covariance             ``accumulate_covariances``             gather + outer + ``index_add_`` /
+                                                                   the same in NumPy, SciPy scatter
+svd rotations               ``fit_rotations`` (``wp.svd3``)        ``torch.linalg.svd`` / ``np.linalg.svd`` on
+                                                                   ``(B*V, 3, 3)``, reflection fix included
+local step fused            ``fit_rotations_fused``                (no counterpart: warpshape's fusion)
+rhs assembly                ``assemble_rhs``                       gather + ``index_add_`` /
+                                                                   ``warpshape.arap._reference_rhs`` per mesh
+cg iteration                ``cg_direction_matvec`` + ``cg_update``  one Jacobi-PCG iteration, ``torch.sparse``
+                                                                   / SciPy matvec, same layout
+arap step                   ``ARAPSolver``, one iteration          the torch ops above composed into one ARAP
+                                                                   iteration / ``arap(backend="numpy")``
+==========================  =====================================  ============================================
+
+Inputs are made in library code: a closed, bumpy genus-0 mesh of exactly ``--vertices`` vertices
+(icosphere simplified by quadric collapses), float32 features, a batch of bent and twisted guesses and
+5 % random anchors per sample for ARAP. Each op is called once untimed (its first call, reported
+separately: Warp compiles a module there, or loads it from the kernel cache; ``--fresh-cache`` points
+Warp at an empty cache so the figure is the real compile time), then ``--repeat`` timed calls, each
+closed by ``torch.cuda.synchronize`` and ``wp.synchronize_device`` on CUDA. Figures are milliseconds:
+median and the p10-p90 spread; ``x warp`` is the counterpart's median over Warp's (above 1: Warp faster).
+
+``--train-step`` adds one training step of :class:`warpshape.train.trainer.Trainer` (the release's
+architecture on the same mesh, synthetic subjects x poses) with Warp kernels and with the pure-torch
+path, split as :meth:`Trainer.step` splits it: data, forward (encode/decode, proxy and losses), ARAP,
+backward, optimiser.
+
+Defaults (V = 6890, B = 8, C = 16, 5 repeats) run in about a minute on a 2-core CPU; the issue's batch
+sizes (32, 64) are in ``benchmarks/``. ``--json`` writes a list of records
+``{op, backend, device, shape, median_ms, p10_ms, p90_ms}``; first calls have backend ``"warp (first call)"``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+import tempfile
+import time
+import warnings
+
+import numpy as np
+import torch
+
+ANCHOR_FRACTION = 0.05  # share of anchors per sample in the ARAP inputs (training draws 1-10 %)
+TIMING_KEYS = ("data", "forward", "arap", "backward", "optimizer")
+
+
+# --------------------------------------------------------------------------------------------------
+# inputs
+# --------------------------------------------------------------------------------------------------
+def closed_mesh(num_vertices: int = 6890, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """A closed, bumpy genus-0 triangle mesh with exactly ``num_vertices`` vertices.
+
+    An icosphere a little finer than needed, bumped and jittered so valences and edge lengths vary as on
+    a registered body template, then simplified by quadric collapses (``fast_simplification``) to
+    ``F = 2V - 4`` faces. About 20 ms at 6,890 vertices (``benchmarks/common.py`` replays warpshape's own
+    collapses instead, which takes seconds).
+
+    Returns:
+        vertices ``(V, 3)`` float64, about 1 unit across; faces ``(2V - 4, 3)`` int64.
+    """
+    import fast_simplification
+    import trimesh
+
+    if num_vertices < 12:
+        raise ValueError(f"num_vertices: need at least 12, got {num_vertices}")
+    level = max(1, math.ceil(math.log(max(num_vertices - 2, 1) / 10, 4)))
+    sphere = trimesh.creation.icosphere(subdivisions=level)
+    v = np.asarray(sphere.vertices)
+    v = v * (1 + 0.05 * np.sin(5 * v[:, :1]) * np.cos(3 * v[:, 1:2]))
+    v = v + 0.002 * np.random.default_rng(seed).standard_normal(v.shape)
+    target = 2 * num_vertices - 4  # closed genus 0: F = 2V - 4
+    if target >= len(sphere.faces):
+        return v, np.asarray(sphere.faces, dtype=np.int64)
+    vs, fs = fast_simplification.simplify(
+        v.astype(np.float32), np.asarray(sphere.faces, np.int32), target_reduction=1.0 - target / len(sphere.faces)
+    )
+    return vs.astype(np.float64), fs.astype(np.int64)
+
+
+def deformed_batch(vertices: np.ndarray, batch: int, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
+    """Rest meshes and ARAP guesses: ``(B, V, 3)`` float32 each.
+
+    The rest is the mesh itself; each guess is it bent and twisted by a random amount along its height,
+    plus noise of 0.5 % of its size: a proxy that is close to, but not, a rigid motion of the rest.
+    """
+    g = torch.Generator().manual_seed(seed)
+    x = torch.as_tensor(vertices, dtype=torch.float32).expand(batch, -1, -1).contiguous()
+    h = (x[..., 2] - x[..., 2].min()) / (x[..., 2].max() - x[..., 2].min())  # 0..1 along z
+    twist = 1.5 * (torch.rand(batch, 1, generator=g) - 0.5) * h
+    bend = 0.8 * (torch.rand(batch, 1, generator=g) - 0.5) * h
+    y = x.clone()
+    c, s = torch.cos(twist), torch.sin(twist)
+    y[..., 0], y[..., 1] = c * x[..., 0] - s * x[..., 1], s * x[..., 0] + c * x[..., 1]
+    c, s = torch.cos(bend), torch.sin(bend)
+    y0, y2 = y[..., 0].clone(), y[..., 2].clone()
+    y[..., 0], y[..., 2] = c * y0 + s * y2, -s * y0 + c * y2
+    y += 0.005 * torch.randn(y.shape, generator=g)
+    return x, y
+
+
+def random_anchors(batch: int, num_vertices: int, fraction: float = ANCHOR_FRACTION, seed: int = 0) -> torch.Tensor:
+    """``(B, K)`` int64 anchors, ``K = max(1, round(fraction V))`` distinct vertices per sample."""
+    g = torch.Generator().manual_seed(seed)
+    k = max(1, int(round(fraction * num_vertices)))
+    return torch.rand((batch, num_vertices), generator=g).argsort(dim=1)[:, :k]
+
+
+def synthetic_dataset(vertices: np.ndarray, faces: np.ndarray, subjects: int, poses: int, seed: int = 0):
+    """A :class:`~warpshape.datasets.MeshDataset` of ``subjects x poses`` meshes on one template.
+
+    Subject ``s`` is the template scaled per axis (its "shape"), pose ``p`` a bend and twist along z (as in
+    :func:`deformed_batch`). Meshes are float32, centred; enough for timing a training step, not for
+    learning anything.
+    """
+    from warpshape.datasets import MeshDataset
+
+    rng = np.random.default_rng(seed)
+    out = np.empty((subjects * poses, len(vertices), 3), dtype=np.float32)
+    for s in range(subjects):
+        shaped = vertices * rng.uniform(0.8, 1.2, size=3)
+        _, posed = deformed_batch(shaped, poses, seed=seed + 1 + s)
+        out[s * poses : (s + 1) * poses] = posed.numpy()
+    out -= out.mean(axis=1, keepdims=True)
+    return MeshDataset(
+        name="synthetic",
+        description=f"{subjects} scaled copies of a closed {len(vertices)}-vertex mesh x {poses} bends/twists",
+        vertices=out,
+        faces=np.asarray(faces, dtype=np.int64),
+        subjects=np.repeat(np.arange(subjects, dtype=np.int64), poses),
+        split="train",
+        options={"subjects": subjects, "poses": poses, "vertices": len(vertices), "seed": seed},
+    )
+
+
+# --------------------------------------------------------------------------------------------------
+# timing
+# --------------------------------------------------------------------------------------------------
+def synchronizer(device: torch.device):
+    """A function that waits for all torch and Warp work on ``device`` (no-op on the CPU)."""
+    if device.type != "cuda":
+        return lambda: None
+    import warp as wp
+
+    wdev = wp.device_from_torch(device)
+
+    def sync():
+        torch.cuda.synchronize(device)
+        wp.synchronize_device(wdev)
+
+    return sync
+
+
+def measure(fn, repeat: int, sync) -> dict:
+    """Time ``fn``: its first call, then ``repeat`` calls; milliseconds.
+
+    Returns:
+        ``{"first_ms", "median_ms", "p10_ms", "p90_ms"}`` (p10/p90 interpolated between sorted samples).
+    """
+    sync()
+    t = time.perf_counter()
+    fn()
+    sync()
+    first = (time.perf_counter() - t) * 1e3
+    times = []
+    for _ in range(repeat):
+        t = time.perf_counter()
+        fn()
+        sync()
+        times.append((time.perf_counter() - t) * 1e3)
+    a = np.asarray(times)
+    return {"first_ms": first, "median_ms": float(np.median(a)), "p10_ms": float(np.percentile(a, 10)),
+            "p90_ms": float(np.percentile(a, 90))}
+
+
+class Report:
+    """Collects records, prints the table as it goes (one op = a group of rows, Warp first)."""
+
+    HEADER = f"{'op':24s} {'backend':8s} {'shape':28s} {'median ms':>10s} {'p10-p90 ms':>17s} {'x warp':>8s}"
+
+    def __init__(self, device: str, out=sys.stdout):
+        self.device = device
+        self.records: list[dict] = []
+        self.first_calls: list[tuple[str, float, float]] = []
+        self.out = out
+
+    def _print(self, line: str) -> None:
+        print(line, file=self.out, flush=True)
+
+    def section(self, title: str) -> None:
+        self._print(f"\n## {title}\n{self.HEADER}")
+
+    def add(self, op: str, backend: str, shape: dict, t: dict, base: float | None) -> None:
+        self.records.append({"op": op, "backend": backend, "device": self.device, "shape": dict(shape),
+                             "median_ms": t["median_ms"], "p10_ms": t["p10_ms"], "p90_ms": t["p90_ms"]})
+        ratio = "" if base is None else f"{t['median_ms'] / base:7.2f}x"
+        shape_s = " ".join(f"{k}={v}" for k, v in shape.items())
+        spread = f"{t['p10_ms']:.2f}-{t['p90_ms']:.2f}"
+        self._print(f"{op:24s} {backend:8s} {shape_s:28s} {t['median_ms']:10.2f} {spread:>17s} {ratio:>8s}")
+
+    def group(self, op: str, shape: dict, fns: list[tuple[str, object]], repeat: int, sync) -> dict:
+        """Time ``[(backend, fn), ...]``; the first entry (Warp) is the base of the ratios."""
+        base, out = None, {}
+        for backend, fn in fns:
+            t = measure(fn, repeat, sync)
+            out[backend] = t
+            if backend == "warp":
+                self.first_calls.append((op, t["first_ms"], t["median_ms"]))
+                self.records.append({"op": op, "backend": "warp (first call)", "device": self.device,
+                                     "shape": dict(shape), "median_ms": t["first_ms"], "p10_ms": t["first_ms"],
+                                     "p90_ms": t["first_ms"]})
+            self.add(op, backend, shape, t, base)
+            if base is None:
+                base = t["median_ms"]
+        return out
+
+
+# --------------------------------------------------------------------------------------------------
+# the ops and their counterparts
+# --------------------------------------------------------------------------------------------------
+def _scipy_batched(a, x: np.ndarray) -> np.ndarray:
+    """``A @ x[b]`` for ``x (B, N, C)`` via one SciPy product on ``(N, B*C)``; returns ``(B, R, C)``."""
+    b, n, c = x.shape
+    flat = np.ascontiguousarray(x.transpose(1, 0, 2)).reshape(n, b * c)
+    return np.ascontiguousarray((a @ flat).reshape(a.shape[0], b, c).transpose(1, 0, 2))
+
+
+def profile_spiral(rep: Report, vertices, faces, batch, channels, repeat, device, sync) -> None:
+    """Spiral gather forward, backward and both (autograd) on level 0 with the release's 2-ring spirals."""
+    import scipy.sparse as sp
+
+    from warpshape.ops import sparse_matmul, spiral_gather, spiral_index
+    from warpshape.spirals import build_spirals, spiral_length
+
+    V = len(vertices)
+    L = spiral_length(faces, V, 2)
+    spirals = build_spirals(faces, V, L).to(device)
+    index = spiral_index(spirals)
+    flat = spirals.reshape(-1).long()
+    x = torch.randn(batch, V, channels, device=device)
+    grad = torch.randn(batch, V, L * channels, device=device)
+    x_np, grad_np, flat_np = x.cpu().numpy(), grad.cpu().numpy(), flat.cpu().numpy()
+    inv = index.inverse
+    inv_sp = sp.csr_matrix((inv.values.cpu().numpy(), inv.indices.cpu().numpy(), inv.indptr.cpu().numpy()),
+                           shape=inv.shape)
+    shape = {"B": batch, "V": V, "L": L, "C": channels}
+    rep.section("spiral gather (level 0, 2-ring spirals)")
+
+    def torch_fwd(x):
+        pad = torch.cat([x, x.new_zeros(x.shape[0], 1, x.shape[2])], 1)
+        return pad.index_select(1, flat).reshape(x.shape[0], V, -1)
+
+    def numpy_fwd():
+        pad = np.concatenate([x_np, np.zeros((batch, 1, channels), np.float32)], 1)
+        return np.take(pad, flat_np, axis=1).reshape(batch, V, -1)
+
+    rows = grad.view(batch, V * L, channels)
+    rep.group("spiral gather fwd", shape, [
+        ("warp", lambda: spiral_gather(x, index)),
+        ("torch", lambda: torch_fwd(x)),
+        ("numpy", numpy_fwd),
+    ], repeat, sync)
+    # The backward of each: a sum over the inverse index (Warp: CSR product; torch: index_add_).
+    rep.group("spiral gather bwd", shape, [
+        ("warp", lambda: sparse_matmul(rows, index.inverse, index.gather)),
+        ("torch", lambda: x.new_zeros(batch, V + 1, channels).index_add_(1, flat, rows)[:, :V]),
+        ("numpy", lambda: _scipy_batched(inv_sp, grad_np.reshape(batch, V * L, channels))),
+    ], repeat, sync)
+    xg = x.clone().requires_grad_(True)
+
+    def fwd_bwd(fn):
+        def step():
+            y = fn(xg)
+            y.backward(grad)
+            xg.grad = None
+        return step
+
+    rep.group("spiral gather fwd+bwd", shape, [
+        ("warp", fwd_bwd(lambda t: spiral_gather(t, index))),
+        ("torch", fwd_bwd(torch_fwd)),
+    ], repeat, sync)
+
+
+def profile_pooling(rep: Report, vertices, faces, batch, channels, repeat, device, sync) -> None:
+    """The hierarchy's down-sampling ``D`` (a selection) and up-sampling ``U`` (barycentric), level 0 <-> 1."""
+    from warpshape.hierarchy import build_hierarchy
+    from warpshape.ops import CSR, sparse_matmul
+
+    levels = build_hierarchy(vertices, faces, (4,))
+    rep.section("pooling (level 0 <-> level 1, factor 4)")
+    for op, m in (("pool D (down)", levels[1].down), ("pool U (up)", levels[1].up)):
+        m = m.tocsr()
+        a = CSR.from_scipy(m, torch.float32, device)
+        a_t = a.transpose()
+        a_torch = a.to_torch_sparse()  # built once: a peer that pays for conversion per call would be unfair
+        x = torch.randn(batch, m.shape[1], channels, device=device)
+        x_np = x.cpu().numpy()
+        m32 = m.astype(np.float32)
+
+        def torch_mm(x=x, a_torch=a_torch, rows=m.shape[0]):
+            b, n, c = x.shape
+            out = torch.sparse.mm(a_torch, x.permute(1, 0, 2).reshape(n, b * c))
+            return out.reshape(rows, b, c).permute(1, 0, 2).contiguous()
+
+        shape = {"B": batch, "rows": m.shape[0], "cols": m.shape[1], "C": channels, "nnz": m.nnz}
+        rep.group(op, shape, [
+            ("warp", lambda x=x, a=a, a_t=a_t: sparse_matmul(x, a, a_t)),
+            ("torch", torch_mm),
+            ("numpy", lambda x_np=x_np, m32=m32: _scipy_batched(m32, x_np)),
+        ], repeat, sync)
+
+
+def _rotations_from_svd(u, vt, lib):
+    """``R = V U^T`` with U's last column negated where ``det R < 0`` (``lib``: torch or numpy)."""
+    if lib is torch:
+        r = vt.transpose(-1, -2) @ u.transpose(-1, -2)
+        sign = torch.where(torch.linalg.det(r) < 0, -1.0, 1.0).to(u.dtype)
+        u = u.clone()
+        u[..., :, 2] *= sign[..., None]
+        return vt.transpose(-1, -2) @ u.transpose(-1, -2)
+    r = np.swapaxes(vt, -1, -2) @ np.swapaxes(u, -1, -2)
+    flip = np.linalg.det(r) < 0
+    u[flip, :, 2] *= -1.0
+    r[flip] = np.swapaxes(vt[flip], -1, -2) @ np.swapaxes(u[flip], -1, -2)
+    return r
+
+
+class TorchARAP:
+    """One uniform-weight ARAP iteration in plain torch: the torch counterpart of every ARAP kernel.
+
+    Args:
+        faces: ``(F, 3)`` int64; num_vertices: ``V``; device: torch device.
+
+    Edges are the directed one-ring ``(src, dst)``, both directions, ``(E,)`` int64; the Laplacian is a
+    coalesced torch sparse COO ``(V, V)`` float32; CG vectors are ``(V, B*3)`` so one sparse product serves the batch.
+    """
+
+    def __init__(self, faces, num_vertices: int, device):
+        from warpshape.mesh import Template
+
+        t = Template.from_faces(faces, num_vertices)
+        deg = np.diff(t.adj_indptr)
+        self.src = torch.as_tensor(np.repeat(np.arange(num_vertices), deg), device=device)
+        self.dst = torch.as_tensor(t.adj_indices.astype(np.int64), device=device)
+        rows = torch.cat([torch.arange(num_vertices, device=device), self.src])
+        cols = torch.cat([torch.arange(num_vertices, device=device), self.dst])
+        vals = torch.cat([torch.as_tensor(deg, dtype=torch.float32, device=device),
+                          -torch.ones(len(self.src), device=device)])
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", UserWarning)  # torch: "sparse CSR support is in beta"
+            lap = torch.sparse_coo_tensor(torch.stack([rows, cols]), vals, (num_vertices,) * 2, check_invariants=False)
+            # COO: torch's CPU product with it measured 2x faster than with CSR here (20 vs 45 ms, V = 6890).
+            self.lap = lap.coalesce()
+        self.deg = torch.as_tensor(deg, dtype=torch.float32, device=device)
+        self.V = num_vertices
+
+    def covariances(self, x, y):
+        """``S (B, V, 3, 3)`` from rest ``x`` and guess ``y`` ``(B, V, 3)``."""
+        ex = x[:, self.dst] - x[:, self.src]
+        ey = y[:, self.dst] - y[:, self.src]
+        s = x.new_zeros(x.shape[0], self.V, 3, 3)
+        return s.index_add_(1, self.src, ex[..., :, None] * ey[..., None, :])
+
+    @staticmethod
+    def rotations(s):
+        u, _, vt = torch.linalg.svd(s)
+        return _rotations_from_svd(u, vt, torch)
+
+    def rhs(self, x, rot):
+        """``b (B, V, 3)``: ``sum_j 1/2 (R_i + R_j)(x_i - x_j)``."""
+        e = 0.5 * ((rot[:, self.src] + rot[:, self.dst]) @ (x[:, self.src] - x[:, self.dst])[..., None])[..., 0]
+        return x.new_zeros(x.shape).index_add_(1, self.src, e)
+
+    def cg_state(self, y, b, anchors):
+        """Jacobi-PCG state for ``L_ff y_f = b_f + A_fd y_d``, warm-started at ``y``; vectors ``(V, B*3)``."""
+        B = y.shape[0]
+        free = torch.ones(B, self.V, device=y.device)
+        free.scatter_(1, anchors, 0.0)
+        free = free.T.repeat_interleave(3, dim=1)  # (V, B*3), column b*3 + c
+        inv_diag = free / self.deg.clamp(min=1)[:, None]
+        xk = y.permute(1, 0, 2).reshape(self.V, B * 3).clone()
+        bk = b.permute(1, 0, 2).reshape(self.V, B * 3)
+        f = free * (bk - torch.sparse.mm(self.lap, xk * (1 - free)))  # Dirichlet values moved to the right-hand side
+        r = free * (bk - torch.sparse.mm(self.lap, xk))
+        z = r * inv_diag
+        return {"x": xk, "r": r, "z": z, "p": z.clone(), "rz": (r * z).sum(0), "ff": (f * f).sum(0),
+                "free": free, "inv_diag": inv_diag}
+
+    def cg_iteration(self, s):
+        """One PCG iteration in place: one sparse product, three reductions."""
+        q = s["free"] * torch.sparse.mm(self.lap, s["p"])
+        pq = (s["p"] * q).sum(0)
+        alpha = torch.where(pq != 0, s["rz"] / pq, torch.zeros_like(pq))
+        s["x"] += alpha * s["p"]
+        s["r"] -= alpha * q
+        s["z"] = s["r"] * s["inv_diag"]
+        rz = (s["r"] * s["z"]).sum(0)
+        beta = torch.where(s["rz"] != 0, rz / s["rz"], torch.zeros_like(rz))
+        s["p"] = s["z"] + beta * s["p"]
+        s["rz"] = rz
+
+    def step(self, x, y, anchors, tol: float = 1e-6, max_iter: int = 2000, check_every: int = 4):
+        """One ARAP iteration, CG to relative residual ``tol``; returns ``(B, V, 3)``."""
+        b = self.rhs(x, self.rotations(self.covariances(x, y)))
+        s = self.cg_state(y, b, anchors)
+        for k in range(max_iter):
+            if k % check_every == 0 and bool(((s["r"] * s["r"]).sum(0) <= tol * tol * s["ff"]).all()):
+                break
+            self.cg_iteration(s)
+        return s["x"].reshape(self.V, x.shape[0], 3).permute(1, 0, 2)
+
+
+def profile_arap(rep: Report, vertices, faces, batch, repeat, device, sync) -> None:
+    """Each ARAP kernel, one CG iteration and the whole step, Warp vs torch vs NumPy/SciPy."""
+    import scipy.sparse as sp
+    import warp as wp
+
+    from warpshape import _warp
+    from warpshape.arap import ARAPSolver, _reference_operators, _reference_rhs, arap
+    from warpshape.kernels import arap as K
+    from warpshape.kernels import cg as C
+    from warpshape.mesh import Template
+
+    V = len(vertices)
+    rest, guess = deformed_batch(vertices, batch)
+    rest, guess = rest.to(device), guess.to(device)
+    anchors = random_anchors(batch, V).to(device)
+    shape = {"B": batch, "V": V}
+    wdev = _warp.device_of(rest)
+    stream = _warp.stream_of(rest)
+    t = Template.from_faces(faces, V)
+    ip_t = torch.as_tensor(t.adj_indptr.astype(np.int32), device=device)
+    ix_t = torch.as_tensor(t.adj_indices.astype(np.int32), device=device)
+    ip, ix = _warp.to_warp(ip_t), _warp.to_warp(ix_t)
+    x_w = _warp.to_warp(rest, dtype=wp.vec3f)
+    y_w = _warp.to_warp(guess, dtype=wp.vec3f)
+    cov_t = torch.empty(batch, V, 3, 3, device=device)
+    rot_t = torch.empty(batch, V, 3, 3, device=device)
+    rhs_t = torch.empty(batch, V, 3, device=device)
+    cov_w, rot_w = _warp.to_warp(cov_t, dtype=wp.mat33f), _warp.to_warp(rot_t, dtype=wp.mat33f)
+    rhs_w = _warp.to_warp(rhs_t, dtype=wp.vec3f)
+    dims = (batch, V)
+
+    def launch(kernel, inputs, outputs, dim=dims):
+        wp.launch(kernel, dim, inputs=inputs, outputs=outputs, device=wdev, stream=stream)
+
+    tarap = TorchARAP(faces, V, device)
+    adj, src, dst, scatter = _reference_operators(np.asarray(faces), V)
+    x_np, y_np = rest.cpu().numpy().astype(np.float64), guess.cpu().numpy().astype(np.float64)
+    scatter_b = scatter.tocsr()
+
+    def numpy_cov():
+        ex = x_np[:, dst] - x_np[:, src]  # (B, E, 3)
+        ey = y_np[:, dst] - y_np[:, src]
+        outer = (ex[..., :, None] * ey[..., None, :]).reshape(batch, -1, 9)
+        return _scipy_batched(scatter_b, outer).reshape(batch, V, 3, 3)
+
+    rep.section("ARAP local and global step kernels (float32; NumPy in float64 as the reference runs)")
+    rep.group("edge covariance", shape, [
+        ("warp", lambda: launch(K.accumulate_covariances, [x_w, y_w, ip, ix], [cov_w])),
+        ("torch", lambda: tarap.covariances(rest, guess)),
+        ("numpy", numpy_cov),
+    ], repeat, sync)
+    s_np = cov_t.cpu().numpy().reshape(-1, 3, 3).astype(np.float64)
+
+    def numpy_svd():
+        u, _, vt = np.linalg.svd(s_np)
+        return _rotations_from_svd(u, vt, np)
+
+    rep.group("svd rotations", shape, [
+        ("warp", lambda: launch(K.fit_rotations, [cov_w], [rot_w])),
+        ("torch", lambda: tarap.rotations(cov_t.reshape(-1, 3, 3))),
+        ("numpy", numpy_svd),
+    ], repeat, sync)
+    rep.group("local step fused", shape, [
+        ("warp", lambda: launch(K.fit_rotations_fused, [x_w, y_w, ip, ix], [rot_w])),
+    ], repeat, sync)
+    rot_np = rot_t.cpu().numpy().astype(np.float64)
+    rep.group("rhs assembly", shape, [
+        ("warp", lambda: launch(K.assemble_rhs, [x_w, rot_w, ip, ix], [rhs_w])),
+        ("torch", lambda: tarap.rhs(rest, rot_t)),
+        ("numpy", lambda: [_reference_rhs(x_np[b], rot_np[b], src, dst, scatter) for b in range(batch)]),
+    ], repeat, sync)
+
+    # One CG iteration: tol = 0 keeps every system active, so each timed iteration does the full work.
+    solver = ARAPSolver(faces, V, device)
+    threads = solver._threads(wdev, batch)
+    inv_deg = 1.0 / torch.as_tensor(np.maximum(t.degrees, 1), dtype=torch.float32, device=device)
+    inv_diag = inv_deg.expand(batch, V).clone().scatter_(1, anchors, 0.0)
+    inv_diag_w = _warp.to_warp(inv_diag)
+    ell = [_warp.to_warp(torch.as_tensor(a, device=device))
+           for a in C.ell_adjacency(t.adj_indptr, t.adj_indices, int(C.ELL_WIDTH))]
+    history = repeat + 3
+    y_cg = guess.clone()
+    y_cg_w = _warp.to_warp(y_cg, dtype=wp.vec3f)
+    vec = [wp.zeros(dims, dtype=wp.vec3f, device=wdev) for _ in range(4)]
+    r_w, z_w, p_w, q_w = vec
+    rz, rr, pq = (wp.zeros((history, batch), dtype=wp.vec3f, device=wdev) for _ in range(3))
+    bb = wp.zeros(batch, dtype=wp.vec3f, device=wdev)
+    tol2 = wp.float32(0.0)
+    with wp.ScopedStream(stream):
+        launch(C.cg_initial_residual, [y_cg_w, rhs_w, inv_diag_w, ip, ix, threads],
+               [r_w, z_w, p_w, q_w, rz, rr, bb], dim=(batch, threads))
+    k = [0]
+
+    def warp_cg_iteration():
+        launch(C.cg_direction_matvec, [z_w, inv_diag_w, *ell, rz, rr, bb, tol2, k[0], threads], [p_w, q_w, pq],
+               dim=(batch, threads))
+        launch(C.cg_update, [p_w, q_w, inv_diag_w, rz, rr, pq, bb, tol2, k[0], threads], [y_cg_w, r_w, z_w],
+               dim=(batch, threads))
+        k[0] += 1
+
+    state_t = tarap.cg_state(guess, rhs_t, anchors)
+    lap_np = (sp.diags(np.asarray(adj.sum(1)).ravel()) - adj).tocsr().astype(np.float32)
+    state_np = {key: val.cpu().numpy() for key, val in state_t.items()}
+
+    def numpy_cg_iteration(s=state_np):
+        q = s["free"] * (lap_np @ s["p"])
+        pq_ = (s["p"] * q).sum(0)
+        alpha = np.divide(s["rz"], pq_, out=np.zeros_like(pq_), where=pq_ != 0)
+        s["x"] += alpha * s["p"]
+        s["r"] -= alpha * q
+        s["z"] = s["r"] * s["inv_diag"]
+        rz_ = (s["r"] * s["z"]).sum(0)
+        beta = np.divide(rz_, s["rz"], out=np.zeros_like(rz_), where=s["rz"] != 0)
+        s["p"] = s["z"] + beta * s["p"]
+        s["rz"] = rz_
+
+    rep.group("cg iteration", {**shape, "threads/mesh": threads}, [
+        ("warp", warp_cg_iteration),
+        ("torch", lambda: tarap.cg_iteration(state_t)),
+        ("numpy", numpy_cg_iteration),
+    ], repeat, sync)
+
+    faces_np = np.asarray(faces)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # CG caps are reported by the solver, not here
+        res = rep.group("arap step (1 iteration)", shape, [
+            ("warp", lambda: solver(rest, guess, anchors, iterations=1)),
+            ("torch", lambda: tarap.step(rest, guess, anchors)),
+            ("numpy", lambda: arap(rest.cpu(), guess.cpu(), faces_np, anchors.cpu(), backend="numpy")),
+        ], repeat, sync)
+        # Per-phase split of the Warp step (one device synchronisation per phase, so a little slower).
+        solver.profile = True
+        phases: dict = {}
+        for _ in range(repeat):
+            solver(rest, guess, anchors, iterations=1)
+            for name, sec in solver.last_stats.phases.items():
+                phases.setdefault(name, []).append(sec * 1e3)
+        solver.profile = False
+    its = solver.last_stats.cg_iterations
+    print(f"\nwarp ARAP step split, B={batch} V={V} (CG iterations per system min/mean/max "
+          f"{its.min()}/{its.mean():.1f}/{its.max()}; step median {res['warp']['median_ms']:.2f} ms, "
+          f"{res['warp']['median_ms'] / batch:.3f} ms/mesh):", flush=True)
+    for name, ms in phases.items():
+        a = np.asarray(ms)
+        t_ = {"median_ms": float(np.median(a)), "p10_ms": float(np.percentile(a, 10)),
+              "p90_ms": float(np.percentile(a, 90))}
+        rep.records.append({"op": f"arap phase: {name}", "backend": "warp", "device": rep.device, "shape": shape, **t_})
+        print(f"  {name:34s} {t_['median_ms']:9.2f} ms", flush=True)
+
+
+def profile_train_step(rep: Report, vertices, faces, batch, repeat, device, sync) -> None:
+    """One :meth:`Trainer.step` (release architecture, synthetic data) with Warp kernels and pure torch."""
+    from warpshape.model import ModelConfig, ShapePoseAutoencoder
+    from warpshape.train.trainer import TrainConfig, Trainer
+
+    subjects = 4
+    data = synthetic_dataset(vertices, faces, subjects, max(2, -(-batch // subjects)))
+    shape = {"B": batch, "V": len(vertices)}
+    rep.section("training step (Trainer.step, release architecture, synthetic meshes); x warp = torch kernels / warp")
+    totals = {}
+    with tempfile.TemporaryDirectory() as out:
+        for kernels in ("warp", "torch"):
+            torch.manual_seed(0)
+            model = ShapePoseAutoencoder(data.vertices.mean(0), data.faces, ModelConfig(kernels=kernels))
+            trainer = Trainer(model, data, None, TrainConfig(epochs=1, batch_size=batch), out, device=device, quiet=True)
+            idx = trainer.sampler.triplets(0)[:batch]
+            gen = torch.Generator(device=device).manual_seed(0)
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", RuntimeWarning)
+                trainer.step(idx, gen, dict.fromkeys(TIMING_KEYS, 0.0))  # first call: compiles / loads kernels
+                runs = []
+                for _ in range(repeat):
+                    timings = dict.fromkeys(TIMING_KEYS, 0.0)
+                    trainer.step(idx, gen, timings)
+                    runs.append({k: 1e3 * v for k, v in timings.items()} | {"total": 1e3 * sum(timings.values())})
+            totals[kernels] = runs
+    for key in TIMING_KEYS + ("total",):
+        base = None
+        for kernels, runs in totals.items():
+            a = np.asarray([r[key] for r in runs])
+            t_ = {"median_ms": float(np.median(a)), "p10_ms": float(np.percentile(a, 10)),
+                  "p90_ms": float(np.percentile(a, 90))}
+            rep.add(f"train step: {key}", kernels, shape, t_, base)
+            base = t_["median_ms"] if base is None else base
+    for kernels, runs in totals.items():
+        share = np.median([r["arap"] / r["total"] for r in runs])
+        mps = batch / (np.median([r["total"] for r in runs]) / 1e3)
+        print(f"{kernels} kernels: ARAP {100 * share:.1f} % of the step, {mps:.1f} meshes/s", flush=True)
+
+
+# --------------------------------------------------------------------------------------------------
+# command line
+# --------------------------------------------------------------------------------------------------
+class _Parser(argparse.ArgumentParser):
+    """argparse that reports a bad argument in one line (and exits 2, as argparse does)."""
+
+    def error(self, message):
+        sys.stderr.write(f"{self.prog}: error: {message}\n")
+        raise SystemExit(2)
+
+
+def _positive(name: str, minimum: int = 1):
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+        if value < minimum:
+            raise argparse.ArgumentTypeError(f"must be at least {minimum}, got {value}")
+        return value
+
+    parse.__name__ = name  # argparse names the type in its message
+    return parse
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = _Parser(
+        prog="warpshape-profile",
+        description="Time every Warp kernel family of warpshape against its torch and NumPy counterparts "
+                    "(median ms, p10-p90 spread, ratio to Warp). Defaults run in about a minute on a 2-core "
+                    "CPU; benchmarks/ has the issue's larger batches.",
+    )
+    p.add_argument("--device", choices=("cpu", "cuda"), default="cpu", help="where to run (default: cpu)")
+    p.add_argument("--vertices", type=_positive("vertices", 200), default=6890,
+                   help="mesh size V (default 6890, the SMPL template's; at least 200)")
+    p.add_argument("--batch", type=_positive("batch"), default=8,
+                   help="meshes per batch B (default 8, kept small for the CPU; training uses 64)")
+    p.add_argument("--channels", type=_positive("channels"), default=16,
+                   help="feature channels C of the gather and pooling ops (default 16)")
+    p.add_argument("--repeat", type=_positive("repeat"), default=5,
+                   help="timed calls per op after the first (default 5)")
+    p.add_argument("--json", metavar="OUT.json", help="also write the records to this file")
+    p.add_argument("--train-step", action="store_true",
+                   help="also time Trainer.step split into data/forward/arap/backward/optimizer, Warp vs torch kernels")
+    p.add_argument("--fresh-cache", action="store_true",
+                   help="use an empty Warp kernel cache, so first calls show the real compile time")
+    return p
+
+
+def main(argv=None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.device == "cuda" and not torch.cuda.is_available():
+        parser.error("--device cuda: torch sees no CUDA device here")
+    if args.json:
+        folder = os.path.dirname(os.path.abspath(args.json))
+        if not os.path.isdir(folder):
+            parser.error(f"--json {args.json}: folder {folder} does not exist")
+
+    import warp as wp
+
+    from warpshape import _warp
+
+    fresh = tempfile.TemporaryDirectory(prefix="warpshape-kernel-cache-") if args.fresh_cache else None
+    if fresh is not None:
+        wp.config.kernel_cache_dir = fresh.name  # read when Warp starts, so before init()
+    _warp.init()
+    device = torch.device("cuda:0" if args.device == "cuda" else "cpu")
+    sync = synchronizer(device)
+    start = time.perf_counter()
+    vertices, faces = closed_mesh(args.vertices)
+    rep = Report(str(device))
+    load = os.getloadavg()
+    print(f"# warpshape-profile: device {device} ({torch.cuda.get_device_name(device) if device.type == 'cuda' else 'CPU'}), "
+          f"torch {torch.__version__} ({torch.get_num_threads()} threads), warp {wp.__version__}, "
+          f"{os.cpu_count()} CPUs, load {load[0]:.2f}/{load[1]:.2f}/{load[2]:.2f}")
+    print(f"# mesh V={len(vertices)} F={len(faces)}, B={args.batch}, C={args.channels}, repeat={args.repeat}; "
+          f"kernel cache {wp.config.kernel_cache_dir}{' (fresh)' if fresh else ''}")
+    print("# x warp = median / Warp's median: above 1, Warp is faster")
+    profile_spiral(rep, vertices, faces, args.batch, args.channels, args.repeat, device, sync)
+    profile_pooling(rep, vertices, faces, args.batch, args.channels, args.repeat, device, sync)
+    profile_arap(rep, vertices, faces, args.batch, args.repeat, device, sync)
+    if args.train_step:
+        profile_train_step(rep, vertices, faces, args.batch, args.repeat, device, sync)
+    print("\n## first call of each Warp op (module compile or kernel-cache load, plus the call itself)")
+    print(f"{'op':28s} {'first call ms':>14s} {'steady ms':>10s} {'overhead ms':>12s}")
+    for op, first, steady in rep.first_calls:
+        print(f"{op:28s} {first:14.1f} {steady:10.2f} {first - steady:12.1f}")
+    print(f"\n# total {time.perf_counter() - start:.1f} s")
+    if args.json:
+        with open(args.json, "w") as fh:
+            json.dump(rep.records, fh, indent=1)
+        print(f"# wrote {len(rep.records)} records to {args.json}")
+    if fresh is not None:
+        fresh.cleanup()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
