@@ -232,6 +232,12 @@ def test_cli_trains_and_resumes(tmp_path):
     lines = (tmp_path / "metrics.jsonl").read_text().splitlines()
     assert [json.loads(x)["epoch"] for x in lines] == [1, 2]
     assert "epoch 1 " not in r.stdout and "epoch 2" in r.stdout
+    # The end of training draws the validation pose-transfer grid and the curves.
+    import matplotlib.image
+
+    for name in ("pose_transfer.png", "curves.png"):
+        img = matplotlib.image.imread(tmp_path / name)
+        assert img.shape[0] > 100 and img[..., :3].std() > 0.05, name
 
 
 def test_torchrun_two_cpu_processes(tmp_path):

@@ -5,3 +5,12 @@ An implementation of Zhou, Bhatnagar and Pons-Moll, "Unsupervised Shape and Pose
 """
 
 __version__ = "0.1.0"
+
+
+def __getattr__(name):
+    # Lazy, so that ``import warpshape.kernels`` does not pull in torch and the model.
+    if name == "load_model":
+        from .model import load_model
+
+        return load_model
+    raise AttributeError(f"module 'warpshape' has no attribute {name!r}")
