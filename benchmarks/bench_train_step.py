@@ -1,0 +1,132 @@
+"""A full training step, Warp kernels vs the pure-torch path: meshes per second, step split, peak memory.
+
+    python benchmarks/bench_train_step.py [--batch 64] [--vertices 6890] [--steps 3] [--device cpu]
+
+Each configuration (``ModelConfig(kernels="warp")`` and ``ModelConfig(kernels="torch")``) runs in a fresh
+subprocess, so its peak resident memory (``getrusage(RUSAGE_SELF).ru_maxrss``) is its own: read once after
+the set-up (data, model, trainer) and once after the steps; the difference is what the training step adds
+on top. On CUDA ``torch.cuda.max_memory_allocated`` is reported too.
+
+Inputs: the release's architecture (``ModelConfig()``: 4 levels, 16 + 112 codes) on a closed mesh of
+``--vertices`` vertices (default 6,890, the SMPL template of the paper's AMASS model; the ``smal``
+dataset's default template has 2,500), and a synthetic training set of 4 subjects x ``ceil(B / 4)``
+poses (:func:`warpshape.profile.synthetic_dataset`); the step is the paper's full variant with one ARAP
+iteration (Warp ARAP in both configurations: only the network's kernels differ). One untimed step first
+(kernel compile / load), then ``--steps`` timed steps; figures are medians, split as
+:meth:`Trainer.step` splits them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+import warnings
+
+KEYS = ("data", "forward", "arap", "backward", "optimizer")
+
+
+def _rss_mib() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # Linux reports KiB
+
+
+def child(args) -> None:
+    """Run one configuration and print one JSON line of results."""
+    import numpy as np
+    import torch
+
+    from warpshape.model import ModelConfig, ShapePoseAutoencoder
+    from warpshape.profile import closed_mesh, synthetic_dataset
+    from warpshape.train.trainer import TrainConfig, Trainer
+
+    device = torch.device(args.device)
+    v, f = closed_mesh(args.vertices)
+    data = synthetic_dataset(v, f, 4, max(2, -(-args.batch // 4)))
+    torch.manual_seed(0)
+    model = ShapePoseAutoencoder(data.vertices.mean(0), data.faces, ModelConfig(kernels=args.kernels))
+    with tempfile.TemporaryDirectory() as out:
+        trainer = Trainer(model, data, None, TrainConfig(epochs=1, batch_size=args.batch), out, device=device, quiet=True)
+        idx = trainer.sampler.triplets(0)[: args.batch]
+        gen = torch.Generator(device=device).manual_seed(0)
+        rss_setup = _rss_mib()
+        runs = []
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            t = time.perf_counter()
+            trainer.step(idx, gen, dict.fromkeys(KEYS, 0.0))
+            first = time.perf_counter() - t
+            if device.type == "cuda":
+                torch.cuda.reset_peak_memory_stats(device)
+            for _ in range(args.steps):
+                timings = dict.fromkeys(KEYS, 0.0)
+                trainer.step(idx, gen, timings)
+                runs.append(timings)
+    med = {k: float(np.median([r[k] for r in runs])) for k in KEYS}
+    total = float(np.median([sum(r.values()) for r in runs]))
+    result = {
+        "kernels": args.kernels, "batch": args.batch, "vertices": len(v), "device": str(device),
+        "first_step_s": first, "median_s": med, "total_s": total,
+        "min_total_s": float(min(sum(r.values()) for r in runs)), "max_total_s": float(max(sum(r.values()) for r in runs)),
+        "meshes_per_s": args.batch / total, "arap_share": med["arap"] / total,
+        "rss_setup_mib": rss_setup, "rss_peak_mib": _rss_mib(),
+        "cuda_peak_mib": torch.cuda.max_memory_allocated(device) / 2**20 if device.type == "cuda" else None,
+        "torch_threads": torch.get_num_threads(),
+    }
+    print("RESULT " + json.dumps(result), flush=True)
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--batch", type=int, default=64)
+    p.add_argument("--vertices", type=int, default=6890)
+    p.add_argument("--steps", type=int, default=3, help="timed steps per configuration (after one untimed)")
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--kernels", nargs="+", default=["warp", "torch"], choices=["warp", "torch"])
+    p.add_argument("--json", help="write the results here")
+    p.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
+    args = p.parse_args()
+    if args.child:
+        args.kernels = args.kernels[0]
+        child(args)
+        return
+    results = []
+    print(f"# load {' '.join(f'{x:.2f}' for x in os.getloadavg())}, B={args.batch}, V={args.vertices}, "
+          f"device {args.device}, {args.steps} timed steps per configuration", flush=True)
+    for kernels in args.kernels:
+        cmd = [sys.executable, __file__, "--child", "--kernels", kernels, "--batch", str(args.batch),
+               "--vertices", str(args.vertices), "--steps", str(args.steps), "--device", args.device]
+        proc = subprocess.run(cmd, capture_output=True, text=True)
+        lines = [x for x in proc.stdout.splitlines() if x.startswith("RESULT ")]
+        if proc.returncode != 0 or not lines:
+            sys.exit(f"{kernels}: the benchmark process failed (exit {proc.returncode}):\n{proc.stderr[-3000:]}")
+        results.append(json.loads(lines[-1][len("RESULT "):]))
+    base = results[0]
+    print(f"\n{'kernels':8s} " + " ".join(f"{k + ' ms':>12s}" for k in KEYS)
+          + f" {'total ms':>10s} {'spread ms':>15s} {'meshes/s':>9s} {'ARAP %':>7s} {'first step s':>13s}")
+    for r in results:
+        med = r["median_s"]
+        print(f"{r['kernels']:8s} " + " ".join(f"{1e3 * med[k]:12.0f}" for k in KEYS)
+              + f" {1e3 * r['total_s']:10.0f} {f'{1e3 * r['min_total_s']:.0f}-{1e3 * r['max_total_s']:.0f}':>15s}"
+              f" {r['meshes_per_s']:9.2f} {100 * r['arap_share']:7.1f} {r['first_step_s']:13.1f}")
+    for r in results[1:]:
+        print(f"\nwarp kernels vs {r['kernels']}: {r['total_s'] / base['total_s']:.2f}x the throughput "
+              f"({base['meshes_per_s']:.2f} vs {r['meshes_per_s']:.2f} meshes/s)")
+    print(f"\n{'kernels':8s} {'RSS after set-up MiB':>21s} {'peak RSS MiB':>13s} {'step adds MiB':>14s}"
+          + (f" {'CUDA peak MiB':>14s}" if base["cuda_peak_mib"] is not None else ""))
+    for r in results:
+        extra = f" {r['cuda_peak_mib']:14.0f}" if r["cuda_peak_mib"] is not None else ""
+        print(f"{r['kernels']:8s} {r['rss_setup_mib']:21.0f} {r['rss_peak_mib']:13.0f} "
+              f"{r['rss_peak_mib'] - r['rss_setup_mib']:14.0f}{extra}")
+    print(f"# load after {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
+    if args.json:
+        with open(args.json, "w") as fh:
+            json.dump(results, fh, indent=1)
+
+
+if __name__ == "__main__":
+    main()
