@@ -110,8 +110,9 @@ def main() -> None:
           + f" {'total ms':>10s} {'spread ms':>15s} {'meshes/s':>9s} {'ARAP %':>7s} {'first step s':>13s}")
     for r in results:
         med = r["median_s"]
+        spread = f"{1e3 * r['min_total_s']:.0f}-{1e3 * r['max_total_s']:.0f}"
         print(f"{r['kernels']:8s} " + " ".join(f"{1e3 * med[k]:12.0f}" for k in KEYS)
-              + f" {1e3 * r['total_s']:10.0f} {f'{1e3 * r['min_total_s']:.0f}-{1e3 * r['max_total_s']:.0f}':>15s}"
+              + f" {1e3 * r['total_s']:10.0f} {spread:>15s}"
               f" {r['meshes_per_s']:9.2f} {100 * r['arap_share']:7.1f} {r['first_step_s']:13.1f}")
     for r in results[1:]:
         print(f"\nwarp kernels vs {r['kernels']}: {r['total_s'] / base['total_s']:.2f}x the throughput "

@@ -193,7 +193,7 @@ def measure(fn, repeat: int, sync) -> dict:
 class Report:
     """Collects records, prints the table as it goes (one op = a group of rows, Warp first)."""
 
-    HEADER = f"{'op':24s} {'backend':8s} {'shape':28s} {'median ms':>10s} {'p10-p90 ms':>17s} {'x warp':>8s}"
+    HEADER = f"{'op':24s} {'backend':8s} {'shape':38s} {'median ms':>10s} {'p10-p90 ms':>17s} {'x warp':>8s}"
 
     def __init__(self, device: str, out=sys.stdout):
         self.device = device
@@ -213,7 +213,7 @@ class Report:
         ratio = "" if base is None else f"{t['median_ms'] / base:7.2f}x"
         shape_s = " ".join(f"{k}={v}" for k, v in shape.items())
         spread = f"{t['p10_ms']:.2f}-{t['p90_ms']:.2f}"
-        self._print(f"{op:24s} {backend:8s} {shape_s:28s} {t['median_ms']:10.2f} {spread:>17s} {ratio:>8s}")
+        self._print(f"{op:24s} {backend:8s} {shape_s:38s} {t['median_ms']:10.2f} {spread:>17s} {ratio:>8s}")
 
     def group(self, op: str, shape: dict, fns: list[tuple[str, object]], repeat: int, sync) -> dict:
         """Time ``[(backend, fn), ...]``; the first entry (Warp) is the base of the ratios."""
