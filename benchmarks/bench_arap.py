@@ -174,7 +174,8 @@ def warp_optim_cg(rest, guess, faces, anchors, meshes: int = 2):
 
 
 def timed(fn, repeats: int):
-    """Best of ``repeats`` wall times (seconds) and the last result; the machine is shared, so best."""
+    """Best of ``repeats`` wall times (seconds) and the last result: every peer gets the same number of
+    tries and its best, which filters out other processes on a shared machine alike for all."""
     best, out = math.inf, None
     for _ in range(repeats):
         t = time.perf_counter()
@@ -219,24 +220,27 @@ def main(argv=None):
     x32, y32 = rest.float(), guess.float()
     solver(x32[:2], y32[:2], anchors[:2])
     solver.profile = True
-    solver(x32, y32, anchors)
-    split = solver.last_stats.phases
+    split: dict = {}
+    for _ in range(args.repeats):  # per phase, the best of the repeats
+        solver(x32, y32, anchors)
+        for k, sec in solver.last_stats.phases.items():
+            split[k] = min(split.get(k, math.inf), sec)
 
-    sec, ref = timed(lambda: arap(rest, guess, f, anchors, backend="numpy"), 1)
+    sec, ref = timed(lambda: arap(rest, guess, f, anchors, backend="numpy"), args.repeats)
     rows.append(("numpy reference (SciPy LU per anchor set)", sec))
-    ref_shared_sec, _ = timed(lambda: arap(rest, guess, f, anchors[0], backend="numpy"), 1)
+    ref_shared_sec, _ = timed(lambda: arap(rest, guess, f, anchors[0], backend="numpy"), args.repeats)
     rows.append(("numpy reference, shared anchors (one LU)", ref_shared_sec))
     if not args.skip_slow:
         r_np, g_np, a_np = rest.numpy(), guess.numpy(), anchors.numpy()
-        sec, rel = timed(lambda: release_style(r_np, g_np, f, a_np), 1)
+        sec, rel = timed(lambda: release_style(r_np, g_np, f, a_np), args.repeats)
         rows.append(("release style (NumPy SVD + splu per mesh)", sec))
         assert np.abs(rel - ref.numpy()).max() < 1e-8 * diag, "release-style loop disagrees with the reference"
         try:
             import igl  # noqa: F401
 
-            sec, _ = timed(lambda: libigl_per_sample(r_np, g_np, f, a_np), 1)
+            sec, _ = timed(lambda: libigl_per_sample(r_np, g_np, f, a_np), args.repeats)
             rows.append(("libigl, precomputation per sample", sec))
-            sec, _ = timed(lambda: libigl_reuse(r_np, g_np, f, a_np), 1)
+            sec, _ = timed(lambda: libigl_reuse(r_np, g_np, f, a_np), args.repeats)
             rows.append(("libigl, one precomputation reused", sec))
         except ImportError:
             print("libigl not installed (pip install libigl): skipped")
@@ -267,7 +271,8 @@ def main(argv=None):
               f"warpshape's batched CG: {1e3 * cg_ours:.2f} ms/mesh ({optim_sec / cg_ours:.0f}x faster)")
 
     total = sum(split.values())
-    print(f"\nwarp step split (float32, tol 1e-6, unfused local step, synchronised per launch), B = {B}:")
+    print(f"\nwarp step split (float32, tol 1e-6, unfused local step, synchronised per launch, best of "
+          f"{args.repeats} per phase), B = {B}:")
     for k, sec in split.items():
         print(f"  {k:34s} {1e3 * sec:8.1f} ms  {1e3 * sec / B:6.2f} ms/mesh  {100 * sec / total:5.1f} %")
 
