@@ -212,6 +212,7 @@ def test_cli_bad_arguments(tmp_path):
         (["--dataset", "smal", "--variant", "half", *tiny], "unknown variant"),
         (["--dataset", "smal", "--batch-size", "100000", *tiny], "larger than the training set"),
         (["--dataset", "smal", "--epochs", "0", *tiny], "--epochs must be >= 1"),
+        (["--dataset", "smal", *tiny, "--vertices", "300"], "too few to keep one closed surface"),
     ]
     for args, message in cases:
         r = _cli(*args)

@@ -435,7 +435,11 @@ def build_template(num_vertices: int) -> tuple[np.ndarray, np.ndarray]:
     mesh = trimesh.Trimesh(v, f, process=True)  # drop unreferenced vertices, keep one per position
     mesh.vertices = _relax(np.asarray(mesh.vertices), np.asarray(mesh.faces))
     if not (mesh.is_watertight and mesh.is_winding_consistent and len(mesh.split(only_watertight=False)) == 1):
-        raise RuntimeError("quadruped template: simplification broke the closed surface (try another vertex count)")
+        # A bad argument, not a crash: too few vertices cannot hold legs, ears and tail as one surface.
+        raise ValueError(
+            f"quadruped template: {num_vertices} vertices are too few to keep one closed surface "
+            "(use --vertices 500 or more)"
+        )
     if mesh.volume < 0:
         mesh.invert()
     return np.asarray(mesh.vertices, dtype=np.float64), np.asarray(mesh.faces, dtype=np.int64)
