@@ -6,7 +6,7 @@ whose values stay as they are in ``x``). That is ``3 B`` independent SPD systems
 pattern; the three coordinates of a mesh share also the matrix, so a "system scalar" is a ``vec3`` per
 mesh and all updates are componentwise.
 
-Matrix-free from CSR. The free/Dirichlet split is carried by ``inv_diag (B, V)``: ``1 / deg_i`` on free
+Matrix-free, from the one-ring (CSR once per solve, ELL + overflow in every iteration). The free/Dirichlet split is carried by ``inv_diag (B, V)``: ``1 / deg_i`` on free
 vertices and exactly 0 on Dirichlet (and isolated) ones, so the preconditioned residual, the search
 direction and the update vanish there by construction and ``x`` is never written at a Dirichlet vertex.
 
@@ -38,8 +38,8 @@ from typing import Any
 import numpy as np
 import warp as wp
 
-# Neighbours per vertex held in the fixed-width (unrolled) part of the CG's adjacency: triangle meshes
-# have mean degree ~6; registered body meshes rarely exceed 8.
+# Neighbours per vertex held in the fixed-width (unrolled) part of the CG's adjacency: closed triangle
+# meshes have mean degree ~6 and few vertices above 8; those spill into an overflow CSR.
 ELL_WIDTH = wp.constant(8)
 
 
