@@ -43,11 +43,12 @@ def rotation_from_covariance(s: Any):
     smallest singular value where ``det(V U^T) < 0``) already applied, so ``V U^T`` is always a
     rotation.
 
-    ``wp.svd3`` runs a fixed number of Jacobi sweeps; in float32 its backward error reaches 1e-4..4e-3
-    of ``|S|`` on near-planar cells (``sigma_2 / sigma_1 ~ 1e-2``), which moves ``R`` by up to 2e-2.
-    Where the factors do not reproduce ``S`` to 1e-6 the SVD is redone in float64 (a fraction of a
-    percent of the cells; in float64 the check never fires). Always running it in float64 would cost
-    twice as much on the CPU. For ``S = 0`` (a cell collapsed to a point) ``wp.svd3`` returns an
+    ``wp.svd3`` diagonalises ``S^T S`` by a fixed number of Jacobi sweeps, which squares the condition
+    number: in float32 its backward error reaches 1e-4..4e-3 of ``|S|`` on nearly flat or nearly
+    collinear one-rings (``sigma_3 / sigma_1`` below ~1e-3), which moves ``R`` by up to 2e-2 (rescaling
+    ``S`` does not help). Where the factors do not reproduce ``S`` to 1e-6 the SVD is redone in float64:
+    ~1 % of the cells of the noisy test meshes, ~20 % of a smooth 6,890-vertex mesh; in float64 the
+    check never fires. Always running it in float64 would cost twice as much on the CPU. For ``S = 0`` (a cell collapsed to a point) ``wp.svd3`` returns an
     arbitrary rotation; the identity is returned instead, never NaN.
     """
     n2 = wp.ddot(s, s)
