@@ -382,7 +382,9 @@ def build_model(train_set, model_config=None, seed: int = 0):
     from warpshape.model import ShapePoseAutoencoder
 
     torch.manual_seed(seed)
-    return ShapePoseAutoencoder(train_set.vertices.mean(axis=0), train_set.faces, model_config)
+    model = ShapePoseAutoencoder(train_set.vertices.mean(axis=0), train_set.faces, model_config)
+    model.set_normalization(train_set.vertices)
+    return model
 
 
 def read_checkpoint(path) -> dict:

@@ -40,6 +40,9 @@ class ModelConfig:
         hops: spiral rings per level (the spiral length follows the authors' mean + 2 std rule).
         dilation: spiral dilation per level.
         kernels: ``"warp"`` or ``"torch"`` (the reference ops).
+        normalize: encoders see ``(x - mean) / std`` and the decoder's output is mapped back with
+            ``mean + std * y``, with the per-vertex mean mesh and one global std of the training set
+            (SpiralNet++'s practice; the losses stay in metres). Off: raw coordinates.
     """
 
     shape_dim: int = 16
@@ -51,6 +54,7 @@ class ModelConfig:
     hops: tuple[int, ...] = (2, 2, 1, 1)
     dilation: tuple[int, ...] = (1, 1, 1, 1)
     kernels: str = "warp"
+    normalize: bool = True
 
     def __post_init__(self):
         for name in ("shape_channels", "pose_channels", "decoder_channels", "factors", "hops", "dilation"):
@@ -178,6 +182,28 @@ class ShapePoseAutoencoder(nn.Module):
         self.decoder = SpiralDecoder(spirals, ups, coarse, config.decoder_channels[-n:], config.shape_dim + config.pose_dim, kernels)
         self.register_buffer("faces", torch.from_numpy(f.copy()), persistent=False)
         self.register_buffer("template", torch.from_numpy(v.astype(np.float32)), persistent=False)
+        # Identity until set_normalization() is given the training set; saved with the weights.
+        self.register_buffer("data_mean", torch.zeros(len(v), 3))
+        self.register_buffer("data_std", torch.ones(()))
+
+    @torch.no_grad()
+    def set_normalization(self, vertices) -> None:
+        """Set the input/output normalisation from ``(N, V, 3)`` training meshes (metres).
+
+        Mean is per vertex, std one number (the RMS deviation from that mean), so relative sizes and
+        proportions between subjects stay intact for the encoders.
+        """
+        x = torch.as_tensor(np.asarray(vertices), dtype=torch.float64)
+        self._check(x.float(), "vertices")
+        mean = x.mean(dim=0)
+        std = (x - mean).square().mean().sqrt().clamp_min(1e-8)
+        if not self.config.normalize:
+            mean, std = torch.zeros_like(mean), torch.ones_like(std)
+        self.data_mean.copy_(mean.to(self.data_mean))
+        self.data_std.copy_(std.to(self.data_std))
+
+    def _normalized(self, x: torch.Tensor) -> torch.Tensor:
+        return (x - self.data_mean) / self.data_std
 
     @property
     def num_vertices(self) -> int:
@@ -191,22 +217,25 @@ class ShapePoseAutoencoder(nn.Module):
     def encode(self, vertices: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """``(B, V, 3)`` meshes -> ``beta (B, shape_dim)``, ``theta (B, pose_dim)``."""
         self._check(vertices, "vertices")
-        return self.shape_encoder(vertices), self.pose_encoder(vertices)
+        x = self._normalized(vertices)
+        return self.shape_encoder(x), self.pose_encoder(x)
 
     def encode_shape(self, vertices: torch.Tensor) -> torch.Tensor:
+        """``(B, V, 3)`` -> ``beta (B, shape_dim)``."""
         self._check(vertices, "vertices")
-        return self.shape_encoder(vertices)
+        return self.shape_encoder(self._normalized(vertices))
 
     def encode_pose(self, vertices: torch.Tensor) -> torch.Tensor:
+        """``(B, V, 3)`` -> ``theta (B, pose_dim)``."""
         self._check(vertices, "vertices")
-        return self.pose_encoder(vertices)
+        return self.pose_encoder(self._normalized(vertices))
 
     def decode(self, beta: torch.Tensor, theta: torch.Tensor) -> torch.Tensor:
         """``beta (B, shape_dim)``, ``theta (B, pose_dim)`` -> ``(B, V, 3)`` meshes."""
         if beta.dim() != 2 or theta.dim() != 2 or beta.shape[0] != theta.shape[0]:
             raise ValueError(f"decode: expected beta (B, {self.config.shape_dim}) and theta (B, {self.config.pose_dim}), "
                              f"got {tuple(beta.shape)} and {tuple(theta.shape)}")
-        return self.decoder(torch.cat([beta, theta], dim=1))
+        return self.data_mean + self.data_std * self.decoder(torch.cat([beta, theta], dim=1))
 
     def transfer(self, shape_vertices: torch.Tensor, pose_vertices: torch.Tensor) -> torch.Tensor:
         """The shape of ``shape_vertices`` in the pose of ``pose_vertices`` (both ``(B, V, 3)``)."""
