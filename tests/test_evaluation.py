@@ -188,12 +188,14 @@ def test_cli_eval_transfer_interpolate_retrieve(trained, tmp_path):
     np.testing.assert_array_equal(f, faces)
 
     r = _run("transfer_main", "--checkpoint", str(ckpt), "--shape", str(tmp_path / "in" / "m0.obj"),
-             "--pose", str(tmp_path / "motion"), "-o", str(tmp_path / "seq" / "out.obj"))
+             "--pose", str(tmp_path / "motion"), "-o", str(tmp_path / "seq" / "out.obj"),
+             "--png", str(tmp_path / "png" / "transfer.png"))
     assert r.returncode == 0, r.stderr
     assert sorted(p.name for p in (tmp_path / "seq").iterdir()) == ["out_0000.obj", "out_0001.obj"]
 
     r = _run("interpolate_main", "--checkpoint", str(ckpt), "--from", str(tmp_path / "in" / "m0.obj"),
-             "--to", str(tmp_path / "in" / "m2.obj"), "--what", "pose", "--steps", "4", "-o", str(tmp_path / "interp"))
+             "--to", str(tmp_path / "in" / "m2.obj"), "--what", "pose", "--steps", "4", "-o", str(tmp_path / "interp"),
+             "--png", str(tmp_path / "png" / "interp.png"))
     assert r.returncode == 0, r.stderr
     steps = sorted((tmp_path / "interp").iterdir())
     assert len(steps) == 4
@@ -209,9 +211,14 @@ def test_cli_eval_transfer_interpolate_retrieve(trained, tmp_path):
     assert float(rows[0].split()[1]) < 1e-4  # the query is in the test split: it finds itself first
 
     r = _run("retrieve_main", "--checkpoint", str(ckpt), "--query", str(tmp_path / "in" / "m0.obj"),
-             "--by", "pose", "--folder", str(tmp_path / "motion"), "--k", "5")
+             "--by", "pose", "--folder", str(tmp_path / "motion"), "--k", "5", "--png", str(tmp_path / "png" / "ret.png"))
     assert r.returncode == 0, r.stderr
-    assert len(r.stdout.strip().splitlines()) == 3
+    assert len(r.stdout.strip().splitlines()) == 4  # header, two meshes, the PNG line
+    import matplotlib.image
+
+    for name in ("transfer.png", "interp.png", "ret.png"):
+        img = matplotlib.image.imread(tmp_path / "png" / name)
+        assert img[..., :3].std() > 0.05, name
 
 
 def test_cli_topology_and_argument_errors(trained, tmp_path):
