@@ -1,6 +1,6 @@
 """A full training step, Warp kernels vs the pure-torch path: meshes per second, step split, peak memory.
 
-    python benchmarks/bench_train_step.py [--batch 64] [--vertices 6890] [--steps 3] [--device cpu]
+    python benchmarks/bench_train_step.py [--batch 64] [--vertices 6890] [--steps 3] [--device cpu] [--threads N]
 
 Each configuration (``ModelConfig(kernels="warp")`` and ``ModelConfig(kernels="torch")``) runs in a fresh
 subprocess, so its peak resident memory (``getrusage(RUSAGE_SELF).ru_maxrss``) is its own: read once after
@@ -44,6 +44,8 @@ def child(args) -> None:
     from warpshape.profile import closed_mesh, synthetic_dataset
     from warpshape.train.trainer import TrainConfig, Trainer
 
+    if args.threads:
+        torch.set_num_threads(args.threads)
     device = torch.device(args.device)
     v, f = closed_mesh(args.vertices)
     data = synthetic_dataset(v, f, 4, max(2, -(-args.batch // 4)))
@@ -87,6 +89,8 @@ def main() -> None:
     p.add_argument("--steps", type=int, default=3, help="timed steps per configuration (after one untimed)")
     p.add_argument("--device", default="cpu")
     p.add_argument("--kernels", nargs="+", default=["warp", "torch"], choices=["warp", "torch"])
+    p.add_argument("--threads", type=int, default=0,
+                   help="torch intra-op threads (0: torch's default; 1 avoids barrier stalls on a shared machine)")
     p.add_argument("--json", help="write the results here")
     p.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     args = p.parse_args()
@@ -96,10 +100,12 @@ def main() -> None:
         return
     results = []
     print(f"# load {' '.join(f'{x:.2f}' for x in os.getloadavg())}, B={args.batch}, V={args.vertices}, "
-          f"device {args.device}, {args.steps} timed steps per configuration", flush=True)
+          f"device {args.device}, torch threads {args.threads or 'default'}, {args.steps} timed steps per "
+          "configuration", flush=True)
     for kernels in args.kernels:
         cmd = [sys.executable, __file__, "--child", "--kernels", kernels, "--batch", str(args.batch),
-               "--vertices", str(args.vertices), "--steps", str(args.steps), "--device", args.device]
+               "--vertices", str(args.vertices), "--steps", str(args.steps), "--device", args.device,
+               "--threads", str(args.threads)]
         proc = subprocess.run(cmd, capture_output=True, text=True)
         lines = [x for x in proc.stdout.splitlines() if x.startswith("RESULT ")]
         if proc.returncode != 0 or not lines:

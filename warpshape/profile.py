@@ -658,6 +658,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="feature channels C of the gather and pooling ops (default 16)")
     p.add_argument("--repeat", type=_positive("repeat"), default=5,
                    help="timed calls per op after the first (default 5)")
+    p.add_argument("--threads", type=_positive("threads"), default=None,
+                   help="torch intra-op threads (default: torch's choice; 1 matches Warp's one CPU thread and "
+                        "avoids stalls when other jobs share the cores)")
     p.add_argument("--json", metavar="OUT.json", help="also write the records to this file")
     p.add_argument("--train-step", action="store_true",
                    help="also time Trainer.step split into data/forward/arap/backward/optimizer, Warp vs torch kernels")
@@ -684,6 +687,8 @@ def main(argv=None) -> int:
     if fresh is not None:
         wp.config.kernel_cache_dir = fresh.name  # read when Warp starts, so before init()
     _warp.init()
+    if args.threads:
+        torch.set_num_threads(args.threads)
     device = torch.device("cuda:0" if args.device == "cuda" else "cpu")
     sync = synchronizer(device)
     start = time.perf_counter()
