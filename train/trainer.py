@@ -20,6 +20,7 @@ import torch
 import torch.distributed as dist
 
 from warpshape.cache import atomic_write
+from warpshape.checkpoint import CHECKPOINT_FORMAT, read_checkpoint
 from warpshape.datasets import TripletSampler
 from warpshape.evaluation import pose_transfer_errors, pose_transfer_pairs
 from warpshape.progress import Progress
@@ -27,7 +28,6 @@ from warpshape.progress import Progress
 from .losses import ConsistencyLoss, augment
 
 VARIANTS = ("full", "no-arap", "no-self-consistency", "supervised")
-CHECKPOINT_FORMAT = "warpshape-checkpoint-1"
 
 # Schedules. "paper": the release (200 epochs, batch 64, AdamW 1e-3, cosine warm restarts every 50
 # epochs down to 1e-5, stepped every iteration). "quick": one cosine cycle sized to train the default
@@ -385,20 +385,6 @@ def build_model(train_set, model_config=None, seed: int = 0):
     model = ShapePoseAutoencoder(train_set.vertices.mean(axis=0), train_set.faces, model_config)
     model.set_normalization(train_set.vertices)
     return model
-
-
-def read_checkpoint(path) -> dict:
-    """Load a training checkpoint (tensors and plain values only: ``weights_only`` safe)."""
-    path = Path(path)
-    if not path.is_file():
-        raise ValueError(f"{path}: no checkpoint to resume from")
-    try:
-        ckpt = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:
-        raise ValueError(f"{path}: not a readable checkpoint ({type(exc).__name__}: {exc})") from exc
-    if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
-        raise ValueError(f"{path}: not a warpshape training checkpoint")
-    return ckpt
 
 
 def default_device() -> torch.device:

@@ -144,11 +144,11 @@ def _model(args):
 def _checkpoint_dataset(args, split: str):
     """The dataset named on the command line, else the one the checkpoint was trained on."""
     from .datasets import load
-    from .train.trainer import read_checkpoint
+    from .checkpoint import read_checkpoint
 
     if getattr(args, "dataset", None):
         return load(args.dataset, split=split, quiet=True)
-    ckpt = read_checkpoint(Path(args.checkpoint) / "checkpoint.pt" if Path(args.checkpoint).is_dir() else args.checkpoint)
+    ckpt = read_checkpoint(args.checkpoint)
     info = ckpt["dataset"]
     return load(info["name"], split=split, quiet=True, **info.get("options", {}))
 

@@ -265,7 +265,7 @@ class ShapePoseAutoencoder(nn.Module):
 
 
 def load_model(path, device=None) -> ShapePoseAutoencoder:
-    """Rebuild a trained model from a checkpoint written by ``warpshape-train`` (or :func:`save_model`).
+    """Rebuild a trained model from a checkpoint written by ``warpshape-train``, from the file alone.
 
     Args:
         path: ``checkpoint.pt`` (or a folder holding one).
@@ -274,19 +274,9 @@ def load_model(path, device=None) -> ShapePoseAutoencoder:
     Returns:
         The model in eval mode.
     """
-    from pathlib import Path
+    from .checkpoint import read_checkpoint
 
-    path = Path(path)
-    if path.is_dir():
-        path = path / "checkpoint.pt"
-    if not path.is_file():
-        raise ValueError(f"{path}: no such checkpoint")
-    try:
-        ckpt = torch.load(path, map_location="cpu", weights_only=False)
-    except Exception as exc:
-        raise ValueError(f"{path}: not a readable checkpoint ({type(exc).__name__}: {exc})") from exc
-    if not isinstance(ckpt, dict) or "model" not in ckpt or "model_export" not in ckpt:
-        raise ValueError(f"{path}: not a warpshape checkpoint (no model inside)")
+    ckpt = read_checkpoint(path)
     model = ShapePoseAutoencoder.from_export(ckpt["model_export"])
     model.load_state_dict(ckpt["model"])
     return model.to(device or "cpu").eval()

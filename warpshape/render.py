@@ -874,15 +874,11 @@ def _subject_name(ds, i: int) -> str:
 def _checkpoint_grid(args) -> Path:
     import torch
 
+    from .checkpoint import read_checkpoint
     from .datasets import load
     from .model import load_model
-    from .train.trainer import read_checkpoint
 
     path = Path(args.checkpoint)
-    if path.is_dir():
-        path = path / "checkpoint.pt"
-    if not path.is_file():
-        raise ValueError(f"{path}: no such checkpoint")
     info = read_checkpoint(path).get("dataset") or {}
     if "name" not in info:
         raise ValueError(f"{path}: the checkpoint does not say which dataset it was trained on")
