@@ -1,7 +1,7 @@
 """warpshape-profile: where the time goes, kernel family by kernel family, against torch and NumPy.
 
     warpshape-profile [--device cpu|cuda] [--vertices N] [--batch B] [--channels C] [--repeat R]
-                      [--json OUT.json] [--train-step] [--fresh-cache]
+                      [--threads N] [--json OUT.json] [--train-step] [--fresh-cache]
 
 Every Warp kernel family of warpshape is timed next to its counterparts on the same inputs and device:
 
