@@ -129,6 +129,11 @@ class Pool(nn.Module):
 
     Used with the hierarchy's ``D`` (down-sampling, a selection) and ``U`` (barycentric up-sampling).
 
+    The Warp CSR kernel is the default: measured forward + backward at B = 32 on the 2-core CPU, it took
+    47 / 174 ms for ``D`` (6890 -> 1723, C = 16 / 64) against 120 / 255 ms for ``torch.sparse.mm``, and
+    136 / 550 ms for ``U`` (1723 -> 6890) against 152 / 436 ms; it is also deterministic (no atomics)
+    and needs no dense transposes of the features.
+
     Args:
         matrix: scipy sparse matrix or :class:`~warpshape.ops.CSR`.
         backend: ``"warp"`` (CSR kernel; deterministic, no atomics) or ``"torch"`` (``torch.sparse.mm``).
