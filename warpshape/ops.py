@@ -266,22 +266,19 @@ def spiral_gather(x: torch.Tensor, spirals, backend: str = "warp") -> torch.Tens
     """
     _check_backend(backend)
     if isinstance(spirals, SpiralIndex):
-        index = spirals
-        _check_features(x, index.num_vertices)
+        _check_features(x, spirals.num_vertices)
+        index, table = spirals, spirals.spirals
     else:
-        if not isinstance(x, torch.Tensor) or x.dim() != 3:
-            _check_features(x, -1)
-        s = check_spirals(spirals, x.shape[1])
-        if backend == "torch":
-            index = None
-        else:
-            index = spiral_index(s.to(x.device), x.dtype)
-    _check_features(x, x.shape[1] if index is None else index.num_vertices)
+        # Type, rank and dtype here; the vertex count is checked against the table just below.
+        _check_features(x, x.shape[1] if isinstance(x, torch.Tensor) and x.dim() == 3 else -1)
+        table = check_spirals(spirals, x.shape[1]).to(x.device)
+        index = None
     if backend == "torch":
-        s = index.spirals.long() if index is not None else s.to(x.device)
         b, v, c = x.shape
         padded = torch.cat([x, x.new_zeros(b, 1, c)], dim=1)
-        return padded.index_select(1, s.reshape(-1)).reshape(b, v, -1)
-    if index.spirals.device != x.device or index.inverse.values.dtype != x.dtype:
+        return padded.index_select(1, table.to(x.device).long().reshape(-1)).reshape(b, v, -1)
+    if index is None:
+        index = spiral_index(table, x.dtype)
+    elif index.spirals.device != x.device or index.inverse.values.dtype != x.dtype:
         index = index.to(x.device, x.dtype)
     return _SpiralGather.apply(x, index)
