@@ -37,40 +37,23 @@ import warnings
 import numpy as np
 import torch
 
+from warpshape.profile import closed_mesh, deformed_batch, random_anchors
+
 
 def make_mesh(num_vertices: int):
-    """Closed ellipsoid of ``num_vertices`` vertices: ``(V, 3)`` float64, ``(F, 3)`` int64."""
-    import fast_simplification
-    import trimesh
+    """A closed, limb-like ellipsoid of ``num_vertices`` vertices: ``(V, 3)`` float64, ``(F, 3)`` int64.
 
-    level = max(3, math.ceil(math.log(max(num_vertices - 2, 1) / 10, 4)))
-    sphere = trimesh.creation.icosphere(subdivisions=level)
-    target = 2 * num_vertices - 4  # closed genus-0 triangle mesh: F = 2V - 4
-    v, f = fast_simplification.simplify(
-        np.asarray(sphere.vertices, np.float32), np.asarray(sphere.faces, np.int32),
-        target_reduction=1.0 - target / len(sphere.faces),
-    )
-    v = v.astype(np.float64) * np.array([0.25, 0.15, 0.85])
-    return v, f.astype(np.int64)
+    warpshape.profile's bumpy sphere stretched to 0.5 x 0.3 x 1.7, so the bend and twist of
+    :func:`make_batch` act along a long axis, as they would on a limb or a body.
+    """
+    v, f = closed_mesh(num_vertices)
+    return v * np.array([0.25, 0.15, 0.85]), f
 
 
 def make_batch(v: np.ndarray, batch: int, anchor_fraction: float, seed: int = 0):
     """Rest, guesses (random bend + twist + noise) and per-sample anchors, as float64 tensors."""
-    g = torch.Generator().manual_seed(seed)
-    x = torch.as_tensor(v).expand(batch, *v.shape).contiguous()
-    z = (x[..., 2] - x[..., 2].min()) / 1.7  # 0..1 along the long axis
-    bend = 0.8 * (torch.rand(batch, 1, generator=g, dtype=x.dtype) - 0.5) * z
-    twist = 1.5 * (torch.rand(batch, 1, generator=g, dtype=x.dtype) - 0.5) * z
-    y = x.clone()
-    c, s = torch.cos(twist), torch.sin(twist)
-    y[..., 0], y[..., 1] = c * x[..., 0] - s * x[..., 1], s * x[..., 0] + c * x[..., 1]
-    c, s = torch.cos(bend), torch.sin(bend)
-    y0, y2 = y[..., 0].clone(), y[..., 2].clone()
-    y[..., 0], y[..., 2] = c * y0 + s * y2, -s * y0 + c * y2
-    y += 0.005 * torch.randn(y.shape, generator=g, dtype=y.dtype)
-    k = max(1, int(round(anchor_fraction * v.shape[0])))
-    anchors = torch.stack([torch.randperm(v.shape[0], generator=g)[:k] for _ in range(batch)])
-    return x, y, anchors
+    rest, guess = deformed_batch(v, batch, seed, dtype=torch.float64)
+    return rest, guess, random_anchors(batch, v.shape[0], anchor_fraction, seed)
 
 
 def release_style(rest: np.ndarray, guess: np.ndarray, faces: np.ndarray, anchors: np.ndarray) -> np.ndarray:

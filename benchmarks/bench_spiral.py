@@ -12,17 +12,13 @@ Warp gather-sum) for a few channel pairs of the release's architecture.
 from __future__ import annotations
 
 import argparse
-import os
-import sys
 
 import torch
 
-sys.path.insert(0, os.path.dirname(__file__))
-from common import closed_mesh, timeit  # noqa: E402
-
-from warpshape.nn import SpiralConv  # noqa: E402
-from warpshape.ops import spiral_gather, spiral_index  # noqa: E402
-from warpshape.spirals import build_spirals  # noqa: E402
+from warpshape.nn import SpiralConv
+from warpshape.ops import spiral_gather, spiral_index
+from warpshape.profile import closed_mesh, measure, synchronizer
+from warpshape.spirals import build_spirals
 
 
 def fwd_bwd(fn, x):
@@ -44,7 +40,7 @@ def main() -> None:
     p.add_argument("--device", default="cpu")
     args = p.parse_args()
     dev = torch.device(args.device)
-    sync = torch.cuda.synchronize if dev.type == "cuda" else None
+    sync = synchronizer(dev)
     verts, faces = closed_mesh(args.vertices)
     v = len(verts)
     print(f"# device {dev}, torch threads {torch.get_num_threads()}, B={args.batch}, V={v}")
@@ -74,7 +70,7 @@ def main() -> None:
             ]
             base = None
             for name, fn in rows:
-                t = timeit(fwd_bwd(fn, x), repeat=args.repeat, sync=sync)["median_ms"]
+                t = measure(fwd_bwd(fn, x), args.repeat, sync)["median_ms"]
                 if name.startswith("warp"):
                     base = t
                 print(f"{name:44s} {length:3d} {c:4d} {t:10.1f} {t / base:8.2f}x")
@@ -86,10 +82,10 @@ def main() -> None:
         x = torch.randn(args.batch, v, c_in, device=dev, requires_grad=True)
         for form in ("gather", "gather-sum"):
             conv = SpiralConv(c_in, c_out, spirals, form=form).to(dev)
-            t = timeit(fwd_bwd(conv, x), repeat=args.repeat, sync=sync)["median_ms"]
+            t = measure(fwd_bwd(conv, x), args.repeat, sync)["median_ms"]
             print(f"{'warp ' + form:44s} {f'{c_in}->{c_out}':>10s} {t:10.1f}")
         conv = SpiralConv(c_in, c_out, spirals, backend="torch").to(dev)
-        t = timeit(fwd_bwd(conv, x), repeat=args.repeat, sync=sync)["median_ms"]
+        t = measure(fwd_bwd(conv, x), args.repeat, sync)["median_ms"]
         print(f"{'torch index_select':44s} {f'{c_in}->{c_out}':>10s} {t:10.1f}")
 
 

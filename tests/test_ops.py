@@ -10,7 +10,7 @@ import torch
 
 from warpshape.hierarchy import build_hierarchy
 from warpshape.nn import Pool, SpiralConv
-from warpshape.ops import CSR, sparse_matmul, spiral_gather, spiral_index
+from warpshape.ops import CSR, sparse_matmul, spiral_gather
 from warpshape.spirals import build_spirals
 
 

@@ -30,7 +30,6 @@ def test_cli_tiny_run_writes_records(tmp_path):
         assert isinstance(r["op"], str) and isinstance(r["backend"], str) and r["device"] == "cpu"
         assert isinstance(r["shape"], dict) and r["shape"]["B"] == 2
         assert 0 <= r["p10_ms"] <= r["median_ms"] <= r["p90_ms"]
-    ops = {r["op"] for r in records}
     for op in ("spiral gather fwd", "spiral gather bwd", "pool D (down)", "pool U (up)", "edge covariance",
                "svd rotations", "rhs assembly", "cg iteration", "arap step (1 iteration)"):
         assert {"warp", "torch", "numpy"} <= {r["backend"] for r in records if r["op"] == op}, op

@@ -70,8 +70,7 @@ def closed_mesh(num_vertices: int = 6890, seed: int = 0) -> tuple[np.ndarray, np
 
     An icosphere a little finer than needed, bumped and jittered so valences and edge lengths vary as on
     a registered body template, then simplified by quadric collapses (``fast_simplification``) to
-    ``F = 2V - 4`` faces. About 20 ms at 6,890 vertices (``benchmarks/common.py`` replays warpshape's own
-    collapses instead, which takes seconds).
+    ``F = 2V - 4`` faces. About 20 ms at 6,890 vertices. The benchmarks use it too.
 
     Returns:
         vertices ``(V, 3)`` float64, about 1 unit across; faces ``(2V - 4, 3)`` int64.
@@ -95,24 +94,25 @@ def closed_mesh(num_vertices: int = 6890, seed: int = 0) -> tuple[np.ndarray, np
     return vs.astype(np.float64), fs.astype(np.int64)
 
 
-def deformed_batch(vertices: np.ndarray, batch: int, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
-    """Rest meshes and ARAP guesses: ``(B, V, 3)`` float32 each.
+def deformed_batch(vertices: np.ndarray, batch: int, seed: int = 0,
+                   dtype: torch.dtype = torch.float32) -> tuple[torch.Tensor, torch.Tensor]:
+    """Rest meshes and ARAP guesses: ``(B, V, 3)`` of ``dtype`` each.
 
     The rest is the mesh itself; each guess is it bent and twisted by a random amount along its height,
     plus noise of 0.5 % of its size: a proxy that is close to, but not, a rigid motion of the rest.
     """
     g = torch.Generator().manual_seed(seed)
-    x = torch.as_tensor(vertices, dtype=torch.float32).expand(batch, -1, -1).contiguous()
+    x = torch.as_tensor(vertices, dtype=dtype).expand(batch, -1, -1).contiguous()
     h = (x[..., 2] - x[..., 2].min()) / (x[..., 2].max() - x[..., 2].min())  # 0..1 along z
-    twist = 1.5 * (torch.rand(batch, 1, generator=g) - 0.5) * h
-    bend = 0.8 * (torch.rand(batch, 1, generator=g) - 0.5) * h
+    twist = 1.5 * (torch.rand(batch, 1, generator=g, dtype=dtype) - 0.5) * h
+    bend = 0.8 * (torch.rand(batch, 1, generator=g, dtype=dtype) - 0.5) * h
     y = x.clone()
     c, s = torch.cos(twist), torch.sin(twist)
     y[..., 0], y[..., 1] = c * x[..., 0] - s * x[..., 1], s * x[..., 0] + c * x[..., 1]
     c, s = torch.cos(bend), torch.sin(bend)
     y0, y2 = y[..., 0].clone(), y[..., 2].clone()
     y[..., 0], y[..., 2] = c * y0 + s * y2, -s * y0 + c * y2
-    y += 0.005 * torch.randn(y.shape, generator=g)
+    y += 0.005 * torch.randn(y.shape, generator=g, dtype=dtype)
     return x, y
 
 
