@@ -80,6 +80,8 @@ class SpiralConv(nn.Module):
         self.form = form
         self.layer = nn.Linear(in_channels * self.seq_length, out_channels)
         self.register_buffer("spirals", s)
+        # The kernels read int32; converting once here keeps the cast out of every forward pass.
+        self.register_buffer("spirals_int32", s.to(torch.int32), persistent=False)
         index = spiral_index(s)
         _register_csr(self, "inverse", index.inverse, persistent=False)
         _register_csr(self, "gather", index.gather, persistent=False)
@@ -96,7 +98,7 @@ class SpiralConv(nn.Module):
     def _index(self) -> SpiralIndex:
         v, length = self.num_vertices, self.seq_length
         return SpiralIndex(
-            self.spirals.to(torch.int32),
+            self.spirals_int32,
             _csr_buffer(self, "inverse", (v, v * length)),
             _csr_buffer(self, "gather", (v * length, v)),
         )
