@@ -12,6 +12,8 @@ from typing import Any
 
 import warp as wp
 
+from .sparse import _VECTORS
+
 
 @wp.kernel(enable_backward=False)
 def gather_spiral(
@@ -37,14 +39,14 @@ def gather_spiral(
             out[o + c] = out.dtype(0.0)
 
 
-for _dt in (wp.float32, wp.float64):
+for _feature in _VECTORS.values():  # scalars and vec2/vec4 of them (see kernels/sparse.py)
     wp.overload(
         gather_spiral,
         {
-            "x": wp.array(dtype=_dt),
+            "x": wp.array(dtype=_feature),
             "spirals": wp.array2d(dtype=wp.int32),
             "num_channels": int,
-            "out": wp.array(dtype=_dt),
+            "out": wp.array(dtype=_feature),
         },
     )
 
@@ -53,10 +55,11 @@ def gather(x: wp.array, spirals: wp.array, out: wp.array, batch: int, num_channe
     """Launch :func:`gather_spiral`.
 
     Args:
-        x: flat ``(B * V * C,)`` view of the contiguous input features.
+        x: flat ``(B * V * C / w,)`` view of the contiguous input features, elements of
+            :func:`warpshape.kernels.sparse.feature_dtype` of width ``w``.
         spirals: ``(V, L)`` int32, entries in ``[0, V]`` (``V`` gathers zeros).
-        out: flat ``(B * V * L * C,)`` view of the contiguous output, fully overwritten.
-        batch, num_channels: ``B`` and ``C``.
+        out: flat ``(B * V * L * C / w,)`` view of the contiguous output, fully overwritten.
+        batch, num_channels: ``B`` and ``C / w``.
         stream: Warp stream (the torch stream on CUDA) or ``None``.
     """
     wp.launch(

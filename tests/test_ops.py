@@ -28,23 +28,25 @@ def padded_spirals():
     return s, v
 
 
+@pytest.mark.parametrize("channels", [5, 6, 8])  # scalar, vec2 and vec4 views in the kernels
 @pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
-def test_gather_matches_index_select(spirals, dtype):
-    x = torch.randn(3, spirals.shape[0], 5, dtype=dtype)
+def test_gather_matches_index_select(spirals, dtype, channels):
+    x = torch.randn(3, spirals.shape[0], channels, dtype=dtype)
     a = spiral_gather(x, spirals)
     b = spiral_gather(x, spirals, backend="torch")
-    assert a.shape == (3, spirals.shape[0], 9 * 5) and a.dtype == dtype
+    assert a.shape == (3, spirals.shape[0], 9 * channels) and a.dtype == dtype
     # A gather copies values, so both backends agree bit for bit.
     assert torch.equal(a, b)
     # And the layout is out[b, v, l*C + c] = x[b, s[v, l], c].
-    torch.testing.assert_close(a.reshape(3, -1, 9, 5)[1, 17, 4], x[1, spirals[17, 4]], rtol=0, atol=0)
+    torch.testing.assert_close(a.reshape(3, -1, 9, channels)[1, 17, 4], x[1, spirals[17, 4]], rtol=0, atol=0)
 
 
+@pytest.mark.parametrize("channels", [3, 6, 4])
 @pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
-def test_gather_backward_matches_torch(spirals, dtype):
-    x1 = torch.randn(2, spirals.shape[0], 4, dtype=dtype, requires_grad=True)
+def test_gather_backward_matches_torch(spirals, dtype, channels):
+    x1 = torch.randn(2, spirals.shape[0], channels, dtype=dtype, requires_grad=True)
     x2 = x1.detach().clone().requires_grad_(True)
-    g = torch.randn(2, spirals.shape[0], 36, dtype=dtype)
+    g = torch.randn(2, spirals.shape[0], 9 * channels, dtype=dtype)
     spiral_gather(x1, spirals).backward(g)
     spiral_gather(x2, spirals, backend="torch").backward(g)
     tol = 1e-12 if dtype == torch.float64 else 1e-6
@@ -58,11 +60,12 @@ def test_gather_gradcheck(padded_spirals):
     assert torch.autograd.gradgradcheck(lambda t: spiral_gather(t, s) ** 2, (x,))
 
 
-def test_padding_gives_zeros_and_no_gradient(padded_spirals):
+@pytest.mark.parametrize("channels", [1, 2, 4])
+def test_padding_gives_zeros_and_no_gradient(padded_spirals, channels):
     s, v = padded_spirals
-    x = torch.randn(1, v, 2, dtype=torch.float64, requires_grad=True)
+    x = torch.randn(1, v, channels, dtype=torch.float64, requires_grad=True)
     y = spiral_gather(x, s)
-    out = y.reshape(1, v, 3, 2)
+    out = y.reshape(1, v, 3, channels)
     assert torch.all(out[0, 3, 1:] == 0) and torch.all(out[0, 1, 2] == 0)
     # The gradient of x[u] counts exactly how often u is read, padding never.
     y.sum().backward()
@@ -95,10 +98,11 @@ def _random_sparse(rows, cols, nnz_per_row, seed=0):
     return sp.csr_matrix((rng.standard_normal(len(r)), (r, c)), shape=(rows, cols))
 
 
+@pytest.mark.parametrize("channels", [5, 6, 8])
 @pytest.mark.parametrize("backend", ["warp", "torch"])
-def test_sparse_matmul_matches_scipy(backend):
+def test_sparse_matmul_matches_scipy(backend, channels):
     m = _random_sparse(40, 30, 3)
-    x = torch.randn(2, 30, 5, dtype=torch.float64)
+    x = torch.randn(2, 30, channels, dtype=torch.float64)
     y = sparse_matmul(x, CSR.from_scipy(m, torch.float64), backend=backend)
     expected = np.stack([m @ x[i].numpy() for i in range(2)])
     np.testing.assert_allclose(y.numpy(), expected, rtol=1e-12, atol=1e-12)

@@ -50,8 +50,8 @@ class SpiralConv(nn.Module):
     ``L*C_out`` instead of ``L*C_in`` numbers per vertex. ``"auto"`` takes the form that moves fewer
     (``gather-sum`` when ``C_out < C_in``), which is also the one that measured faster on every pair
     of the release's widths (``benchmarks/bench_spiral.py``, B = 32, V = 6890, L = 9, forward +
-    backward, 2-core CPU): 3->12 gather 63 ms vs gather-sum 335 ms; 12->24 373 vs 581; 32->16 625 vs
-    436; 16->3 302 vs 110.
+    backward, 2-core CPU): 3->12 gather 60 ms vs gather-sum 182 ms; 12->24 135 vs 339; 32->16 359 vs
+    240; 16->3 187 vs 84.
 
     Args:
         in_channels: ``C_in``.

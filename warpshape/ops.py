@@ -102,20 +102,31 @@ class CSR:
         return torch.sparse_coo_tensor(torch.stack([rows, cols]), vals, self.shape, check_invariants=False).coalesce()
 
 
+def _feature_view(t: torch.Tensor, width: int):
+    """Zero-copy flat Warp view of contiguous features as scalars or vec2/vec4 (``width``)."""
+    import warp as wp
+
+    from .kernels.sparse import feature_dtype
+
+    scalar = wp.float64 if t.dtype == torch.float64 else wp.float32
+    return _warp.to_warp(t.reshape(-1, width) if width > 1 else t.reshape(-1), dtype=feature_dtype(scalar, width))
+
+
 def _spmm_warp(a: CSR, x: torch.Tensor) -> torch.Tensor:
     from .kernels import sparse as ksparse
 
     x = x.contiguous()
     out = torch.empty((x.shape[0], a.shape[0], x.shape[2]), dtype=x.dtype, device=x.device)
+    width = ksparse.vector_width(x.shape[2])
     ksparse.spmm(
         _warp.to_warp(a.indptr),
         _warp.to_warp(a.indices),
         _warp.to_warp(a.values),
-        _warp.to_warp(x.view(-1)),
-        _warp.to_warp(out.view(-1)),
+        _feature_view(x, width),
+        _feature_view(out, width),
         batch=x.shape[0],
         num_cols=x.shape[1],
-        num_channels=x.shape[2],
+        num_channels=x.shape[2] // width,
         stream=_warp.stream_of(x),
     )
     return out
@@ -225,16 +236,18 @@ class _SpiralGather(torch.autograd.Function):
     @staticmethod
     def forward(ctx, x, index: SpiralIndex):
         from .kernels import spiral as kspiral
+        from .kernels.sparse import vector_width
 
         x = x.contiguous()
         b, v, c = x.shape
         out = torch.empty((b, v, index.length * c), dtype=x.dtype, device=x.device)
+        width = vector_width(c)
         kspiral.gather(
-            _warp.to_warp(x.view(-1)),
+            _feature_view(x, width),
             _warp.to_warp(index.spirals),
-            _warp.to_warp(out.view(-1)),
+            _feature_view(out, width),
             batch=b,
-            num_channels=c,
+            num_channels=c // width,
             stream=_warp.stream_of(x),
         )
         ctx.index = index
