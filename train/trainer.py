@@ -31,8 +31,8 @@ VARIANTS = ("full", "no-arap", "no-self-consistency", "supervised")
 
 # Schedules. "paper": the release (200 epochs, batch 64, AdamW 1e-3, cosine warm restarts every 50
 # epochs down to 1e-5, stepped every iteration). "quick": one cosine cycle sized to train the default
-# dataset on a 2-core CPU in about a quarter of an hour (about 41 s per epoch of 864 meshes at 2500
-# vertices there). Batch 8 rather than 16: on a 20 x 12 quadruped set, six epochs reached 158 mm of
+# dataset on a 2-core CPU in about ten minutes (about 30 s per epoch of 864 meshes at 2500 vertices
+# there). Batch 8 rather than 16: on a 20 x 12 quadruped set, six epochs reached 158 mm of
 # held-out pose-transfer error at batch 8 and 190 mm at batch 16, for about the same compute.
 PRESETS = {
     "quick": dict(epochs=20, batch_size=8, lr=1e-3, eta_min=1e-5, restart_epochs=None),
