@@ -244,3 +244,6 @@ def test_cli_topology_and_argument_errors(trained, tmp_path):
         assert "Traceback" not in r.stderr
     r = _run("eval_main", "--checkpoint", str(tmp_path / "missing.pt"))
     assert r.returncode == 2 and "no such checkpoint" in r.stderr
+    r = _run("eval_main")  # argparse's own errors are one line too
+    assert r.returncode == 2 and r.stderr.strip().splitlines() == [
+        "warpshape-eval: error: the following arguments are required: --checkpoint"]

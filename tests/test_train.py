@@ -213,6 +213,7 @@ def test_cli_bad_arguments(tmp_path):
         (["--dataset", "smal", "--batch-size", "100000", *tiny], "larger than the training set"),
         (["--dataset", "smal", "--epochs", "0", *tiny], "--epochs must be >= 1"),
         (["--dataset", "smal", *tiny, "--vertices", "300"], "too few to keep one closed surface"),
+        (["--dataset", "smal", "--bogus"], "unrecognized arguments: --bogus"),
     ]
     for args, message in cases:
         r = _cli(*args)

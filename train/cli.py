@@ -8,6 +8,8 @@ import os
 import sys
 from pathlib import Path
 
+from warpshape._cli import ArgumentParser
+
 from .trainer import PRESETS, VARIANTS
 
 DEFAULT_OUT = "runs"
@@ -16,7 +18,7 @@ DEFAULT_OUT = "runs"
 def build_parser() -> argparse.ArgumentParser:
     from warpshape.datasets import add_dataset_arguments
 
-    p = argparse.ArgumentParser(
+    p = ArgumentParser(
         prog="warpshape-train",
         description="Train the unsupervised shape/pose autoencoder (Zhou et al., ECCV 2020).",
         conflict_handler="resolve",  # the training --preset below also sets the dataset's size preset

@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from ._cli import ArgumentParser
 from .cache import atomic_write
 from .mesh import MESH_SUFFIXES, list_mesh_files, load_mesh, save_mesh
 
@@ -117,7 +118,7 @@ def retrieve(model, query: np.ndarray, gallery: np.ndarray, by: str, k: int) -> 
 # command-line tools
 # --------------------------------------------------------------------------------------------------
 def _parser(prog: str, description: str) -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog=prog, description=description)
+    p = ArgumentParser(prog=prog, description=description)
     p.add_argument("--checkpoint", required=True, help="checkpoint.pt written by warpshape-train (or its folder)")
     p.add_argument("--device", default="cpu", help="cpu (default), cuda, cuda:1 ...")
     return p

@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from ._cli import ArgumentParser
 from .cache import atomic_write
 
 PAPER_TABLE1_MM = {"full": 19.43, "no-arap": 20.27, "no-self-consistency": 23.83, "supervised": 15.44}
@@ -160,7 +161,7 @@ def build_parser() -> argparse.ArgumentParser:
     from .datasets import add_dataset_arguments
     from .train.trainer import PRESETS
 
-    p = argparse.ArgumentParser(prog="warpshape-experiment", description=__doc__.split("\n\n")[0],
+    p = ArgumentParser(prog="warpshape-experiment", description=__doc__.split("\n\n")[0],
                                 conflict_handler="resolve")
     p.add_argument("experiment", choices=("table1", "table2", "extrapolation"), help="which table to reproduce")
     add_dataset_arguments(p)

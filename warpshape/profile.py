@@ -58,6 +58,8 @@ import warnings
 import numpy as np
 import torch
 
+from ._cli import ArgumentParser
+
 ANCHOR_FRACTION = 0.05  # share of anchors per sample in the ARAP inputs (training draws 1-10 %)
 TIMING_KEYS = ("data", "forward", "arap", "backward", "optimizer")
 
@@ -620,14 +622,6 @@ def profile_train_step(rep: Report, vertices, faces, batch, repeat, device, sync
 # --------------------------------------------------------------------------------------------------
 # command line
 # --------------------------------------------------------------------------------------------------
-class _Parser(argparse.ArgumentParser):
-    """argparse that reports a bad argument in one line (and exits 2, as argparse does)."""
-
-    def error(self, message):
-        sys.stderr.write(f"{self.prog}: error: {message}\n")
-        raise SystemExit(2)
-
-
 def _positive(name: str, minimum: int = 1):
     def parse(text: str) -> int:
         try:
@@ -643,7 +637,7 @@ def _positive(name: str, minimum: int = 1):
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = _Parser(
+    p = ArgumentParser(
         prog="warpshape-profile",
         description="Time every Warp kernel family of warpshape against its torch and NumPy counterparts "
                     "(median ms, p10-p90 spread, ratio to Warp). Defaults run in about a minute on a 2-core "

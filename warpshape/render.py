@@ -34,6 +34,7 @@ from typing import NamedTuple, Sequence
 
 import numpy as np
 
+from ._cli import ArgumentParser
 from .mesh import check_faces, check_vertices
 
 __all__ = [
@@ -761,14 +762,8 @@ _EPILOG = """examples:
 """
 
 
-class _Parser(argparse.ArgumentParser):
-    def error(self, message):
-        # One line, not argparse's usage block: the message is what the user needs.
-        self.exit(2, f"{self.prog}: error: {message}\n")
-
-
 def build_parser() -> argparse.ArgumentParser:
-    p = _Parser(
+    p = ArgumentParser(
         prog="warpshape-render",
         description="Shaded PNG pictures of meshes (headless): a row of mesh files, a run's training "
                     "curves, or a pose-transfer grid from a trained checkpoint. Give exactly one of "
