@@ -62,19 +62,27 @@ def test_pose_transfer_error_identity_and_offset(test_set):
     assert np.abs(shifted).max() < 1e-3
 
 
-def test_pose_transfer_error_known_value(test_set):
+@pytest.mark.parametrize("plus", ["alternate", "three fifths"])
+def test_pose_transfer_error_known_value(test_set, plus):
+    v = test_set.num_vertices
+    # P vertices move by +5 mm along x, the other V - P by -5 mm: the mean displacement is 5 u mm with
+    # u = (2 P - V) / V. Centring subtracts it, leaving 5 (1 - u) on P vertices and 5 (1 + u) on the
+    # rest: a mean of 5 (1 - u^2) mm (alternating signs: u = 0 for even V, 1 / V for odd V).
+    p = (v + 1) // 2 if plus == "alternate" else (3 * v) // 5
+    positive = torch.arange(v) % 2 == 0 if plus == "alternate" else torch.arange(v) < p
+
     class Bumped(Oracle):
-        def transfer(self, xa, xb):  # ... but a per-vertex displacement of 5 mm along alternating signs is not
+        def transfer(self, xa, xb):  # ... but a per-vertex displacement is not removed by centring
             out = super().transfer(xa, xb)
-            sign = torch.where(torch.arange(out.shape[1]) % 2 == 0, 1.0, -1.0)[None, :, None]
+            sign = torch.where(positive, 1.0, -1.0)[None, :, None]
             return out + 0.005 * sign * torch.tensor([1.0, 0.0, 0.0])
 
     pairs = pose_transfer_pairs(test_set.subjects, 6, seed=1)
     err = pose_transfer_errors(Bumped(test_set), test_set, pairs)
-    v = test_set.num_vertices
-    # Centring moves every vertex by the mean displacement (0 for even V, 5/V mm otherwise).
-    expected = 5.0 if v % 2 == 0 else 5.0 * (1 - 1 / v ** 2) ** 0.5
-    np.testing.assert_allclose(err, expected, rtol=0.02)
+    u = (2 * p - v) / v
+    # float32 round-off leaves a relative error of about 1e-6 here; 5 sqrt(1 - u^2) would be 2 % off in
+    # the "three fifths" case (u = 0.2), 2000 times the tolerance.
+    np.testing.assert_allclose(err, 5.0 * (1 - u**2), rtol=1e-5)
 
 
 def test_pmd_by_hand():
@@ -247,3 +255,31 @@ def test_cli_topology_and_argument_errors(trained, tmp_path):
     r = _run("eval_main")  # argparse's own errors are one line too
     assert r.returncode == 2 and r.stderr.strip().splitlines() == [
         "warpshape-eval: error: the following arguments are required: --checkpoint"]
+
+
+def _nearest_other_dense(codes, exclude=None):
+    """The obvious version: every pairwise squared distance at once, ``(N, N, D)``."""
+    d = ((codes[:, None, :] - codes[None, :, :]) ** 2).sum(-1)
+    np.fill_diagonal(d, np.inf)
+    if exclude is not None:
+        d = np.where(exclude, np.inf, d)
+    return d.argmin(axis=1)
+
+
+@pytest.mark.parametrize("n, dim", [(1, 3), (2, 1), (37, 5), (300, 112)])
+def test_nearest_other_matches_the_dense_version(monkeypatch, n, dim):
+    from warpshape import evaluation
+
+    rng = np.random.default_rng(n)
+    codes = rng.standard_normal((n, dim))
+    codes[n // 2 :: 3] = codes[: len(codes[n // 2 :: 3])]  # exact duplicates: ties resolve alike
+    codes = np.round(codes, 1)  # and many equal distances
+    subjects = rng.integers(0, 4, n)
+    for chunk in (1, 7 * dim, evaluation.NEAREST_CHUNK_ELEMENTS):  # one row, several rows, all rows
+        monkeypatch.setattr(evaluation, "NEAREST_CHUNK_ELEMENTS", chunk)
+        for exclude in (None, subjects[:, None] == subjects[None, :]):
+            got = evaluation.nearest_other(codes, exclude)
+            assert got.dtype == np.int64 and got.shape == (n,)
+            np.testing.assert_array_equal(got, _nearest_other_dense(codes, exclude))
+    with pytest.raises(ValueError, match="exclude"):
+        evaluation.nearest_other(codes, np.zeros((n + 1, n + 1), dtype=bool))

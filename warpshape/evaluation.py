@@ -189,18 +189,40 @@ def pca_project(codes: np.ndarray, dims: int) -> np.ndarray:
     return x @ vt[:k].T
 
 
+NEAREST_CHUNK_ELEMENTS = 1 << 22  # float64 differences held at once by nearest_other (32 MiB)
+
+
 def nearest_other(codes: np.ndarray, exclude: np.ndarray | None = None) -> np.ndarray:
     """Index of each row's nearest other row (Euclidean); rows with ``exclude[i, j]`` True are skipped.
+
+    The squared distances are the plain sums of squared coordinate differences, so ties (equal codes)
+    resolve to the lowest index exactly as a dense ``(N, N, D)`` computation would; the rows are done
+    in chunks, so memory is ``O(N D)`` per chunk instead of ``O(N^2 D)`` (2.3 GB for the paper's SMAL
+    test split of 1600 meshes with 112-dimensional pose codes).
 
     Args:
         codes: ``(N, D)``.
         exclude: optional ``(N, N)`` boolean mask of forbidden neighbours (the diagonal always is).
+
+    Returns:
+        ``(N,)`` int64 indices.
     """
-    d = ((codes[:, None, :] - codes[None, :, :]) ** 2).sum(-1)
-    np.fill_diagonal(d, np.inf)
+    codes = np.asarray(codes, dtype=np.float64)
+    n, dim = codes.shape
     if exclude is not None:
-        d = np.where(exclude, np.inf, d)
-    return d.argmin(axis=1)
+        exclude = np.asarray(exclude, dtype=bool)
+        if exclude.shape != (n, n):
+            raise ValueError(f"exclude: expected shape ({n}, {n}), got {exclude.shape}")
+    rows = max(1, NEAREST_CHUNK_ELEMENTS // max(1, n * dim))
+    out = np.empty(n, dtype=np.int64)
+    for s in range(0, n, rows):
+        e = min(s + rows, n)
+        d = ((codes[s:e, None, :] - codes[None, :, :]) ** 2).sum(-1)  # (e - s, N)
+        d[np.arange(e - s), np.arange(s, e)] = np.inf
+        if exclude is not None:
+            d[exclude[s:e]] = np.inf
+        out[s:e] = d.argmin(axis=1)
+    return out
 
 
 def retrieval_errors(beta, theta, shape_params, pose_params, subjects=None, pca=None) -> dict:
@@ -249,7 +271,7 @@ PAPER_RETRIEVAL = {"by_beta": {"E_beta": 0.14, "E_theta": 0.94}, "by_theta": {"E
 
 
 def evaluate(model, dataset, num_pairs: int = 256, seed: int = 0, device=None) -> dict:
-    """Every metric of the paper that ``dataset`` allows (see ``shared/reference/method.md``).
+    """Every metric of the paper that ``dataset`` allows (see ``docs/method.md``).
 
     Returns a JSON-able dict with ``reconstruction_mm`` and, for parametric data, ``pose_transfer_mm``
     (mean, median, p90 over ``num_pairs`` pairs of different subjects, both directions), ``pmd`` and
