@@ -5,7 +5,8 @@ The model, in the order a mesh is made:
 1. **Skeleton.** 31 joints (:data:`JOINTS`): root (pelvis), three spine joints, two neck joints, head,
    jaw, two ears, five tail joints and four legs of four joints each; plus end sites (nose, jaw tip, ear
    tips, tail tip, toes) that shape the surface but carry no pose. Rest pose: standing, legs straight
-   down. Frame: ``+x`` forward, ``+y`` up, ``+z`` to the animal's left; metres.
+   down. Frame (right-handed): ``+x`` forward, ``+y`` up, ``+z`` to the animal's right; metres. Joints
+   and sites ending in ``_l`` / ``_r`` are on the animal's left (``z < 0``) / right (``z > 0``).
 2. **Template surface.** Every bone (parent joint -> joint, joint -> site) is a tapered capsule; the
    surface is the zero set of their smooth union (polynomial smooth-min), polygonised once by marching
    tetrahedra on a regular grid (a closed, manifold, single-component surface by construction) and
@@ -20,7 +21,7 @@ The model, in the order a mesh is made:
 5. **Families** (:data:`FAMILIES`): cat, dog, horse, cow and hippo-like means of ``beta`` with a spread.
 6. **Pose** (``theta``, ``(J, 3)`` axis-angle per joint in the joint's rest frame, which is the world
    frame). Joint limits :func:`joint_limits`; sampled as 3D-CODED did for SMAL (root 0, other angles
-   ``0.2 N(0, 1)``), then clipped to the limits. Posed by linear blend skinning.
+   ``0.2 N(0, 1)``), then clipped to the limits. Posed by linear blend skinning (:mod:`.lbs`).
 
 Everything is vectorised over meshes with NumPy in float64 and returned as float32.
 """
@@ -30,6 +31,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+
+from .lbs import linear_blend_skinning, rodrigues
 
 # --------------------------------------------------------------------------------------------------
 # shape parameters and families
@@ -115,27 +118,27 @@ JOINTS = (
     ("neck2", "neck1", (0.64, 0.72, 0.0), 0.07, ("neck_length",), ("neck_girth",)),
     ("head", "neck2", (0.70, 0.80, 0.0), 0.075, ("neck_length",), ("head_size",)),
     ("jaw", "head", (0.73, 0.76, 0.0), 0.05, ("head_size",), ("head_size",)),
-    ("ear_l", "head", (0.68, 0.86, 0.045), 0.022, ("head_size",), ("head_size", "ear_size")),
-    ("ear_r", "head", (0.68, 0.86, -0.045), 0.022, ("head_size",), ("head_size", "ear_size")),
+    ("ear_r", "head", (0.68, 0.86, 0.045), 0.022, ("head_size",), ("head_size", "ear_size")),
+    ("ear_l", "head", (0.68, 0.86, -0.045), 0.022, ("head_size",), ("head_size", "ear_size")),
     ("tail1", "root", (-0.10, 0.57, 0.0), 0.045, _BODY, ("tail_girth",)),
     ("tail2", "tail1", (-0.19, 0.55, 0.0), 0.038, ("tail_length",), ("tail_girth",)),
     ("tail3", "tail2", (-0.28, 0.51, 0.0), 0.032, ("tail_length",), ("tail_girth",)),
     ("tail4", "tail3", (-0.36, 0.46, 0.0), 0.027, ("tail_length",), ("tail_girth",)),
     ("tail5", "tail4", (-0.43, 0.41, 0.0), 0.022, ("tail_length",), ("tail_girth",)),
-    *_leg("l", 0.085, True),
-    *_leg("r", -0.085, True),
-    *_leg("l", 0.085, False),
-    *_leg("r", -0.085, False),
+    *_leg("r", 0.085, True),
+    *_leg("l", -0.085, True),
+    *_leg("r", 0.085, False),
+    *_leg("l", -0.085, False),
 )
 # End sites: (joint that carries them, rest position, radius, length parameters, girth parameters).
 SITES = (
     ("head", (0.93, 0.77, 0.0), 0.035, ("head_size", "snout_length"), ("head_size",)),
     ("jaw", (0.89, 0.72, 0.0), 0.026, ("head_size", "snout_length"), ("head_size",)),
-    ("ear_l", (0.66, 0.96, 0.07), 0.014, ("head_size", "ear_size"), ("head_size", "ear_size")),
-    ("ear_r", (0.66, 0.96, -0.07), 0.014, ("head_size", "ear_size"), ("head_size", "ear_size")),
+    ("ear_r", (0.66, 0.96, 0.07), 0.014, ("head_size", "ear_size"), ("head_size", "ear_size")),
+    ("ear_l", (0.66, 0.96, -0.07), 0.014, ("head_size", "ear_size"), ("head_size", "ear_size")),
     ("tail5", (-0.50, 0.37, 0.0), 0.017, ("tail_length",), ("tail_girth",)),
-    *[(f"f_paw_{s}", (0.53, 0.02, z), 0.03, ("front_leg_length",), ("leg_girth",)) for s, z in (("l", 0.085), ("r", -0.085))],
-    *[(f"h_foot_{s}", (0.03, 0.02, z), 0.03, ("hind_leg_length",), ("leg_girth",)) for s, z in (("l", 0.085), ("r", -0.085))],
+    *[(f"f_paw_{s}", (0.53, 0.02, z), 0.03, ("front_leg_length",), ("leg_girth",)) for s, z in (("r", 0.085), ("l", -0.085))],
+    *[(f"h_foot_{s}", (0.03, 0.02, z), 0.03, ("hind_leg_length",), ("leg_girth",)) for s, z in (("r", 0.085), ("l", -0.085))],
 )
 JOINT_NAMES = tuple(j[0] for j in JOINTS)
 NUM_JOINTS = len(JOINTS)
@@ -156,7 +159,8 @@ def joint_limits() -> tuple[np.ndarray, np.ndarray]:
     """Per-joint axis-angle limits ``(lo, hi)``, each ``(J, 3)`` float64 radians.
 
     Components are about the rest frame's axes: x (forward: roll / twist of the spine, abduction of
-    the legs), y (up: side-to-side yaw), z (left: flexion in the sagittal plane). The root is free.
+    the legs), y (up: side-to-side yaw), z (to the animal's right: flexion in the sagittal plane). The root
+    is free.
     """
     lim = {
         "root": (np.pi, np.pi, np.pi),
@@ -499,17 +503,6 @@ def skinning_weights(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
 # --------------------------------------------------------------------------------------------------
 # the model
 # --------------------------------------------------------------------------------------------------
-def _rodrigues(aa: np.ndarray) -> np.ndarray:
-    """Axis-angle ``(..., 3)`` -> rotation matrices ``(..., 3, 3)`` (float64)."""
-    angle = np.linalg.norm(aa, axis=-1, keepdims=True)
-    axis = aa / np.maximum(angle, 1e-12)
-    x, y, z = axis[..., 0], axis[..., 1], axis[..., 2]
-    zero = np.zeros_like(x)
-    K = np.stack([zero, -z, y, z, zero, -x, -y, x, zero], axis=-1).reshape(aa.shape[:-1] + (3, 3))
-    s, c = np.sin(angle)[..., None], np.cos(angle)[..., None]
-    return np.eye(3) + s * K + (1.0 - c) * (K @ K)
-
-
 class Quadruped:
     """The parametric quadruped: ``(beta, theta) -> vertices``.
 
@@ -579,7 +572,7 @@ class Quadruped:
         return joints, verts
 
     def pose(self, joints: np.ndarray, rest: np.ndarray, theta: np.ndarray) -> np.ndarray:
-        """Linear blend skinning.
+        """Linear blend skinning (:func:`~warpshape.datasets.lbs.linear_blend_skinning`).
 
         Args:
             joints: ``(M, J, 3)`` rest joints; rest: ``(M, V, 3)`` rest vertices; theta: ``(M, J, 3)``
@@ -587,18 +580,8 @@ class Quadruped:
         Returns:
             ``(M, V, 3)`` float64 posed vertices (not centred).
         """
-        R = _rodrigues(np.asarray(theta, dtype=np.float64).reshape(len(joints), NUM_JOINTS, 3))  # (M, J, 3, 3)
-        G_R = np.empty_like(R)
-        G_t = np.empty_like(joints)
-        G_R[:, 0], G_t[:, 0] = R[:, 0], joints[:, 0]
-        for j in range(1, NUM_JOINTS):
-            p = PARENTS[j]
-            G_R[:, j] = G_R[:, p] @ R[:, j]
-            G_t[:, j] = G_t[:, p] + np.einsum("mab,mb->ma", G_R[:, p], joints[:, j] - joints[:, p])
-        # skinning transform A_j(x) = G_R_j (x - J_j) + G_t_j
-        A = np.concatenate([G_R, (G_t - np.einsum("mjab,mjb->mja", G_R, joints))[..., None]], axis=-1)  # (M, J, 3, 4)
-        T = np.einsum("vj,mjab->mvab", self.weights, A)  # (M, V, 3, 4)
-        return np.einsum("mvab,mvb->mva", T[..., :3], rest) + T[..., 3]
+        R = rodrigues(np.asarray(theta, dtype=np.float64).reshape(len(joints), NUM_JOINTS, 3))  # (M, J, 3, 3)
+        return linear_blend_skinning(rest, joints, R, PARENTS, self.weights)
 
     def generate(self, beta, theta) -> np.ndarray:
         """Meshes for shapes ``beta (M, B)`` and poses ``theta (M, J*3)`` or ``(M, J, 3)``.

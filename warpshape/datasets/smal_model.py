@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .quadruped import _rodrigues
+from .lbs import linear_blend_skinning, rodrigues
 
 ENV_MODEL = "WARPSHAPE_SMAL_MODEL"
 MODEL_FILE = "smal_CVPR2017.pkl"
@@ -174,23 +174,13 @@ class SMALModel:
         axis-angle (radians). Returns ``(M, V, 3)`` float32, centred per mesh (SMAL's units)."""
         betas = np.asarray(betas, dtype=np.float64)
         m = len(betas)
-        R = _rodrigues(np.asarray(pose, dtype=np.float64).reshape(m, self.num_joints, 3))  # (M, J, 3, 3)
+        R = rodrigues(np.asarray(pose, dtype=np.float64).reshape(m, self.num_joints, 3))  # (M, J, 3, 3)
         v = self.v_template + np.einsum("vkb,mb->mvk", self.shapedirs[:, :, : betas.shape[1]], betas)
         joints = np.einsum("jv,mvk->mjk", self.J_regressor, v)
         if self.posedirs is not None:
             feature = (R[:, 1:] - np.eye(3)).reshape(m, -1)
             v = v + np.einsum("vkp,mp->mvk", self.posedirs, feature)
-        G_R = np.empty_like(R)
-        G_t = np.empty_like(joints)
-        G_R[:, 0], G_t[:, 0] = R[:, 0], joints[:, 0]
-        for j in range(1, self.num_joints):
-            p = self.parents[j]
-            G_R[:, j] = G_R[:, p] @ R[:, j]
-            G_t[:, j] = G_t[:, p] + np.einsum("mab,mb->ma", G_R[:, p], joints[:, j] - joints[:, p])
-        A_t = G_t - np.einsum("mjab,mjb->mja", G_R, joints)
-        T_R = np.einsum("vj,mjab->mvab", self.weights, G_R)
-        T_t = np.einsum("vj,mja->mva", self.weights, A_t)
-        out = np.einsum("mvab,mvb->mva", T_R, v) + T_t
+        out = linear_blend_skinning(v, joints, R, self.parents, self.weights)
         out -= out.mean(axis=1, keepdims=True)
         return out.astype(np.float32)
 
