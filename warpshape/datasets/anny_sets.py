@@ -30,8 +30,8 @@ from __future__ import annotations
 import warnings
 
 import numpy as np
+from tqdm.auto import tqdm
 
-from ..progress import Progress
 from .base import DEFAULT_TEST_FRACTION, MeshDataset, cached_arrays, centre, split_dataset
 
 ANNY_VERSION = 1  # bump when the recipes below change
@@ -213,7 +213,7 @@ def _load(kind: str, split: str, num_shapes, num_poses, topology, seed, test_fra
     import anny
 
     def build():
-        with Progress(1, desc=f"{kind}: building the anny model (first time: minutes)", quiet=quiet) as bar:
+        with tqdm(total=1, desc=f"{kind}: building the anny model (first time: minutes)", disable=quiet) as bar:
             model = gen.model
             bar.update()
         labels = list(model.phenotype_labels)
@@ -240,7 +240,7 @@ def _load(kind: str, split: str, num_shapes, num_poses, topology, seed, test_fra
         shape_params = np.repeat(phen, per_subject, axis=0)
         pose_params = pose.astype(np.float32)
         verts = np.empty((len(pose_params), model.template_vertices.shape[0], 3), dtype=np.float32)
-        with Progress(len(pose_params), desc=f"{kind}: posing", quiet=quiet) as bar:
+        with tqdm(total=len(pose_params), desc=f"{kind}: posing", disable=quiet) as bar:
             for s in range(0, len(pose_params), CHUNK):
                 verts[s : s + CHUNK] = gen(shape_params[s : s + CHUNK], pose_params[s : s + CHUNK])
                 bar.update(len(verts[s : s + CHUNK]))

@@ -16,10 +16,11 @@ import os
 from pathlib import Path
 
 import numpy as np
+from tqdm.auto import tqdm
 
-from ..progress import Progress
 from .base import DEFAULT_TEST_FRACTION, MeshDataset, cached_arrays, split_dataset
 from .quadruped import SHAPE_PARAMS, Quadruped
+from .smal_model import ENV_MODEL
 
 QUADRUPED_VERSION = 1  # bump when the quadruped model changes, so old caches are not reused
 PRESETS = {
@@ -35,9 +36,10 @@ CHUNK = 64  # meshes generated per step (bounds the temporaries to ~100 MB)
 
 def _chunked(generate, shape_params, pose_params, desc=None, quiet=None) -> np.ndarray:
     """Run ``generate`` over chunks of rows; returns ``(M, V, 3)`` float32 (filled in place, so the
-    paper-sized set needs its 0.75 GB once, not twice)."""
+    paper-sized set needs its 0.75 GB once, not twice). A progress bar (``tqdm``) shows under ``desc``
+    unless ``desc`` is None or ``quiet`` is True; ``quiet=None``: only on a terminal or in a notebook."""
     out = None
-    with Progress(len(shape_params), desc=desc or "", quiet=True if desc is None else quiet) as bar:
+    with tqdm(total=len(shape_params), desc=desc, disable=True if desc is None else quiet) as bar:
         for s in range(0, len(shape_params), CHUNK):
             chunk = generate(shape_params[s : s + CHUNK], pose_params[s : s + CHUNK])
             if out is None:
@@ -74,10 +76,11 @@ def load_smal(
         seed: seeds shapes, poses and the split.
         pose_std: std of the non-root axis-angle components (radians).
         test_fraction: share of subjects held out for ``"test"``.
-        smal_model: path to ``smal_CVPR2017.pkl``; default ``$WARPSHAPE_SMAL_MODEL``; unset = quadruped.
+        smal_model: path to ``smal_CVPR2017.pkl``; default ``$WARPSHAPE_SMAL_MODEL`` (:data:`.smal_model.ENV_MODEL`);
+            unset = quadruped.
         smal_data: path to ``smal_CVPR2017_data.pkl``; default: beside the model file, if there.
         cache: read and write the on-disk cache.
-        quiet: progress bar: ``None`` = only on a terminal.
+        quiet: progress bars: ``None`` = only on a terminal (or in a notebook), ``True`` never, ``False`` always.
     """
     preset = DEFAULT_PRESET if preset is None else preset
     if preset not in PRESETS:
@@ -88,7 +91,7 @@ def load_smal(
             p[k] = int(v)
     if p["num_shapes"] < 2 or p["num_poses"] < 2:
         raise ValueError(f"smal: need at least 2 shapes and 2 poses, got {p['num_shapes']} x {p['num_poses']}")
-    smal_model = smal_model if smal_model is not None else os.environ.get("WARPSHAPE_SMAL_MODEL") or None
+    smal_model = smal_model if smal_model is not None else os.environ.get(ENV_MODEL) or None
     if smal_model is not None:
         ds = _real_smal(p["num_shapes"], p["num_poses"], seed, pose_std, Path(smal_model), smal_data, cache, quiet)
     else:
@@ -103,7 +106,7 @@ def _quadruped(num_shapes, num_poses, vertices, seed, pose_std, cache, quiet) ->
     from .quadruped import FAMILIES
 
     def build():
-        with Progress(1, desc="smal-quadruped: template", quiet=quiet) as bar:
+        with tqdm(total=1, desc="smal-quadruped: template", disable=quiet) as bar:
             model = Quadruped(vertices)
             bar.update()
         # separate streams, so that changing the number of poses keeps the shapes and vice versa
@@ -155,7 +158,6 @@ def _real_smal(num_shapes, num_poses, seed, pose_std, model_path, data_path, cac
 
     def build():
         rng = np.random.default_rng([seed, 1])
-        family = np.arange(num_shapes) % len(SMAL_FAMILIES)
         if data_path is not None:
             means, cov = load_family_clusters(data_path)
             family = np.arange(num_shapes) % len(means)

@@ -20,9 +20,9 @@ import warnings
 from pathlib import Path
 
 import numpy as np
+from tqdm.auto import tqdm
 
 from ..mesh import check_faces, list_mesh_files, load_mesh
-from ..progress import Progress
 from .base import DEFAULT_TEST_FRACTION, MeshDataset, cached_arrays, centre, split_dataset
 
 FOLDER_VERSION = 1
@@ -64,7 +64,7 @@ def load_folder(root, split: str = "train", *, scale: float = 1.0, seed: int = 0
     def build():
         v0, f0 = load_mesh(files[0])
         verts = np.empty((len(files),) + v0.shape, dtype=np.float32)
-        with Progress(len(files), desc=f"{root.name}: reading meshes", quiet=quiet) as bar:
+        with tqdm(total=len(files), desc=f"{root.name}: reading meshes", disable=quiet) as bar:
             for i, path in enumerate(files):
                 v, f = (v0, f0) if i == 0 else load_mesh(path)
                 if v.shape != v0.shape:
