@@ -8,6 +8,7 @@ import sys
 
 import numpy as np
 import pytest
+import torch
 
 matplotlib = pytest.importorskip("matplotlib")
 trimesh = pytest.importorskip("trimesh")
@@ -200,17 +201,120 @@ def test_scale_each_fills_panels(tmp_path, ball):
         render.mesh_row([(v, f)], tmp_path / "x.png", scale="big")
 
 
-def test_cli_pose_transfer_grid_from_a_checkpoint(tmp_path):
+TINY = dict(num_shapes=6, num_poses=4, vertices=500, test_fraction=0.34)
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    """A one-epoch run on a tiny quadruped set; the grid its trainer drew at the end is kept."""
+    from warpshape.render import model_grid
     from warpshape.train.cli import main as train
 
-    run = tmp_path / "run"
-    assert train(["--dataset", "smal", "--num-shapes", "6", "--num-poses", "4", "--vertices", "500",
-                  "--test-fraction", "0.34", "--batch-size", "8", "--epochs", "1", "--quiet",
-                  "--shape-dim", "4", "--pose-dim", "8", "--out", str(run)]) == 0
+    out = tmp_path_factory.mktemp("run")
+    drawn = []
+
+    def keep(*args, **kwargs):
+        drawn.append((args, kwargs))
+        return original(*args, **kwargs)
+
+    original = model_grid.pose_transfer_grid
+    with pytest.MonkeyPatch.context() as m:
+        m.setattr(model_grid, "pose_transfer_grid", keep)
+        assert train(["--dataset", "smal", "--num-shapes", "6", "--num-poses", "4", "--vertices", "500",
+                      "--test-fraction", "0.34", "--batch-size", "8", "--epochs", "1", "--quiet",
+                      "--shape-dim", "4", "--pose-dim", "8", "--out", str(out)]) == 0
+    assert (out / "curves.png").is_file() and (out / "pose_transfer.png").is_file()
+    return out, drawn
+
+
+def _cell_errors(args, kwargs):
+    """Per-cell mean error (mm) of what a call of ``pose_transfer_grid`` was given."""
+    results, truth = np.asarray(args[2]), np.asarray(kwargs["ground_truth"])
+    return 1000.0 * np.linalg.norm(results - truth, axis=-1).mean(-1)
+
+
+def _eval_errors(checkpoint, rows, cols):
+    """``warpshape-eval``'s pose-transfer errors (mm) for the test-split pairs (rows x cols)."""
+    from warpshape.datasets import load
+    from warpshape.evaluation import pose_transfer_errors
+    from warpshape.model import load_model
+
+    ds = load("smal", split="test", quiet=True, **TINY)
+    pairs = np.array([(r, c) for r in rows for c in cols])
+    return pose_transfer_errors(load_model(checkpoint), ds, pairs).reshape(len(rows), len(cols))
+
+
+def test_cli_pose_transfer_grid_from_a_checkpoint(tmp_path, run):
     out = tmp_path / "grid.png"
-    r = _cli("--checkpoint", run, "--grid", "2", "-o", out)
+    r = _cli("--checkpoint", run[0], "--grid", "2", "-o", out)
     assert r.returncode == 0, r.stderr
     img = _image(out)
     _not_blank(img)
     # 3 x 3 panels (margins included) and a colour bar: the true meshes exist for this dataset.
     assert img.shape[0] > 3 * render.PANEL_INCHES * render.DPI * 0.9
+
+
+def test_grid_captions_are_the_errors_warpshape_eval_reports(tmp_path, run, monkeypatch, capsys):
+    """Both grids (the trainer's and ``warpshape-render --checkpoint``'s) compare centred predictions
+    with centred truth: every cell's error is ``pose_transfer_errors`` of its pair."""
+    from warpshape.datasets import load
+    from warpshape.render import model_grid
+
+    folder, drawn = run
+    test = load("smal", split="test", quiet=True, **TINY)
+    rows, cols = render.grid_indices(test, 4)
+    assert len(drawn) == 1  # the trainer's grid, on the held-out split
+    np.testing.assert_allclose(_cell_errors(*drawn[0]), _eval_errors(folder / "checkpoint.pt", rows, cols),
+                               rtol=1e-6)
+
+    seen = []
+    monkeypatch.setattr(model_grid, "pose_transfer_grid", lambda *a, **k: seen.append((a, k)) or tmp_path / "g.png")
+    # three shape rows: two test subjects, one topped up from the training split
+    assert render.main(["--checkpoint", str(folder), "--grid", "3", "-o", str(tmp_path / "g.png")]) == 0
+    assert "1 shape row(s) come from the train split" in capsys.readouterr().err
+    (args, kwargs), = seen
+    rows, cols = render.grid_indices(test, 3)
+    assert len(rows) == 2 and kwargs["shape_titles"][2].endswith("(train)")
+    errors = _cell_errors(args, kwargs)
+    np.testing.assert_allclose(errors[:2], _eval_errors(folder / "checkpoint.pt", rows, cols), rtol=1e-6)
+    truth = np.asarray(kwargs["ground_truth"])
+    assert np.abs(truth.mean(axis=-2)).max() < 1e-6 and np.abs(np.asarray(args[2]).mean(axis=-2)).max() < 1e-6
+
+
+class _Oracle(torch.nn.Module):
+    """Answers with the generator's truth for the nearest stored meshes, moved by a rigid offset."""
+
+    def __init__(self, ds, offset):
+        super().__init__()
+        self.ds, self.w = ds, torch.nn.Parameter(torch.zeros(1))
+        self.offset = torch.tensor(offset, dtype=torch.float32)
+
+    def _index(self, x):
+        return torch.cdist(x.reshape(len(x), -1), torch.as_tensor(self.ds.vertices).reshape(len(self.ds), -1)).argmin(1)
+
+    def transfer(self, xa, xb):
+        a, b = self._index(xa).numpy(), self._index(xb).numpy()
+        return torch.as_tensor(self.ds.generate(self.ds.shape_params[a], self.ds.pose_params[b])) + self.offset
+
+
+def test_transfer_cells_centre_predictions_as_the_truth():
+    from warpshape.datasets import load
+
+    test = load("smal", split="test", quiet=True, **TINY)
+    rows, cols = render.grid_indices(test, 4)
+    oracle = _Oracle(test, (1.0, -0.5, 0.25))  # an un-centred but otherwise perfect model
+    oracle.train()
+    cells = render.transfer_cells(oracle, [(test, i) for i in rows], test, cols, batch_size=3)
+    assert oracle.training  # its mode is restored
+    assert cells.results.shape == cells.truth.shape == (len(rows), len(cols), test.num_vertices, 3)
+    np.testing.assert_array_equal(cells.shapes, test.vertices[rows])
+    np.testing.assert_array_equal(cells.poses, test.vertices[cols])
+    # centred both, a rigid offset is no error (un-centred, it would be 1146 mm everywhere)
+    assert 1000 * np.linalg.norm(cells.results - cells.truth, axis=-1).max() < 1e-3
+    assert render.transfer_cells(oracle, [(test, rows[0])], test, cols, truth=False).truth is None
+    plain = test.subset(np.arange(len(test)))
+    plain.generator = None
+    assert render.transfer_cells(oracle, [(test, rows[0])], plain, cols).truth is None
+    assert rows == sorted(rows) and cols[0] == 0 and cols[-1] == len(test) - 1
+    with pytest.raises(ValueError, match="at least one"):
+        render.transfer_cells(oracle, [], test, cols)

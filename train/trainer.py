@@ -296,12 +296,11 @@ class Trainer:
             self.draw()
         return self.history
 
-    @torch.no_grad()
     def draw(self, size: int = 4) -> list[Path]:
         """Write ``curves.png`` (from ``metrics.jsonl``) and ``pose_transfer.png``: up to ``size`` held-out
         subjects (rows) in up to ``size`` held-out poses (columns), coloured by the error against the
-        generator's truth where the data has one."""
-        from warpshape.render import pose_transfer_grid, training_curves
+        generator's truth where the data has one (both centred, as ``warpshape-eval`` measures)."""
+        from warpshape.render import grid_indices, model_pose_transfer_grid, training_curves
 
         written = []
         if (self.out_dir / "metrics.jsonl").is_file():
@@ -309,24 +308,12 @@ class Trainer:
         ds = self.val_set if self.val_set is not None and self.val_set.num_subjects >= 2 else None
         if ds is None:
             return written
-        _, first = np.unique(ds.subjects, return_index=True)
-        rows = np.sort(first)[:size]
-        cols = np.unique(np.linspace(0, len(ds) - 1, size).round().astype(int))
-        self.model.eval()
-        shapes = torch.as_tensor(ds.vertices[rows], device=self.device)
-        poses = torch.as_tensor(ds.vertices[cols], device=self.device)
-        r, c = len(rows), len(cols)
-        out = self.model.transfer(shapes.repeat_interleave(c, 0), poses.repeat(r, 1, 1))
-        results = (out - out.mean(dim=1, keepdim=True)).cpu().numpy().reshape(r, c, -1, 3)
-        truth = None
-        if ds.parametric:
-            truth = ds.generate(np.repeat(ds.shape_params[rows], c, 0), np.tile(ds.pose_params[cols], (r, 1)))
-            truth = truth.reshape(r, c, -1, 3)
-        written.append(pose_transfer_grid(
-            ds.vertices[rows], ds.vertices[cols], results, ds.faces, self.out_dir / "pose_transfer.png",
-            shape_titles=[f"subject {int(s)}" for s in ds.subjects[rows]],
-            pose_titles=[f"mesh {int(i)} (subject {int(ds.subjects[i])})" for i in cols],
-            title=f"pose transfer on held-out subjects after {self.epoch} epochs", ground_truth=truth))
+        rows, cols = grid_indices(ds, size)
+        written.append(model_pose_transfer_grid(
+            self.model, self.out_dir / "pose_transfer.png", [(ds, i) for i in rows], ds, cols, device=self.device,
+            shape_titles=[f"subject {int(ds.subjects[i])}" for i in rows],
+            pose_titles=[f"mesh {i} (subject {int(ds.subjects[i])})" for i in cols],
+            title=f"pose transfer on held-out subjects after {self.epoch} epochs"))
         return written
 
     # ------------------------------------------------------------------------------------------

@@ -1,0 +1,146 @@
+"""The ``warpshape-render`` command: a row of mesh files, a run's training curves, or a trained
+checkpoint's pose-transfer grid on its own dataset."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from .._cli import ArgumentParser
+from .camera import VIEWS, View, resolve_view
+from .curves import training_curves
+from .figures import mesh_row
+from .model_grid import grid_indices, model_pose_transfer_grid
+
+_EPILOG = """examples:
+  warpshape-render a.obj b.ply c.off -o row.png
+  warpshape-render --curves runs/smal/metrics.jsonl -o curves.png
+  warpshape-render --checkpoint runs/smal/checkpoint.pt --grid 4 -o grid.png
+"""
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = ArgumentParser(
+        prog="warpshape-render",
+        description="Shaded PNG pictures of meshes (headless): a row of mesh files, a run's training "
+                    "curves, or a pose-transfer grid from a trained checkpoint. Give exactly one of "
+                    "MESH files, --curves or --checkpoint.",
+        epilog=_EPILOG,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("meshes", nargs="*", metavar="MESH",
+                   help="mesh files (.obj, .ply, .off) to draw side by side at one scale")
+    p.add_argument("-o", "--output", required=True, metavar="OUT.png", help="the PNG to write")
+    p.add_argument("--curves", metavar="METRICS.jsonl", help="plot the losses of a warpshape-train run")
+    p.add_argument("--checkpoint", metavar="CK",
+                   help="a warpshape-train checkpoint.pt (or its folder): draw a pose-transfer grid")
+    p.add_argument("--grid", type=int, default=4, metavar="N",
+                   help="with --checkpoint: N shape sources x N pose sources (default 4)")
+    p.add_argument("--split", default="test", choices=("test", "train", "all"),
+                   help="with --checkpoint: the split the grid's meshes come from (default test); shape "
+                        "rows are topped up from the other split when it has fewer than N subjects")
+    p.add_argument("--no-error", action="store_true",
+                   help="with --checkpoint: plain colours even where the dataset can build the true meshes "
+                        "(default: colour by per-vertex error in mm)")
+    p.add_argument("--view", default=None, metavar="PRESET",
+                   help=f"camera preset ({', '.join(VIEWS)}); default: the checkpoint's dataset, else smal")
+    p.add_argument("--azimuth", type=float, default=None,
+                   help="degrees about the up axis: 0 the model's right side, 90 its front")
+    p.add_argument("--elevation", type=float, default=None, help="degrees above the ground (-90..90)")
+    p.add_argument("--up", default=None, help="the meshes' up axis: x, y, z, -x, -y or -z")
+    p.add_argument("--forward", default=None, help="the meshes' forward axis (perpendicular to --up)")
+    p.add_argument("--scale", default="shared", choices=("shared", "each"),
+                   help="shared (default): all panels at one metric scale, so sizes compare; "
+                        "each: every mesh fills its panel")
+    p.add_argument("--titles", default=None, metavar="A,B,...",
+                   help="comma-separated captions for the MESH files (default their file names)")
+    p.add_argument("--title", default=None, help="a line above the picture")
+    return p
+
+
+def _view_from(args, default: str) -> View:
+    base = resolve_view(args.view or default)
+    view = View(
+        azimuth=base.azimuth if args.azimuth is None else args.azimuth,
+        elevation=base.elevation if args.elevation is None else args.elevation,
+        up=base.up if args.up is None else args.up,
+        forward=base.forward if args.forward is None else args.forward,
+    )
+    view.basis()  # reject a bad axis or angle before any work
+    return view
+
+
+def main(argv=None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    modes = [bool(args.meshes), args.curves is not None, args.checkpoint is not None]
+    if sum(modes) != 1:
+        parser.error("give exactly one of: MESH files, --curves METRICS.jsonl, --checkpoint CK")
+    if not args.output.lower().endswith(".png"):
+        parser.error(f"--output must end in .png, got {args.output!r}")
+    if args.grid < 1 or args.grid > 12:
+        parser.error(f"--grid must be between 1 and 12, got {args.grid}")
+    try:
+        _view_from(args, "smal")  # a bad --view, axis or angle fails here, before any loading
+    except ValueError as exc:
+        parser.error(str(exc))
+    try:
+        if args.curves is not None:
+            out = training_curves(args.curves, args.output, title=args.title)
+        elif args.checkpoint is not None:
+            out = _checkpoint_grid(args)
+        else:
+            out = _mesh_files(args)
+    except ValueError as exc:
+        parser.error(str(exc).splitlines()[0] if str(exc) else type(exc).__name__)
+    print(out)
+    return 0
+
+
+def _mesh_files(args) -> Path:
+    from ..mesh import load_mesh
+
+    view = _view_from(args, "smal")
+    titles = args.titles.split(",") if args.titles is not None else [Path(m).name for m in args.meshes]
+    if len(titles) != len(args.meshes):
+        raise ValueError(f"--titles: {len(titles)} titles for {len(args.meshes)} meshes")
+    meshes = [load_mesh(m) for m in args.meshes]
+    return mesh_row(meshes, args.output, titles, view=view, title=args.title, scale=args.scale)
+
+
+def _checkpoint_grid(args) -> Path:
+    """The pose-transfer grid of a checkpoint on the split ``--split`` of the dataset it was trained on."""
+    from ..checkpoint import read_checkpoint
+    from ..datasets import load
+    from ..model import load_model
+
+    path = Path(args.checkpoint)
+    info = read_checkpoint(path).get("dataset") or {}
+    if "name" not in info:
+        raise ValueError(f"{path}: the checkpoint does not say which dataset it was trained on")
+    name, options = info["name"], dict(info.get("options") or {})
+    view = _view_from(args, name if str(name).lower() in VIEWS else "smal")
+    model = load_model(path)
+    ds = load(name, split=args.split, **options)
+    if ds.num_vertices != model.num_vertices:
+        raise ValueError(f"{path}: the model has {model.num_vertices} vertices, the dataset {ds.num_vertices}")
+    n = args.grid
+
+    # Shape rows: one mesh per subject; pose columns: meshes of the split spread over it.
+    first, cols = grid_indices(ds, n)
+    rows = [(ds, i) for i in first]
+    if len(rows) < n and args.split != "all":
+        other_split = "train" if args.split == "test" else "test"
+        other = load(name, split=other_split, **options)
+        extra = grid_indices(other, n - len(rows))[0]
+        rows += [(other, i) for i in extra]
+        print(f"warpshape-render: the {args.split} split has {len(rows) - len(extra)} subject(s); "
+              f"{len(extra)} shape row(s) come from the {other_split} split", file=sys.stderr)
+    title = args.title or f"pose transfer, {path.parent.name or path.name} ({ds.name})"
+    return model_pose_transfer_grid(model, args.output, rows, ds, cols, error=not args.no_error, title=title,
+                                    view=view, scale=args.scale)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
