@@ -18,12 +18,12 @@ from pathlib import Path
 import numpy as np
 import torch
 import torch.distributed as dist
+from tqdm.auto import tqdm
 
 from warpshape.cache import atomic_write
 from warpshape.checkpoint import CHECKPOINT_FORMAT, read_checkpoint
 from warpshape.datasets import TripletSampler
 from warpshape.evaluation import pose_transfer_errors, pose_transfer_pairs
-from warpshape.progress import Progress
 
 from .losses import ConsistencyLoss, augment
 
@@ -237,8 +237,8 @@ class Trainer:
         sums = dict.fromkeys(("loss", "loss_cross", "loss_self"), 0.0)
         steps = 0
         start = time.perf_counter()
-        bar = Progress(self.steps_per_epoch, desc=f"epoch {epoch}/{self.config.epochs}",
-                       quiet=True if (self.quiet or self.rank) else None)
+        bar = tqdm(total=self.steps_per_epoch, desc=f"epoch {epoch}/{self.config.epochs}",
+                   disable=True if (self.quiet or self.rank) else None)
         with bar:
             for idx in self._batches(epoch):
                 t = time.perf_counter()
@@ -246,8 +246,8 @@ class Trainer:
                 for k in sums:
                     sums[k] += losses[k]
                 steps += 1
-                bar.desc = (f"epoch {epoch}/{self.config.epochs} loss {sums['loss'] / steps:.4f} "
-                            f"{time.perf_counter() - t:.2f}s/step")
+                bar.set_postfix_str(f"loss {sums['loss'] / steps:.4f} {time.perf_counter() - t:.2f}s/step",
+                                    refresh=False)
                 bar.update()
         seconds = time.perf_counter() - start
         means = torch.tensor([sums[k] / max(steps, 1) for k in sums], dtype=torch.float64)
