@@ -1,6 +1,6 @@
 """The training loop of the paper: triplets, cross- and self-consistency, one ARAP step per batch.
 
-:meth:`Trainer.step` is the paper's training step (``shared/reference/method.md``). An epoch's triplets,
+:meth:`Trainer.step` is the paper's training step (``docs/method.md``). An epoch's triplets,
 augmentation noise and ARAP anchors all come from generators seeded by ``(seed, epoch, rank)``, so a run
 resumed from an epoch's checkpoint repeats the uninterrupted run exactly on CPU. Under ``torchrun`` the
 loss module runs in DistributedDataParallel and every rank trains on its share of each global batch.

@@ -1,6 +1,6 @@
 """The disentangling autoencoder: a shape encoder, a pose encoder and one decoder on a mesh hierarchy.
 
-Architecture of the authors' release (see ``shared/reference/method.md``): each encoder runs a spiral
+Architecture of the authors' release (see ``docs/method.md``): each encoder runs a spiral
 convolution (LeakyReLU 0.02) on every level, then keeps the next level's vertices (``D``); a Linear layer
 maps the coarsest features to the code. The decoder maps ``[beta, theta]`` with a Linear layer to the
 coarsest level, then on each level up-samples (``U``) and convolves; the last convolution (to xyz) has
