@@ -37,13 +37,13 @@ import warnings
 import numpy as np
 import torch
 
-from warpshape.profile import closed_mesh, deformed_batch, random_anchors
+from warpshape.synthetic import closed_mesh, deformed_batch, random_anchors
 
 
 def make_mesh(num_vertices: int):
     """A closed, limb-like ellipsoid of ``num_vertices`` vertices: ``(V, 3)`` float64, ``(F, 3)`` int64.
 
-    warpshape.profile's bumpy sphere stretched to 0.5 x 0.3 x 1.7, so the bend and twist of
+    warpshape.synthetic's bumpy sphere stretched to 0.5 x 0.3 x 1.7, so the bend and twist of
     :func:`make_batch` act along a long axis, as they would on a limb or a body.
     """
     v, f = closed_mesh(num_vertices)
@@ -126,10 +126,10 @@ def warp_optim_cg(rest, guess, faces, anchors, meshes: int = 2):
     from warp.optim.linear import cg, preconditioner
 
     from warpshape import _warp
-    from warpshape.arap import _reference_operators, _reference_rhs, _reference_rotations
+    from warpshape.arap import reference_operators, reference_rhs, reference_rotations
 
     _warp.init()
-    adj, src, dst, scatter = _reference_operators(faces, rest.shape[1])
+    adj, src, dst, scatter = reference_operators(faces, rest.shape[1])
     lap = (sp.diags(np.asarray(adj.sum(1)).ravel()) - adj).tocsr()
     total, iterations = 0.0, []
     for b in range(meshes):
@@ -137,7 +137,7 @@ def warp_optim_cg(rest, guess, faces, anchors, meshes: int = 2):
         fixed[anchors[b]] = True
         free = ~fixed
         x, y = rest[b], guess[b]
-        rhs = _reference_rhs(x, _reference_rotations(x, y, src, dst, scatter), src, dst, scatter)[free]
+        rhs = reference_rhs(x, reference_rotations(x, y, src, dst, scatter), src, dst, scatter)[free]
         rhs = rhs - lap[free][:, fixed] @ y[fixed]
         m = lap[free][:, free].tocoo()
         A = wsp.bsr_zeros(m.shape[0], m.shape[1], block_type=wp.float32)

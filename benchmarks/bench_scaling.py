@@ -8,14 +8,14 @@ Each row reports the median milliseconds and the time per unit of work, nanoseco
 a flat column means linear growth in V x B.
 
 * ARAP: :class:`warpshape.arap.ARAPSolver`, float32, one iteration to ``tol = 1e-6``, 5 % random anchors
-  per sample (:func:`warpshape.profile.deformed_batch` guesses). The conjugate gradient's iteration
+  per sample (:func:`warpshape.synthetic.deformed_batch` guesses). The conjugate gradient's iteration
   count follows the hop distance between anchors, which a fixed anchor *fraction* keeps roughly
   constant in V (with a fixed anchor *count* it would grow like sqrt V); the rows give the mean CG
   iterations and the time per CG iteration per unit, so kernel cost and iteration count show apart.
 * Spiral gather: :func:`warpshape.ops.spiral_gather` forward + backward (autograd) with ``C = --channels``
   and a fixed spiral length ``L = --length`` (so only V and B change).
 
-Inputs come from :func:`warpshape.profile.closed_mesh` (exact vertex counts); one untimed call first.
+Inputs come from :func:`warpshape.synthetic.closed_mesh` (exact vertex counts); one untimed call first.
 """
 
 from __future__ import annotations
@@ -29,8 +29,9 @@ import torch
 
 from warpshape.arap import ARAPSolver
 from warpshape.ops import spiral_gather, spiral_index
-from warpshape.profile import closed_mesh, deformed_batch, measure, random_anchors, synchronizer
+from warpshape.profile import measure, synchronizer
 from warpshape.spirals import build_spirals
+from warpshape.synthetic import closed_mesh, deformed_batch, random_anchors
 
 
 def arap_row(v, f, batch, repeat, device, sync) -> dict:

@@ -17,8 +17,9 @@ import torch
 
 from warpshape.nn import SpiralConv
 from warpshape.ops import spiral_gather, spiral_index
-from warpshape.profile import closed_mesh, measure, synchronizer
+from warpshape.profile import measure, synchronizer
 from warpshape.spirals import build_spirals
+from warpshape.synthetic import closed_mesh
 
 
 def fwd_bwd(fn, x):

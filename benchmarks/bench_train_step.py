@@ -10,7 +10,7 @@ on top. On CUDA ``torch.cuda.max_memory_allocated`` is reported too.
 Inputs: the release's architecture (``ModelConfig()``: 4 levels, 16 + 112 codes) on a closed mesh of
 ``--vertices`` vertices (default 6,890, the SMPL template of the paper's AMASS model; the ``smal``
 dataset's default template has 2,500), and a synthetic training set of 4 subjects x ``ceil(B / 4)``
-poses (:func:`warpshape.profile.synthetic_dataset`); the step is the paper's full variant with one ARAP
+poses (:func:`warpshape.synthetic.synthetic_dataset`); the step is the paper's full variant with one ARAP
 iteration (Warp ARAP in both configurations: only the network's kernels differ). One untimed step first
 (kernel compile / load), then ``--steps`` timed steps; figures are medians, split as
 :meth:`Trainer.step` splits them.
@@ -41,7 +41,7 @@ def child(args) -> None:
     import torch
 
     from warpshape.model import ModelConfig, ShapePoseAutoencoder
-    from warpshape.profile import closed_mesh, synthetic_dataset
+    from warpshape.synthetic import closed_mesh, synthetic_dataset
     from warpshape.train.trainer import TrainConfig, Trainer
 
     if args.threads:

@@ -1,9 +1,10 @@
 """ARAP local step and right-hand side (Sorkine & Alexa 2007; paper Eq. 5-7), uniform weights.
 
 Arrays are batched ``(B, V)`` of ``vec3``/``mat33`` in float32 or float64 (``vec3f``/``vec3d``); the
-kernels are generic (``typing.Any``) and Warp specialises them per dtype at the first launch. Launch
-dimension is ``(B, V)``, so consecutive threads touch consecutive vertices of one mesh (coalesced on
-CUDA). The one-ring comes from a CSR adjacency (``indptr (V + 1,)``, ``indices (2E,)``, int32): each
+kernels are generic (``typing.Any``) with both overloads declared below, so the module builds ahead of
+time for CUDA as well. A launch is one-dimensional over the ``B * V`` cells, from ``start`` (see
+``kernels/launch.py``: CPU launches are split in chunks over threads), so consecutive threads touch
+consecutive vertices of one mesh (coalesced on CUDA). The one-ring comes from a CSR adjacency (``indptr (V + 1,)``, ``indices (2E,)``, int32): each
 thread gathers over its own row, so no atomics are needed and the result does not depend on
 scheduling.
 """
@@ -13,6 +14,13 @@ from __future__ import annotations
 from typing import Any
 
 import warp as wp
+
+
+@wp.func
+def cell(n: int, num_vertices: int):
+    """``(b, i)`` of the flat cell index ``n = b * V + i``."""
+    b = n / num_vertices
+    return b, n - b * num_vertices
 
 
 @wp.func
@@ -70,6 +78,7 @@ def rotation_from_covariance(s: Any):
 
 @wp.kernel(enable_backward=False)
 def accumulate_covariances(
+    start: int,
     rest: wp.array2d(dtype=Any),
     guess: wp.array2d(dtype=Any),
     indptr: wp.array(dtype=wp.int32),
@@ -77,19 +86,20 @@ def accumulate_covariances(
     covariances: wp.array2d(dtype=Any),
 ):
     """``covariances[b, i] = S_i`` of rest ``(B, V)`` vec3 and guess ``(B, V)`` vec3."""
-    b, i = wp.tid()
+    b, i = cell(wp.tid() + start, covariances.shape[1])
     covariances[b, i] = edge_covariance(rest, guess, indptr, indices, b, i)
 
 
 @wp.kernel(enable_backward=False)
-def fit_rotations(covariances: wp.array2d(dtype=Any), rotations: wp.array2d(dtype=Any)):
+def fit_rotations(start: int, covariances: wp.array2d(dtype=Any), rotations: wp.array2d(dtype=Any)):
     """``rotations[b, i]`` = the reflection-safe SVD rotation of ``covariances[b, i]`` (both mat33)."""
-    b, i = wp.tid()
+    b, i = cell(wp.tid() + start, rotations.shape[1])
     rotations[b, i] = rotation_from_covariance(covariances[b, i])
 
 
 @wp.kernel(enable_backward=False)
 def fit_rotations_fused(
+    start: int,
     rest: wp.array2d(dtype=Any),
     guess: wp.array2d(dtype=Any),
     indptr: wp.array(dtype=wp.int32),
@@ -97,12 +107,13 @@ def fit_rotations_fused(
     rotations: wp.array2d(dtype=Any),
 ):
     """:func:`accumulate_covariances` then :func:`fit_rotations` in one pass, without storing ``S``."""
-    b, i = wp.tid()
+    b, i = cell(wp.tid() + start, rotations.shape[1])
     rotations[b, i] = rotation_from_covariance(edge_covariance(rest, guess, indptr, indices, b, i))
 
 
 @wp.kernel(enable_backward=False)
 def assemble_rhs(
+    start: int,
     rest: wp.array2d(dtype=Any),
     rotations: wp.array2d(dtype=Any),
     indptr: wp.array(dtype=wp.int32),
@@ -110,7 +121,7 @@ def assemble_rhs(
     rhs: wp.array2d(dtype=Any),
 ):
     """``rhs[b, i] = sum_j 1/2 (R_i + R_j)(x_i - x_j)``, the global step's right-hand side (vec3)."""
-    b, i = wp.tid()
+    b, i = cell(wp.tid() + start, rhs.shape[1])
     xi = rest[b, i]
     ri = rotations[b, i]
     acc = xi - xi
@@ -118,3 +129,14 @@ def assemble_rhs(
         j = indices[k]
         acc += (ri + rotations[b, j]) * (xi - rest[b, j])
     rhs[b, i] = acc * xi.dtype(0.5)
+
+
+# Both precisions, declared: Warp then builds every kernel of the module without a first launch, and
+# ``wp.compile_aot_module`` can build it for CUDA on a machine without a GPU (tests/test_kernels.py).
+for _vec, _mat in ((wp.vec3f, wp.mat33f), (wp.vec3d, wp.mat33d)):
+    _points, _cells = wp.array2d(dtype=_vec), wp.array2d(dtype=_mat)
+    _csr = {"indptr": wp.array(dtype=wp.int32), "indices": wp.array(dtype=wp.int32)}
+    wp.overload(accumulate_covariances, {"start": int, "rest": _points, "guess": _points, **_csr, "covariances": _cells})
+    wp.overload(fit_rotations, {"start": int, "covariances": _cells, "rotations": _cells})
+    wp.overload(fit_rotations_fused, {"start": int, "rest": _points, "guess": _points, **_csr, "rotations": _cells})
+    wp.overload(assemble_rhs, {"start": int, "rest": _points, "rotations": _cells, **_csr, "rhs": _points})

@@ -97,6 +97,7 @@ def mesh_converged(active: Any):
 
 @wp.kernel(enable_backward=False)
 def cg_initial_residual(
+    start: int,
     x: wp.array2d(dtype=Any),
     rhs: wp.array2d(dtype=Any),
     inv_diag: wp.array2d(dtype=Any),
@@ -117,6 +118,7 @@ def cg_initial_residual(
     effective right-hand side against which convergence is judged.
     """
     b, t = wp.tid()
+    b = b + start  # the first mesh of this launch chunk (kernels/launch.py)
     zero = x[b, 0] - x[b, 0]
     acc_rz = zero
     acc_rr = zero
@@ -153,6 +155,7 @@ def cg_initial_residual(
 
 @wp.kernel(enable_backward=False)
 def cg_direction_matvec(
+    start: int,
     z: wp.array2d(dtype=Any),
     inv_diag: wp.array2d(dtype=Any),
     ell: wp.array2d(dtype=wp.int32),
@@ -184,6 +187,7 @@ def cg_direction_matvec(
     index loads coalesced on CUDA.
     """
     b, t = wp.tid()
+    b = b + start  # the first mesh of this launch chunk (kernels/launch.py)
     active = active_systems(rr[k, b], bb[b], tol2)
     if mesh_converged(active):
         return
@@ -213,6 +217,7 @@ def cg_direction_matvec(
 
 @wp.kernel(enable_backward=False)
 def cg_update(
+    start: int,
     p: wp.array2d(dtype=Any),
     q: wp.array2d(dtype=Any),
     inv_diag: wp.array2d(dtype=Any),
@@ -229,6 +234,7 @@ def cg_update(
 ):
     """``x += alpha p``, ``r -= alpha q``, ``z = r / deg`` with ``alpha = rz[k] / pq[k]``; fills row ``k + 1``."""
     b, t = wp.tid()
+    b = b + start  # the first mesh of this launch chunk (kernels/launch.py)
     active = active_systems(rr[k, b], bb[b], tol2)
     if mesh_converged(active):
         return
@@ -249,3 +255,22 @@ def cg_update(
         acc_rr += wp.cw_mul(ri, ri)
     wp.atomic_add(rz, k + 1, b, acc_rz)
     wp.atomic_add(rr, k + 1, b, acc_rr)
+
+
+# Both precisions, declared: Warp builds the module without a first launch, and
+# ``wp.compile_aot_module`` builds it for CUDA on a machine without a GPU (tests/test_kernels.py).
+for _scalar, _vec in ((wp.float32, wp.vec3f), (wp.float64, wp.vec3d)):
+    _pts, _hist, _diag = wp.array2d(dtype=_vec), wp.array2d(dtype=_vec), wp.array2d(dtype=_scalar)
+    _idx = wp.array(dtype=wp.int32)
+    wp.overload(cg_initial_residual, {
+        "start": int, "x": _pts, "rhs": _pts, "inv_diag": _diag, "indptr": _idx, "indices": _idx,
+        "threads": int, "r": _pts, "z": _pts, "p": _pts, "q": _pts, "rz": _hist, "rr": _hist,
+        "bb": wp.array(dtype=_vec)})
+    wp.overload(cg_direction_matvec, {
+        "start": int, "z": _pts, "inv_diag": _diag, "ell": wp.array2d(dtype=wp.int32), "ell_diag": _idx,
+        "extra_indptr": _idx, "extra_indices": _idx, "rz": _hist, "rr": _hist, "bb": wp.array(dtype=_vec),
+        "tol2": _scalar, "k": int, "threads": int, "p": _pts, "q": _pts, "pq": _hist})
+    wp.overload(cg_update, {
+        "start": int, "p": _pts, "q": _pts, "inv_diag": _diag, "rz": _hist, "rr": _hist, "pq": _hist,
+        "bb": wp.array(dtype=_vec), "tol2": _scalar, "k": int, "threads": int, "x": _pts, "r": _pts,
+        "z": _pts})

@@ -21,9 +21,13 @@ from typing import Any
 
 import warp as wp
 
+from .launch import START, launch
+
 
 VECTOR_WIDTHS = (4, 2, 1)  # preferred first
-_VECTORS = {
+# Element types of feature views by (scalar type, vector width); every kernel on features is declared
+# for all of them, so the modules build ahead of time (for CUDA too) without a first launch.
+FEATURE_TYPES = {
     (wp.float32, 1): wp.float32, (wp.float32, 2): wp.vec2f, (wp.float32, 4): wp.vec4f,
     (wp.float64, 1): wp.float64, (wp.float64, 2): wp.vec2d, (wp.float64, 4): wp.vec4d,
 }
@@ -36,11 +40,12 @@ def vector_width(num_channels: int) -> int:
 
 def feature_dtype(scalar, width: int):
     """Warp element type of a feature view: ``wp.float32``/``wp.float64`` or their vec2/vec4."""
-    return _VECTORS[(scalar, width)]
+    return FEATURE_TYPES[(scalar, width)]
 
 
 @wp.kernel(enable_backward=False)
 def csr_spmm(
+    start: int,
     indptr: wp.array(dtype=wp.int32),
     cols: wp.array(dtype=wp.int32),
     vals: wp.array(dtype=Any),
@@ -49,29 +54,35 @@ def csr_spmm(
     num_channels: int,
     out: wp.array(dtype=Any),
 ):
-    """``out[b, i, :] = sum_k vals[k] * x[b, cols[k], :]`` over ``k`` in row ``i``; dims ``(B, rows)``.
+    """``out[b, i, :] = sum_k vals[k] * x[b, cols[k], :]`` over ``k`` in row ``i``; dims ``(B * rows,)``
+    from ``start``.
 
     ``num_channels`` counts elements of ``x``'s type (vectors of channels, or scalars).
     """
-    b, i = wp.tid()
+    n = wp.tid() + start
     num_rows = indptr.shape[0] - 1
-    start = indptr[i]
+    b = n / num_rows
+    i = n - b * num_rows
+    first = indptr[i]
     end = indptr[i + 1]
     x_base = b * num_cols * num_channels
-    o = (b * num_rows + i) * num_channels
-    # The channel loop stays inside the thread: Warp's CPU backend runs a launch on one thread, and
-    # one thread per (row, channel) measured 3.5x slower there than one per row.
+    o = n * num_channels
+    # The channel loop stays inside the thread: a CPU launch chunk runs its threads one after the
+    # other, and one thread per (row, channel) measured 3.5x slower there than one per row. Looping
+    # over the nonzeros outside the channels (accumulating in out's row) measured the same, within 3 %,
+    # and keeps the sum of each output in one register here.
     for c in range(num_channels):
         acc = out.dtype(0.0)
-        for k in range(start, end):
+        for k in range(first, end):
             acc += vals[k] * x[x_base + cols[k] * num_channels + c]
         out[o + c] = acc
 
 
-for (_scalar, _width), _feature in _VECTORS.items():
+for (_scalar, _width), _feature in FEATURE_TYPES.items():
     wp.overload(
         csr_spmm,
         {
+            "start": int,
             "indptr": wp.array(dtype=wp.int32),
             "cols": wp.array(dtype=wp.int32),
             "vals": wp.array(dtype=_scalar),
@@ -93,6 +104,7 @@ def spmm(
     num_cols: int,
     num_channels: int,
     stream=None,
+    threads: int = 1,
 ) -> None:
     """Launch :func:`csr_spmm`: ``out (B, R, C) = A (R, N) @ x (B, N, C)`` for every batch entry.
 
@@ -105,12 +117,16 @@ def spmm(
         out: flat ``(B * R * C / w,)`` view of the contiguous output, fully overwritten.
         batch, num_cols, num_channels: ``B``, ``N`` and ``C / w``.
         stream: Warp stream to launch on (the torch stream on CUDA), or ``None``.
+        threads: CPU threads (see :func:`warpshape.kernels.launch.launch`); the result does not depend on it.
     """
-    wp.launch(
+    rows = indptr.shape[0] - 1
+    launch(
         csr_spmm,
-        dim=(batch, indptr.shape[0] - 1),
-        inputs=[indptr, cols, vals, x, num_cols, num_channels],
+        dim=batch * rows,
+        inputs=[START, indptr, cols, vals, x, num_cols, num_channels],
         outputs=[out],
         device=x.device,
         stream=stream,
+        threads=threads,
+        thread_work=max(1, cols.shape[0] // max(rows, 1)) * num_channels,
     )

@@ -12,37 +12,49 @@ from typing import Any
 
 import warp as wp
 
-from .sparse import _VECTORS
+from .launch import START, launch
+from .sparse import FEATURE_TYPES
 
 
 @wp.kernel(enable_backward=False)
 def gather_spiral(
+    start: int,
     x: wp.array(dtype=Any),
     spirals: wp.array2d(dtype=wp.int32),
     num_channels: int,
     out: wp.array(dtype=Any),
 ):
-    """Dims ``(B, V, L)``; flat views of ``x (B, V, C)`` and ``out (B, V, L*C)``; ``spirals (V, L)``."""
-    b, v, l = wp.tid()
+    """Dims ``(B * V,)`` from ``start``; flat views of ``x (B, V, C)`` and ``out (B, V, L*C)``; ``spirals (V, L)``.
+
+    One thread per ``(b, v)`` writes its whole ``L * C`` output row, contiguous: on the CPU, where a
+    launch chunk runs its threads one after the other, this streams through ``out`` in memory order
+    (measured 1.0-1.3x faster than a thread per ``(b, v, l)``, and 3.5x faster than one per element);
+    on CUDA consecutive threads still write consecutive rows.
+    """
+    n = wp.tid() + start
     num_vertices = spirals.shape[0]
     length = spirals.shape[1]
-    src = spirals[v, l]
-    o = ((b * num_vertices + v) * length + l) * num_channels
-    # One thread copies a whole channel row, contiguous on both sides: on Warp's single-threaded CPU
-    # backend this measured 3.5x faster than one thread per element.
-    if src < num_vertices:
-        i = (b * num_vertices + src) * num_channels
-        for c in range(num_channels):
-            out[o + c] = x[i + c]
-    else:
-        for c in range(num_channels):
-            out[o + c] = out.dtype(0.0)
+    b = n / num_vertices
+    v = n - b * num_vertices
+    base = b * num_vertices * num_channels
+    o = n * length * num_channels
+    for l in range(length):
+        src = spirals[v, l]
+        if src < num_vertices:
+            i = base + src * num_channels
+            for c in range(num_channels):
+                out[o + c] = x[i + c]
+        else:
+            for c in range(num_channels):
+                out[o + c] = out.dtype(0.0)
+        o += num_channels
 
 
-for _feature in _VECTORS.values():  # scalars and vec2/vec4 of them (see kernels/sparse.py)
+for _feature in FEATURE_TYPES.values():  # scalars and vec2/vec4 of them (see kernels/sparse.py)
     wp.overload(
         gather_spiral,
         {
+            "start": int,
             "x": wp.array(dtype=_feature),
             "spirals": wp.array2d(dtype=wp.int32),
             "num_channels": int,
@@ -51,8 +63,9 @@ for _feature in _VECTORS.values():  # scalars and vec2/vec4 of them (see kernels
     )
 
 
-def gather(x: wp.array, spirals: wp.array, out: wp.array, batch: int, num_channels: int, stream=None) -> None:
-    """Launch :func:`gather_spiral`.
+def gather(x: wp.array, spirals: wp.array, out: wp.array, batch: int, num_channels: int, stream=None,
+           threads: int = 1) -> None:
+    """Launch :func:`gather_spiral` over the whole batch.
 
     Args:
         x: flat ``(B * V * C / w,)`` view of the contiguous input features, elements of
@@ -61,12 +74,15 @@ def gather(x: wp.array, spirals: wp.array, out: wp.array, batch: int, num_channe
         out: flat ``(B * V * L * C / w,)`` view of the contiguous output, fully overwritten.
         batch, num_channels: ``B`` and ``C / w``.
         stream: Warp stream (the torch stream on CUDA) or ``None``.
+        threads: CPU threads (see :func:`warpshape.kernels.launch.launch`); the result does not depend on it.
     """
-    wp.launch(
+    launch(
         gather_spiral,
-        dim=(batch, spirals.shape[0], spirals.shape[1]),
-        inputs=[x, spirals, num_channels],
+        dim=batch * spirals.shape[0],
+        inputs=[START, x, spirals, num_channels],
         outputs=[out],
         device=x.device,
         stream=stream,
+        threads=threads,
+        thread_work=spirals.shape[1] * num_channels,
     )

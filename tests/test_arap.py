@@ -115,7 +115,7 @@ def test_rotations_are_proper_and_match_numpy():
     s[0, ::2] *= -1.0  # half of them with det < 0
     s[0, 1] = 0.0  # a collapsed cell
     out = wp.zeros((1, 64), dtype=wp.mat33d)
-    wp.launch(fit_rotations, (1, 64), inputs=[wp.array(s, dtype=wp.mat33d)], outputs=[out])
+    wp.launch(fit_rotations, 64, inputs=[0, wp.array(s, dtype=wp.mat33d)], outputs=[out])
     r = out.numpy()[0]
     assert np.all(np.isfinite(r))
     np.testing.assert_allclose(np.linalg.det(r), 1.0, atol=1e-9)
@@ -275,3 +275,94 @@ def test_bad_input_raises(sphere, backend):
                         ({"backend": "cholmod"}, "backend")):
         with pytest.raises(ValueError, match=msg):
             arap(v, v, sphere[1], torch.arange(4), **{"backend": backend, **kwargs})
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("batch", [1, 3, 5])
+def test_result_does_not_depend_on_the_thread_count(capsule, dtype, batch, monkeypatch):
+    """CPU launches split over meshes/cells (kernels/launch.py): any thread count gives the same bits,
+    for B = 1, B not divisible by the threads and more threads than meshes; iterations too."""
+    from warpshape.kernels import launch as L
+
+    monkeypatch.setattr(L, "MIN_CHUNK_WORK", 1)  # split even these small launches
+    rest, guess, faces, _ = _batch(capsule, dtype, kinds=("bend", "twist", "noise", "bend", "twist")[:batch])
+    anchors = _anchors(rest.shape[1], batch, True)
+    solver = ARAPSolver(faces, rest.shape[1])
+    threads = torch.get_num_threads()
+    runs = []
+    try:
+        for n in (1, 2, 3, 7):
+            torch.set_num_threads(n)
+            out = solver(rest, guess, anchors, iterations=2)
+            runs.append((out, solver.last_stats.cg_iterations.copy()))
+    finally:
+        torch.set_num_threads(threads)
+    for out, its in runs[1:]:
+        assert torch.equal(out, runs[0][0])
+        assert np.array_equal(its, runs[0][1])
+
+
+def _two_spheres(sphere):
+    v, f = sphere
+    verts = np.concatenate([v, v + np.array([3.0, 0.0, 0.0])])
+    faces = np.concatenate([f, f + len(v)])
+    return verts, faces
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_component_without_anchor_keeps_the_guess_centroid(sphere, dtype):
+    """Two spheres, anchors on the first only: the second's translation is free. Both backends hold one
+    of its vertices, then move it so its centroid is the guess's, and agree; the stats say so."""
+    verts, faces = _two_spheres(sphere)
+    n = len(sphere[0])
+    v = torch.as_tensor(verts, dtype=dtype)
+    guess = torch.stack([_deform(v, "bend"), _deform(v, "noise", seed=2)])
+    g = torch.Generator().manual_seed(1)
+    anchors = torch.stack([torch.randperm(n, generator=g)[:20] for _ in range(2)])
+    anchors[1, :10] += n  # sample 1 anchors both spheres
+    rest = v.expand(2, -1, -1)
+    warp_out = arap(rest, guess, faces, anchors, backend="warp")
+    ref = arap(rest, guess, faces, anchors, backend="numpy")
+    for out in (warp_out, ref):
+        assert torch.isfinite(out).all()
+        assert out.arap_stats.unanchored_components.tolist() == [1, 0]
+        torch.testing.assert_close(out[0, n:].double().mean(0), guess[0, n:].double().mean(0), atol=1e-5, rtol=0)
+    size = float((v.max(0).values - v.min(0).values).norm())
+    tol = TOL64 if dtype == torch.float64 else TOL32
+    assert float((warp_out - ref).abs().max()) < tol * size
+    # The free component is solved, not left at the guess: its ARAP energy drops.
+    e0 = arap_energy(v[n:], guess[0, n:], sphere[1])
+    assert float(arap_energy(v[n:], warp_out[0, n:], sphere[1])) < 0.5 * float(e0)
+
+
+@pytest.mark.parametrize("scale", [1e11, 1e-12])
+def test_far_out_of_range_coordinates_are_solved_in_float32(sphere, scale):
+    """ARAP commutes with scaling: float32 meshes of 1e11 (whose squares overflow float32) or 1e-12 units
+    give the scaled float64 reference answer, finite and converged."""
+    v = torch.as_tensor(sphere[0])
+    guess = _deform(v, "bend")[None]
+    anchors = _anchors(len(v), 1, True)
+    ref = arap(v[None], guess, sphere[1], anchors, backend="numpy")
+    out = arap((v * scale).float()[None], (guess * scale).float(), sphere[1], anchors)
+    assert torch.isfinite(out).all() and out.arap_stats.converged
+    assert float((out.double() / scale - ref).abs().max()) < TOL32 * 2
+
+
+def test_non_finite_result_is_never_converged(sphere):
+    """Whatever makes an iterate non-finite, its mesh reports an inf residual: never converged."""
+    v = torch.as_tensor(sphere[0], dtype=torch.float32)
+    guess = torch.stack([_deform(v, "bend"), _deform(v, "twist")])
+    solver = ARAPSolver(sphere[1], len(v))
+    work = solver.workspace(v.expand(2, -1, -1), guess, _anchors(len(v), 2, True))
+    work.solve(1)
+    its, res = work.cg_finish(int(work.stats.cg_iterations.max()))
+    assert np.all(res <= 1e-6)
+    work.y[1, 5, 0] = float("nan")
+    its, res = work.cg_finish(int(work.stats.cg_iterations.max()))
+    assert np.all(res[0] <= 1e-6) and np.all(np.isinf(res[1]))
+    stats = work.stats
+    stats.residuals = res[None]
+    with pytest.warns(RuntimeWarning, match="not finite"):
+        from warpshape.arap import _warn_unconverged
+
+        _warn_unconverged(stats)

@@ -31,7 +31,8 @@ import torch
 from . import _warp
 from .mesh import Template, check_faces
 
-__all__ = ["arap", "arap_energy", "ARAPSolver", "ARAPStats"]
+__all__ = ["arap", "arap_energy", "ARAPSolver", "ARAPStats", "ARAPWorkspace", "reference_operators",
+           "reference_rotations", "reference_rhs"]
 
 BACKENDS = ("warp", "numpy")
 
@@ -45,10 +46,13 @@ class ARAPStats:
             (ARAP iteration, mesh, coordinate); 0 for the direct ``"numpy"`` backend.
         residuals: ``(iterations, B, 3)`` float64 final relative residuals ``||f - L_ff y_f|| / ||f||``
             (for ``"warp"`` the CG's recursive residual, for ``"numpy"`` recomputed from the solution).
+            A mesh whose result is not finite (float32 overflow, say) has ``inf``: never converged.
         tol: the requested relative tolerance.
         max_iter: the CG iteration cap used (``None`` for ``"numpy"``).
         seconds: wall time of the call.
         phases: seconds per phase when the solver was asked to profile, else empty.
+        unanchored_components: ``(B,)`` int64 connected components of each mesh that held no anchor; each
+            was solved with its lowest vertex held, then translated so its centroid is the guess's.
     """
 
     cg_iterations: np.ndarray
@@ -57,9 +61,11 @@ class ARAPStats:
     max_iter: int | None
     seconds: float = 0.0
     phases: dict = field(default_factory=dict)
+    unanchored_components: np.ndarray | None = None
 
     @property
     def converged(self) -> bool:
+        """Every system met ``tol`` and every result is finite."""
         return bool(np.all(self.residuals <= self.tol))
 
 
@@ -136,14 +142,16 @@ class ARAPSolver:
         device: torch device of the meshes this solver will see (``"cpu"``, ``"cuda:0"``, ...).
         threads_per_mesh: launch width per mesh of the CG kernels (see ``kernels/cg.py``); default: enough
             threads to fill the device for the batch at hand (``2048`` per SM over ``B`` on CUDA), 1 on
-            Warp's CPU backend, which runs a launch on one thread.
+            the CPU, where the launch is split over meshes instead (``kernels/launch.py``).
         check_every: the host looks at the residual history every this many CG iterations to stop
             early; converged systems take zero steps in between, so this only costs idle launches.
         fused_local_step: compute ``S_i`` and ``R_i`` in one kernel without storing ``S`` (faster).
 
     Call it with ``rest``, ``guess`` ``(B, V, 3)`` (or ``(V, 3)``) and ``anchors`` ``(K,)`` or ``(B, K)``;
     see :func:`arap`. ``last_stats`` holds the :class:`ARAPStats` of the latest call; with
-    ``profile = True`` every phase is timed (one device synchronisation per phase).
+    ``profile = True`` every phase is timed (one device synchronisation per phase) into
+    ``last_stats.phases``. CPU launches use ``torch.get_num_threads()`` threads; the result does not
+    depend on the thread count. :meth:`workspace` exposes the steps of one call, for profiling.
     """
 
     def __init__(self, faces, num_vertices: int, device="cpu", threads_per_mesh: int | None = None,
@@ -163,31 +171,34 @@ class ARAPSolver:
         t = self.template
         self._indptr_t = torch.as_tensor(t.adj_indptr.astype(np.int32), device=self.device)
         self._indices_t = torch.as_tensor(t.adj_indices.astype(np.int32), device=self.device)
-        self._indptr = _warp.to_warp(self._indptr_t)
-        self._indices = _warp.to_warp(self._indices_t)
+        self.indptr = _warp.to_warp(self._indptr_t)
+        self.indices = _warp.to_warp(self._indices_t)
         from warpshape.kernels.cg import ELL_WIDTH, ell_adjacency
 
         # The CG's gather runs on a fixed-width copy of the one-ring (kernels/cg.py explains why).
         self._ell_t = [torch.as_tensor(a, device=self.device)
                        for a in ell_adjacency(t.adj_indptr, t.adj_indices, int(ELL_WIDTH))]
-        self._ell = [_warp.to_warp(a) for a in self._ell_t]
+        self.ell = [_warp.to_warp(a) for a in self._ell_t]
         deg = t.degrees.astype(np.float64)
         self._inv_deg = torch.as_tensor(np.divide(1.0, deg, out=np.zeros_like(deg), where=deg > 0),
                                         device=self.device)
+        self.components = Components(t, self.device)
         self._buffers: dict = {}
 
-    def _threads(self, dev, batch: int) -> int:
+    def threads(self, batch: int) -> int:
+        """Launch width ``T`` per mesh of the CG kernels for a batch of ``batch`` meshes."""
         if self.threads_per_mesh:
             return max(1, min(self.num_vertices, int(self.threads_per_mesh)))
-        # A launch width from what the hardware runs concurrently (Warp's CPU backend: one thread).
-        concurrent = getattr(dev, "sm_count", 0) * 2048 if dev.is_cuda else 1
+        props = torch.cuda.get_device_properties(self.device) if self.device.type == "cuda" else None
+        concurrent = props.multi_processor_count * 2048 if props is not None else 1
         return max(1, min(self.num_vertices, -(-concurrent // batch)))
 
     def default_max_iter(self) -> int:
         """CG cap when none is given: generous for a graph Laplacian, whose CG needs O(diameter) steps."""
         return max(200, 20 * math.isqrt(self.num_vertices))
 
-    def _work(self, batch: int, dtype: torch.dtype, max_iter: int):
+    def buffers(self, batch: int, dtype: torch.dtype, max_iter: int) -> dict:
+        """Work arrays for ``batch`` meshes of ``dtype`` and ``max_iter`` CG iterations, kept between calls."""
         key = (batch, dtype)
         w = self._buffers.get(key)
         if w is None or w["history"] < max_iter + 1:
@@ -198,145 +209,326 @@ class ARAPSolver:
             dev = _warp.device_of(torch.empty(0, device=self.device))
             shape = (batch, self.num_vertices)
             rows = max(max_iter + 1, w["history"] if w else 0)
-            w = {
-                "history": rows,
-                "covariances": None,  # only the unfused local step stores S
-                "rotations": wp.empty(shape, dtype=mat, device=dev),
-                "rhs": wp.empty(shape, dtype=vec, device=dev),
-                "r": wp.empty(shape, dtype=vec, device=dev),
-                "z": wp.empty(shape, dtype=vec, device=dev),
-                "p": wp.empty(shape, dtype=vec, device=dev),
-                "q": wp.empty(shape, dtype=vec, device=dev),
-                "rz": wp.empty((rows, batch), dtype=vec, device=dev),
-                "rr": wp.empty((rows, batch), dtype=vec, device=dev),
-                "pq": wp.empty((rows, batch), dtype=vec, device=dev),
-                "bb": wp.empty(batch, dtype=vec, device=dev),
-            }
+            w = {"history": rows, "covariances": None}  # only the unfused local step stores S
+            w.update({k: wp.empty(shape, dtype=mat, device=dev) for k in ("rotations",)})
+            w.update({k: wp.empty(shape, dtype=vec, device=dev) for k in ("rhs", "r", "z", "p", "q")})
+            w.update({k: wp.empty((rows, batch), dtype=vec, device=dev) for k in ("rz", "rr", "pq")})
+            w["bb"] = wp.empty(batch, dtype=vec, device=dev)
             self._buffers[key] = w
         return w
 
-    def __call__(self, rest, guess, anchors, iterations: int = 1, tol: float = 1e-6, max_iter: int | None = None):
+    def workspace(self, rest, guess, anchors, tol: float = 1e-6, max_iter: int | None = None) -> "ARAPWorkspace":
+        """The state of one solve (checked inputs, the iterate, the Dirichlet split, buffers).
+
+        ``rest``, ``guess``: ``(B, V, 3)`` float32/float64 on this solver's device; ``anchors`` ``(B, K)`` or
+        ``(K,)``. The iterate starts as a copy of ``guess``; see :class:`ARAPWorkspace` for its steps.
+        """
         rest, guess = _check_points(rest, guess, self.num_vertices)
         if rest.device != self.device:
             raise ValueError(f"rest/guess are on {rest.device}, this solver was built for {self.device}")
+        if rest.ndim != 3:
+            raise ValueError(f"rest/guess: expected a batch (B, V, 3), got {tuple(rest.shape)}")
+        anchors = _check_anchors(anchors, rest.shape[0], self.num_vertices, True)
+        _, tol, max_iter = _check_options(1, tol, max_iter)
+        return ARAPWorkspace(self, rest, guess, anchors, tol, self.default_max_iter() if max_iter is None else max_iter)
+
+    def __call__(self, rest, guess, anchors, iterations: int = 1, tol: float = 1e-6, max_iter: int | None = None):
+        rest, guess = _check_points(rest, guess, self.num_vertices)
         batched = rest.ndim == 3
         r3 = rest if batched else rest[None]
         g3 = guess if batched else guess[None]
         anchors = _check_anchors(anchors, r3.shape[0], self.num_vertices, batched)
         iterations, tol, max_iter = _check_options(iterations, tol, max_iter)
-        out = self._solve(r3, g3, anchors, iterations, tol, max_iter if max_iter is not None else self.default_max_iter())
+        with torch.no_grad():
+            work = self.workspace(r3, g3, anchors, tol, max_iter)
+            out = work.solve(iterations)
+        self.last_stats = work.stats
+        _warn_unconverged(self.last_stats)
         return out if batched else out[0]
 
-    @torch.no_grad()
-    def _solve(self, rest, guess, anchors: np.ndarray, iterations: int, tol: float, max_iter: int) -> torch.Tensor:
+
+class ARAPWorkspace:
+    """One batched solve of an :class:`ARAPSolver`: the steps of :meth:`solve`, callable one by one.
+
+    ``solve(iterations)`` is, per ARAP iteration: :meth:`local_step` (rotations), :meth:`assemble_rhs`,
+    then :meth:`cg_begin` and :meth:`cg_iteration` until :meth:`cg_done`, and :meth:`cg_finish`. Each
+    step launches Warp kernels on the whole batch (on the CPU over ``torch.get_num_threads()``
+    threads). ``y`` is the iterate ``(B, V, 3)``, updated in place; ``stats`` fills as it runs.
+
+    The pseudo-anchors: a connected component that holds no anchor would leave its translation free
+    (the Laplacian is singular there). One vertex of it is held at the guess while solving, then the
+    component is translated so that its centroid is the guess's: the answer the NumPy reference gives
+    too, reported as ``stats.unanchored_components``.
+    """
+
+    def __init__(self, solver: ARAPSolver, rest, guess, anchors: np.ndarray, tol: float, max_iter: int):
         import warp as wp
 
-        start = time.perf_counter()
-        phases: dict = {}
+        self.solver = solver
         B, V = rest.shape[0], rest.shape[1]
-        rest = rest.detach().contiguous()
-        y = guess.detach().clone(memory_format=torch.contiguous_format)
-        w = self._work(B, y.dtype, max_iter)
-        vec = wp.vec3d if y.dtype == torch.float64 else wp.vec3f
-        scalar = wp.float64 if y.dtype == torch.float64 else wp.float32
-        stream = _warp.stream_of(y)
-        dev = _warp.device_of(y)
-
-        # Dirichlet split as 1/deg on free vertices and exactly 0 on anchors (see kernels/cg.py).
-        inv_diag = self._inv_deg.to(y.dtype).expand(B, V).clone()
-        inv_diag.scatter_(1, torch.as_tensor(anchors, device=y.device), 0.0)
-        inv_diag_w = _warp.to_warp(inv_diag)
-        x_w = _warp.to_warp(rest, dtype=vec)
-        y_w = _warp.to_warp(y, dtype=vec)
-        tol2 = scalar(tol * tol)
-        dims, cg_dims = (B, V), (B, self._threads(dev, B))
-
-        def phase(name, t0):
-            if self.profile:
-                wp.synchronize_device(dev)
-                t1 = time.perf_counter()
-                phases[name] = phases.get(name, 0.0) + t1 - t0
-                return t1
-            return t0
-
-        its = np.zeros((iterations, B, 3), dtype=np.int64)
-        res = np.zeros((iterations, B, 3), dtype=np.float64)
-        with wp.ScopedStream(stream):  # memsets and host reads too follow torch's stream (no-op on CPU)
-            for it in range(iterations):
-                self._iterate(w, x_w, y_w, inv_diag_w, tol2, max_iter, dims, cg_dims, dev, stream, phase, its, res, it)
-        self.last_stats = ARAPStats(its, res, float(tol), max_iter, time.perf_counter() - start, phases)
-        _warn_unconverged(self.last_stats)
-        return y
-
-    def _iterate(self, w, x_w, y_w, inv_diag_w, tol2, max_iter, dims, cg_dims, dev, stream, phase, its, res, it):
-        """One local + global step on the whole batch, ``y_w`` updated in place."""
-        import warp as wp
-
-        from warpshape.kernels import arap as K
-
-        ip, ix = self._indptr, self._indices
-        t0 = time.perf_counter()
-        # Local step: best rotation of every cell.
-        if self.fused_local_step:
-            wp.launch(K.fit_rotations_fused, dims, inputs=[x_w, y_w, ip, ix], outputs=[w["rotations"]],
-                      device=dev, stream=stream)
-            t0 = phase("local step (S and R, fused)", t0)
+        self.batch, self.tol, self.max_iter = B, float(tol), int(max_iter)
+        # ARAP commutes with scaling; a power of two scales exactly, and keeps float32 squares of far
+        # too large (or small) coordinates from overflowing (underflowing) in S_i and its SVD.
+        self.scale = _power_of_two_scale(rest, guess)
+        if self.scale == 1.0:
+            self.rest, self.guess = rest.detach().contiguous(), guess.detach()
+            self.y = guess.detach().clone(memory_format=torch.contiguous_format)
         else:
-            if w["covariances"] is None:
-                w["covariances"] = wp.empty_like(w["rotations"])
-            wp.launch(K.accumulate_covariances, dims, inputs=[x_w, y_w, ip, ix], outputs=[w["covariances"]],
-                      device=dev, stream=stream)
-            t0 = phase("covariances", t0)
-            wp.launch(K.fit_rotations, dims, inputs=[w["covariances"]], outputs=[w["rotations"]],
-                      device=dev, stream=stream)
-            t0 = phase("svd rotations", t0)
-        # Global step: right-hand side, then CG warm-started from the current iterate.
-        wp.launch(K.assemble_rhs, dims, inputs=[x_w, w["rotations"], ip, ix], outputs=[w["rhs"]],
-                  device=dev, stream=stream)
-        t0 = phase("rhs", t0)
-        its[it], res[it] = self._cg(w, y_w, inv_diag_w, tol2, max_iter, cg_dims, dev, stream, phase)
+            self.rest = (rest.detach() * self.scale).contiguous()
+            self.guess = guess.detach() * self.scale
+            self.y = self.guess.clone(memory_format=torch.contiguous_format)
+        self.w = solver.buffers(B, self.y.dtype, self.max_iter)
+        self.vec = wp.vec3d if self.y.dtype == torch.float64 else wp.vec3f
+        self.scalar = wp.float64 if self.y.dtype == torch.float64 else wp.float32
+        self.stream = _warp.stream_of(self.y)
+        self.dev = _warp.device_of(self.y)
+        self.cpu_threads = torch.get_num_threads()
+        self.T = solver.threads(B)
+        idx = torch.as_tensor(anchors, device=self.y.device)
+        comps = solver.components
+        # K >= 1, so a connected mesh always holds an anchor; otherwise find the components that do not.
+        self.free = comps.unanchored(idx) if comps.count > 1 else None
+        if self.free is not None and not bool(self.free.any()):
+            self.free = None
+        self.pinned = None if self.free is None else comps.pins(self.free, idx)  # (B, P) pseudo-anchors
+        # Dirichlet split as 1/deg on free vertices and exactly 0 on (pseudo-)anchors (see kernels/cg.py).
+        inv_diag = solver._inv_deg.to(self.y.dtype).expand(B, V).clone()
+        inv_diag.scatter_(1, idx, 0.0)
+        if self.pinned is not None:
+            inv_diag.scatter_(1, self.pinned, 0.0)
+        self.inv_diag = _warp.to_warp(inv_diag)
+        self.x_w = _warp.to_warp(self.rest, dtype=self.vec)
+        self.y_w = _warp.to_warp(self.y, dtype=self.vec)
+        self.tol2 = self.scalar(self.tol * self.tol)
+        unanchored = np.zeros(B, dtype=np.int64) if self.free is None else self.free.sum(1).cpu().numpy()
+        self.stats = ARAPStats(np.zeros((0, B, 3), dtype=np.int64), np.zeros((0, B, 3)), self.tol, self.max_iter,
+                               unanchored_components=unanchored.astype(np.int64))
+        self._clock = time.perf_counter()
+        self._bb = None
 
-    def _cg(self, w, y_w, inv_diag_w, tol2, max_iter, dims, dev, stream, phase):
-        import warp as wp
+    # -- helpers -------------------------------------------------------------------------------------
+    def _launch(self, kernel, dim, inputs, outputs, thread_work: int = 1) -> None:
+        from warpshape.kernels.launch import launch
 
+        launch(kernel, dim, inputs, outputs, device=self.dev, stream=self.stream, threads=self.cpu_threads,
+               thread_work=thread_work)
+
+    def _phase(self, name: str) -> None:
+        """Close a timed phase when the solver profiles (one device synchronisation)."""
+        if self.solver.profile:
+            import warp as wp
+
+            wp.synchronize_device(self.dev)
+            now = time.perf_counter()
+            self.stats.phases[name] = self.stats.phases.get(name, 0.0) + now - self._clock
+            self._clock = now
+
+    # -- steps ---------------------------------------------------------------------------------------
+    def covariances(self) -> None:
+        """Edge covariances ``S_i`` of every cell into ``w["covariances"]`` (the unfused local step)."""
+        from warpshape.kernels import arap as K
+        from warpshape.kernels.launch import START
+
+        s, w = self.solver, self.w
+        if w["covariances"] is None:
+            import warp as wp
+
+            w["covariances"] = wp.empty_like(w["rotations"])
+        self._launch(K.accumulate_covariances, self.batch * s.num_vertices,
+                     [START, self.x_w, self.y_w, s.indptr, s.indices], [w["covariances"]], 8)
+        self._phase("covariances")
+
+    def rotations(self) -> None:
+        """Rotations ``R_i`` from the stored covariances (after :meth:`covariances`)."""
+        from warpshape.kernels import arap as K
+        from warpshape.kernels.launch import START
+
+        w = self.w
+        self._launch(K.fit_rotations, self.batch * self.solver.num_vertices, [START, w["covariances"]],
+                     [w["rotations"]], 64)
+        self._phase("svd rotations")
+
+    def local_step(self) -> None:
+        """Best rotation ``R_i`` of every cell of every mesh into ``w["rotations"]``: one fused kernel, or
+        :meth:`covariances` then :meth:`rotations` when the solver was built with ``fused_local_step=False``."""
+        from warpshape.kernels import arap as K
+        from warpshape.kernels.launch import START
+
+        s = self.solver
+        if not s.fused_local_step:
+            self.covariances()
+            self.rotations()
+            return
+        self._launch(K.fit_rotations_fused, self.batch * s.num_vertices,
+                     [START, self.x_w, self.y_w, s.indptr, s.indices], [self.w["rotations"]], 64)
+        self._phase("local step (S and R, fused)")
+
+    def assemble_rhs(self) -> None:
+        """The global step's right-hand side ``sum_j 1/2 (R_i + R_j)(x_i - x_j)`` into ``w["rhs"]``."""
+        from warpshape.kernels import arap as K
+        from warpshape.kernels.launch import START
+
+        s, w = self.solver, self.w
+        self._launch(K.assemble_rhs, self.batch * s.num_vertices, [START, self.x_w, w["rotations"], s.indptr, s.indices],
+                     [w["rhs"]], 8)
+        self._phase("rhs")
+
+    def cg_begin(self) -> None:
+        """Zero the histories; residual of the warm start ``y``; iteration 0 is next."""
         from warpshape.kernels import cg as C
+        from warpshape.kernels.launch import START
 
-        t0 = time.perf_counter()
-        rz, rr, pq, bb = w["rz"], w["rr"], w["pq"], w["bb"]
-        for a in (rz, rr, pq, bb):
+        s, w = self.solver, self.w
+        for a in (w["rz"], w["rr"], w["pq"], w["bb"]):
             a.zero_()
-        p, q = w["p"], w["q"]
-        T = dims[1]
-        ip, ix = self._indptr, self._indices
-        wp.launch(C.cg_initial_residual, dims, inputs=[y_w, w["rhs"], inv_diag_w, ip, ix, T],
-                  outputs=[w["r"], w["z"], p, q, rz, rr, bb], device=dev, stream=stream)
-        t0 = phase("cg: initial residual", t0)
-        bb_h = None
-        k = 0
-        while True:
-            if k % self.check_every == 0 or k == max_iter:
-                if bb_h is None:
-                    bb_h = bb.numpy().astype(np.float64)
-                stop = bool(np.all(rr[k].numpy() <= float(tol2) * bb_h)) or k == max_iter
-                t0 = phase("cg: convergence checks (host)", t0)
-                if stop:
-                    break
-            # p = z + beta p, q = L_ff p, p . q
-            wp.launch(C.cg_direction_matvec, dims, inputs=[w["z"], inv_diag_w, *self._ell, rz, rr, bb, tol2, k, T],
-                      outputs=[p, q, pq], device=dev, stream=stream)
-            t0 = phase("cg: direction + matvec", t0)
-            # x += alpha p, r -= alpha q, z = r / deg, r . z, r . r
-            wp.launch(C.cg_update, dims, inputs=[p, q, inv_diag_w, rz, rr, pq, bb, tol2, k, T],
-                      outputs=[y_w, w["r"], w["z"]], device=dev, stream=stream)
-            t0 = phase("cg: update", t0)
-            k += 1
-        # Per system: the first iteration at which it met the tolerance (it took no steps after).
-        hist = rr.numpy()[: k + 1].astype(np.float64)  # (k + 1, B, 3)
-        done = hist <= float(tol2) * bb_h[None]
+        self._launch(C.cg_initial_residual, (self.batch, self.T),
+                     [START, self.y_w, w["rhs"], self.inv_diag, s.indptr, s.indices, self.T],
+                     [w["r"], w["z"], w["p"], w["q"], w["rz"], w["rr"], w["bb"]], self._sweep)
+        self._bb = None
+        self._phase("cg: initial residual")
+
+    @property
+    def _sweep(self) -> int:
+        return max(1, self.solver.num_vertices // self.T)  # vertices one CG kernel thread visits
+
+    def cg_done(self, k: int) -> bool:
+        """Whether every system met the tolerance at iteration ``k`` (reads the history on the host)."""
+        if self._bb is None:
+            self._bb = self.w["bb"].numpy().astype(np.float64)
+        done = bool(np.all(self.w["rr"][k].numpy() <= float(self.tol2) * self._bb))
+        self._phase("cg: convergence checks (host)")
+        return done
+
+    def cg_iteration(self, k: int) -> None:
+        """CG iteration ``k`` of every system still active, in two launches (see ``kernels/cg.py``)."""
+        from warpshape.kernels import cg as C
+        from warpshape.kernels.launch import START
+
+        w, dims = self.w, (self.batch, self.T)
+        common = [w["rz"], w["rr"]]
+        # p = z + beta p, q = L_ff p, p . q
+        self._launch(C.cg_direction_matvec, dims,
+                     [START, w["z"], self.inv_diag, *self.solver.ell, *common, w["bb"], self.tol2, k, self.T],
+                     [w["p"], w["q"], w["pq"]], self._sweep)
+        self._phase("cg: direction + matvec")
+        # x += alpha p, r -= alpha q, z = r / deg, r . z, r . r
+        self._launch(C.cg_update, dims,
+                     [START, w["p"], w["q"], self.inv_diag, *common, w["pq"], w["bb"], self.tol2, k, self.T],
+                     [self.y_w, w["r"], w["z"]], self._sweep)
+        self._phase("cg: update")
+
+    def cg_finish(self, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """``(B, 3)`` iterations and relative residuals of every system after ``k`` iterations.
+
+        A system's count is the first iteration at which it met the tolerance (it took no steps after);
+        a mesh whose iterate is not finite (float32 overflow, say) gets residual ``inf``, never converged.
+        """
+        if self._bb is None:
+            self._bb = self.w["bb"].numpy().astype(np.float64)
+        bb = self._bb
+        hist = self.w["rr"].numpy()[: k + 1].astype(np.float64)  # (k + 1, B, 3)
+        done = hist <= float(self.tol2) * bb[None]
         its = np.where(done.any(0), done.argmax(0), k)
         final = np.take_along_axis(hist, its[None], 0)[0]
-        rel = np.sqrt(np.divide(final, bb_h, out=np.zeros_like(final), where=bb_h > 0))
+        rel = np.sqrt(np.divide(final, bb, out=np.zeros_like(final), where=bb > 0))
+        finite = torch.isfinite(self.y).flatten(1).all(1).cpu().numpy()
+        rel[~(finite & np.isfinite(rel).all(1))] = np.inf
         return its, rel
+
+    def solve(self, iterations: int = 1) -> torch.Tensor:
+        """Run ``iterations`` ARAP iterations on the whole batch; returns the iterate ``y (B, V, 3)``."""
+        start = time.perf_counter()
+        its, res = [], []
+        import warp as wp
+
+        with wp.ScopedStream(self.stream):  # memsets and host reads too follow torch's stream (no-op on CPU)
+            for _ in range(iterations):
+                self.local_step()
+                self.assemble_rhs()
+                self.cg_begin()
+                k = 0
+                check = self.solver.check_every
+                while not ((k % check == 0 or k == self.max_iter) and (self.cg_done(k) or k == self.max_iter)):
+                    self.cg_iteration(k)
+                    k += 1
+                i, r = self.cg_finish(k)
+                its.append(i)
+                res.append(r)
+        if self.free is not None:
+            self.solver.components.recentre(self.y, self.guess, self.free)
+        if self.scale != 1.0:
+            self.y /= self.scale
+        self.stats.cg_iterations = np.stack(its)
+        self.stats.residuals = np.stack(res)
+        self.stats.seconds = time.perf_counter() - start
+        return self.y
+
+
+def _power_of_two_scale(rest: torch.Tensor, guess: torch.Tensor) -> float:
+    """``2^-e`` that brings the largest coordinate near 1 where it lies outside ``[2^-16, 2^16]``, else 1."""
+    m = float(torch.maximum(rest.abs().max(), guess.abs().max()))
+    if m == 0.0 or 2.0**-16 <= m <= 2.0**16:
+        return 1.0
+    return math.ldexp(1.0, -math.frexp(m)[1])
+
+
+class Components:
+    """Connected components of a topology, for the pseudo-anchors of :class:`ARAPWorkspace`.
+
+    Attributes:
+        labels: ``(V,)`` int64 component of every vertex; ``0 .. count - 1`` for the components with
+            faces, ``count`` for vertices no face uses (they stay at the guess and are never pinned).
+        count: number of components with at least one face.
+        first: ``(count,)`` int64 the lowest vertex of each component (the one pinned when unanchored).
+        sizes: ``(count,)`` int64 vertices per component.
+    """
+
+    def __init__(self, template: Template, device):
+        import scipy.sparse as sp
+        from scipy.sparse.csgraph import connected_components
+
+        V = template.num_vertices
+        adj = sp.csr_matrix((np.ones(len(template.adj_indices)), template.adj_indices, template.adj_indptr),
+                            shape=(V, V))
+        _, raw = connected_components(adj, directed=False)
+        used = template.degrees > 0
+        kept, labels = np.unique(raw[used], return_inverse=True)
+        self.count = len(kept)
+        full = np.full(V, self.count, dtype=np.int64)
+        full[used] = labels
+        first = np.full(self.count, V, dtype=np.int64)
+        np.minimum.at(first, labels, np.nonzero(used)[0])
+        self.labels = torch.as_tensor(full, device=device)
+        self.first = torch.as_tensor(first, device=device)
+        self.sizes = torch.as_tensor(np.bincount(labels, minlength=self.count), device=device)
+
+    def unanchored(self, anchors: torch.Tensor) -> torch.Tensor:
+        """``(B, count)`` bool: the components that hold no anchor of each sample ``anchors (B, K)``."""
+        hit = torch.zeros(anchors.shape[0], self.count + 1, dtype=torch.bool, device=anchors.device)
+        hit.scatter_(1, self.labels[anchors], True)
+        return ~hit[:, : self.count]
+
+    def pins(self, free: torch.Tensor, anchors: torch.Tensor) -> torch.Tensor:
+        """``(B, P)`` the first vertex of every unanchored component (``free (B, count)``), per sample;
+        samples with fewer repeat their first anchor, which is held already."""
+        P = int(free.sum(1).max())
+        pins = anchors[:, :1].expand(-1, P).clone()
+        for b in torch.nonzero(free.any(1)).flatten().tolist():
+            reps = self.first[free[b]]
+            pins[b, : len(reps)] = reps
+        return pins
+
+    def recentre(self, y: torch.Tensor, guess: torch.Tensor, free: torch.Tensor) -> None:
+        """Translate every unanchored component of ``y (B, V, 3)`` in place so that its centroid is the
+        one of ``guess``; ``free (B, count)`` from :meth:`unanchored`."""
+        B = y.shape[0]
+        lab = self.labels.expand(B, -1)[..., None].expand(-1, -1, 3)  # (B, V, 3)
+        sums = torch.zeros(B, self.count + 1, 3, dtype=torch.float64, device=y.device)
+        sums.scatter_add_(1, lab, (guess - y).to(torch.float64))
+        shift = sums[:, : self.count] / self.sizes[None, :, None]
+        shift = torch.where(free[..., None], shift, torch.zeros_like(shift))
+        shift = torch.cat([shift, shift.new_zeros(B, 1, 3)], 1)  # isolated vertices: no shift
+        y += torch.gather(shift, 1, lab).to(y.dtype)
 
 
 def _check_options(iterations, tol, max_iter):
@@ -350,8 +542,16 @@ def _check_options(iterations, tol, max_iter):
 
 
 def _warn_unconverged(stats: ARAPStats) -> None:
-    bad = stats.residuals > stats.tol
-    if bad.any():
+    bad = ~(stats.residuals <= stats.tol)
+    if np.isinf(stats.residuals).any():
+        meshes = np.nonzero(np.isinf(stats.residuals).any(axis=(0, 2)))[0]
+        warnings.warn(
+            f"ARAP: the result of {len(meshes)} mesh(es) (first: {int(meshes[0])}) is not finite: the "
+            "coordinates overflow the floating-point type; pass float64 or rescale the meshes",
+            RuntimeWarning,
+            stacklevel=3,
+        )
+    elif bad.any():
         it, b, c = np.unravel_index(int(np.argmax(np.where(bad, stats.residuals, -1.0))), bad.shape)
         warnings.warn(
             f"ARAP: {int(bad.sum())} of {bad.size} conjugate-gradient systems (ARAP iteration x mesh x "
@@ -365,7 +565,7 @@ def _warn_unconverged(stats: ARAPStats) -> None:
 # --------------------------------------------------------------------------------------------------
 # NumPy / SciPy reference
 # --------------------------------------------------------------------------------------------------
-def _reference_operators(faces: np.ndarray, num_vertices: int):
+def reference_operators(faces: np.ndarray, num_vertices: int):
     """Adjacency ``A`` (V, V) 0/1 CSR, directed edges ``(src, dst)`` and the scatter ``M`` (V, E): src."""
     import scipy.sparse as sp
 
@@ -379,7 +579,7 @@ def _reference_operators(faces: np.ndarray, num_vertices: int):
     return adj, src, dst, scatter
 
 
-def _reference_rotations(x: np.ndarray, y: np.ndarray, src, dst, scatter) -> np.ndarray:
+def reference_rotations(x: np.ndarray, y: np.ndarray, src, dst, scatter) -> np.ndarray:
     """``(V, 3, 3)`` R_i of one mesh by NumPy's SVD, reflections fixed as in Sorkine & Alexa."""
     ex = x[dst] - x[src]  # (E, 3) rest edges x_j - x_i
     ey = y[dst] - y[src]
@@ -392,7 +592,7 @@ def _reference_rotations(x: np.ndarray, y: np.ndarray, src, dst, scatter) -> np.
     return r
 
 
-def _reference_rhs(x: np.ndarray, rot: np.ndarray, src, dst, scatter) -> np.ndarray:
+def reference_rhs(x: np.ndarray, rot: np.ndarray, src, dst, scatter) -> np.ndarray:
     """``(V, 3)`` b_i = sum_j 1/2 (R_i + R_j)(x_i - x_j)."""
     e = np.einsum("eab,eb->ea", rot[src] + rot[dst], x[src] - x[dst]) * 0.5
     return np.asarray(scatter @ e)
@@ -400,6 +600,7 @@ def _reference_rhs(x: np.ndarray, rot: np.ndarray, src, dst, scatter) -> np.ndar
 
 def _arap_numpy(rest, guess, faces, anchors, iterations, tol) -> tuple[torch.Tensor, ARAPStats]:
     import scipy.sparse as sp
+    from scipy.sparse.csgraph import connected_components
     from scipy.sparse.linalg import factorized
 
     start = time.perf_counter()
@@ -407,16 +608,25 @@ def _arap_numpy(rest, guess, faces, anchors, iterations, tol) -> tuple[torch.Ten
     x_all = (rest if batched else rest[None]).detach().cpu().numpy().astype(np.float64)
     y_all = (guess if batched else guess[None]).detach().cpu().numpy().astype(np.float64)
     B, V = x_all.shape[:2]
-    adj, src, dst, scatter = _reference_operators(faces, V)
+    adj, src, dst, scatter = reference_operators(faces, V)
     deg = np.asarray(adj.sum(axis=1)).ravel()
     lap = (sp.diags(deg) - adj).tocsr()
+    _, comp = connected_components(adj, directed=False)
     out = y_all.copy()
     res = np.zeros((iterations, B, 3))
+    unanchored = np.zeros(B, dtype=np.int64)
     solvers: dict = {}  # one factorisation per distinct anchor set
     for b in range(B):
         fixed = np.zeros(V, dtype=bool)
         fixed[anchors[b]] = True
         fixed |= deg == 0
+        # A component without an anchor has a free translation: hold its lowest vertex while solving,
+        # then move the component so that its centroid is the guess's.
+        loose = np.setdiff1d(np.unique(comp[deg > 0]), comp[anchors[b]])
+        unanchored[b] = len(loose)
+        members = [np.nonzero(comp == c)[0] for c in loose]
+        for m in members:
+            fixed[m[0]] = True
         free = np.nonzero(~fixed)[0]
         key = fixed.tobytes()
         if key not in solvers:
@@ -425,14 +635,16 @@ def _arap_numpy(rest, guess, faces, anchors, iterations, tol) -> tuple[torch.Ten
         solve, l_ff, a_fd = solvers[key]
         y = out[b]
         for it in range(iterations):
-            rot = _reference_rotations(x_all[b], y, src, dst, scatter)
-            f = _reference_rhs(x_all[b], rot, src, dst, scatter)[free] + a_fd @ y[fixed]  # (n_free, 3)
+            rot = reference_rotations(x_all[b], y, src, dst, scatter)
+            f = reference_rhs(x_all[b], rot, src, dst, scatter)[free] + a_fd @ y[fixed]  # (n_free, 3)
             sol = np.stack([solve(f[:, c]) for c in range(3)], axis=1)
             y = y.copy()
             y[free] = sol
             fn = np.linalg.norm(f, axis=0)
             rn = np.linalg.norm(f - l_ff @ sol, axis=0)
             res[it, b] = np.divide(rn, fn, out=np.zeros(3), where=fn > 0)
+        for m in members:
+            y[m] += (y_all[b, m] - y[m]).mean(axis=0)
         out[b] = y
     result = torch.from_numpy(out if batched else out[0]).to(device=guess.device, dtype=guess.dtype)
     # The float64 solution rounded to float32 would move anchors by nothing, but copy them bit-exactly.
@@ -440,8 +652,10 @@ def _arap_numpy(rest, guess, faces, anchors, iterations, tol) -> tuple[torch.Ten
     r3 = result if batched else result[None]
     idx = torch.as_tensor(anchors, device=guess.device)
     r3.scatter_(1, idx[..., None].expand(-1, -1, 3), torch.gather(g, 1, idx[..., None].expand(-1, -1, 3)))
+    finite = torch.isfinite(r3).flatten(1).all(1).cpu().numpy()
+    res[:, ~finite] = np.inf
     stats = ARAPStats(np.zeros((iterations, B, 3), dtype=np.int64), res, float(tol), None,
-                      time.perf_counter() - start)
+                      time.perf_counter() - start, unanchored_components=unanchored)
     return result, stats
 
 
@@ -507,6 +721,7 @@ def arap(rest, guess, faces, anchors, iterations: int = 1, backend: str = "warp"
     iterations, tol, max_iter = _check_options(iterations, tol, max_iter)
     with torch.no_grad():
         out, stats = _arap_numpy(rest, guess, f, a, iterations, tol)
+    _warn_unconverged(stats)
     out.arap_stats = stats
     return out
 
@@ -525,10 +740,10 @@ def arap_energy(rest, deformed, faces) -> torch.Tensor:
     y = torch.as_tensor(deformed).detach().cpu().double().numpy()
     batched = x.ndim == 3
     x, y = (x, y) if batched else (x[None], y[None])
-    _, src, dst, scatter = _reference_operators(f, x.shape[1])
+    _, src, dst, scatter = reference_operators(f, x.shape[1])
     out = []
     for xb, yb in zip(x, y):
-        rot = _reference_rotations(xb, yb, src, dst, scatter)
+        rot = reference_rotations(xb, yb, src, dst, scatter)
         d = (yb[src] - yb[dst]) - np.einsum("eab,eb->ea", rot[src], xb[src] - xb[dst])
         out.append(float((d * d).sum()))
     e = torch.tensor(out, dtype=torch.float64)

@@ -9,7 +9,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from .ops import CSR, SpiralIndex, _check_backend, check_spirals, sparse_matmul, spiral_gather, spiral_index
+from .ops import CSR, SpiralIndex, check_backend, check_spirals, sparse_matmul, spiral_gather, spiral_index
 
 FORMS = ("auto", "gather", "gather-sum")
 
@@ -65,7 +65,7 @@ class SpiralConv(nn.Module):
 
     def __init__(self, in_channels: int, out_channels: int, spirals, backend: str = "warp", form: str = "auto"):
         super().__init__()
-        _check_backend(backend)
+        check_backend(backend)
         if form not in FORMS:
             raise ValueError(f"unknown form {form!r}; expected one of {FORMS}")
         s = check_spirals(spirals).cpu()
@@ -82,10 +82,11 @@ class SpiralConv(nn.Module):
         self.register_buffer("spirals", s)
         # The kernels read int32; converting once here keeps the cast out of every forward pass.
         self.register_buffer("spirals_int32", s.to(torch.int32), persistent=False)
-        index = spiral_index(s)
-        _register_csr(self, "inverse", index.inverse, persistent=False)
-        _register_csr(self, "gather", index.gather, persistent=False)
-        if form == "gather-sum":
+        if form == "gather" and backend == "warp":  # the inverse gather: the backward of the Warp gather
+            index = spiral_index(s)
+            _register_csr(self, "inverse", index.inverse, persistent=False)
+            _register_csr(self, "gather", index.gather, persistent=False)
+        elif form == "gather-sum":
             a = _gather_sum_csr(s)
             _register_csr(self, "gsum", a, persistent=False)
             _register_csr(self, "gsum_t", a.transpose(), persistent=False)
@@ -145,7 +146,7 @@ class Pool(nn.Module):
 
     def __init__(self, matrix, backend: str = "warp"):
         super().__init__()
-        _check_backend(backend)
+        check_backend(backend)
         # float64 weights: a float32 model casts them once with .float(); a float64 one keeps them exact.
         a = matrix if isinstance(matrix, CSR) else CSR.from_scipy(matrix, torch.float64)
         self.shape = a.shape

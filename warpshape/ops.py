@@ -2,7 +2,9 @@
 
 Each public op checks its inputs, then calls a private ``torch.autograd.Function`` that views the
 tensors as Warp arrays without copying (``wp.from_torch``), launches on the tensors' device (on the
-current torch stream on CUDA) and returns torch tensors. ``backend="torch"`` runs the same op with plain
+current torch stream on CUDA; on the CPU over ``torch.get_num_threads()`` threads, so
+``OMP_NUM_THREADS`` and ``torch.set_num_threads`` govern the Warp kernels as they govern torch's) and
+returns torch tensors. ``backend="torch"`` runs the same op with plain
 torch (``index_select`` / ``torch.sparse.mm``): the reference in tests and a switch for users.
 """
 
@@ -18,7 +20,8 @@ from . import _warp
 BACKENDS = ("warp", "torch")
 
 
-def _check_backend(backend: str) -> None:
+def check_backend(backend: str) -> None:
+    """Raise ``ValueError`` unless ``backend`` is one of :data:`BACKENDS` (``"warp"``, ``"torch"``)."""
     if backend not in BACKENDS:
         raise ValueError(f"unknown backend {backend!r}; expected one of {BACKENDS}")
 
@@ -128,6 +131,7 @@ def _spmm_warp(a: CSR, x: torch.Tensor) -> torch.Tensor:
         num_cols=x.shape[1],
         num_channels=x.shape[2] // width,
         stream=_warp.stream_of(x),
+        threads=torch.get_num_threads(),
     )
     return out
 
@@ -157,7 +161,7 @@ def sparse_matmul(x: torch.Tensor, a: CSR, a_t: CSR | None = None, backend: str 
     Returns:
         ``(B, R, C)`` with ``x``'s dtype and device.
     """
-    _check_backend(backend)
+    check_backend(backend)
     _check_features(x, a.shape[1])
     if a.values.dtype != x.dtype or a.values.device != x.device:
         a = a.to(x.device, x.dtype)
@@ -249,6 +253,7 @@ class _SpiralGather(torch.autograd.Function):
             batch=b,
             num_channels=c // width,
             stream=_warp.stream_of(x),
+            threads=torch.get_num_threads(),
         )
         ctx.index = index
         ctx.channels = c
@@ -277,7 +282,7 @@ def spiral_gather(x: torch.Tensor, spirals, backend: str = "warp") -> torch.Tens
         ``(B, V, L*C)`` with ``x``'s dtype and device. Differentiable in ``x``; padding entries get
         zero values and pass no gradient.
     """
-    _check_backend(backend)
+    check_backend(backend)
     if isinstance(spirals, SpiralIndex):
         _check_features(x, spirals.num_vertices)
         index, table = spirals, spirals.spirals

@@ -59,97 +59,10 @@ import numpy as np
 import torch
 
 from ._cli import ArgumentParser
+from .synthetic import closed_mesh, deformed_batch, random_anchors, synthetic_dataset
+from .torch_arap import TorchARAP, rotations_from_svd
 
-ANCHOR_FRACTION = 0.05  # share of anchors per sample in the ARAP inputs (training draws 1-10 %)
 TIMING_KEYS = ("data", "forward", "arap", "backward", "optimizer")
-
-
-# --------------------------------------------------------------------------------------------------
-# inputs
-# --------------------------------------------------------------------------------------------------
-def closed_mesh(num_vertices: int = 6890, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
-    """A closed, bumpy genus-0 triangle mesh with exactly ``num_vertices`` vertices.
-
-    An icosphere a little finer than needed, bumped and jittered so valences and edge lengths vary as on
-    a registered body template, then simplified by quadric collapses (``fast_simplification``) to
-    ``F = 2V - 4`` faces. About 20 ms at 6,890 vertices. The benchmarks use it too.
-
-    Returns:
-        vertices ``(V, 3)`` float64, about 1 unit across; faces ``(2V - 4, 3)`` int64.
-    """
-    import fast_simplification
-    import trimesh
-
-    if num_vertices < 12:
-        raise ValueError(f"num_vertices: need at least 12, got {num_vertices}")
-    level = max(1, math.ceil(math.log(max(num_vertices - 2, 1) / 10, 4)))
-    sphere = trimesh.creation.icosphere(subdivisions=level)
-    v = np.asarray(sphere.vertices)
-    v = v * (1 + 0.05 * np.sin(5 * v[:, :1]) * np.cos(3 * v[:, 1:2]))
-    v = v + 0.002 * np.random.default_rng(seed).standard_normal(v.shape)
-    target = 2 * num_vertices - 4  # closed genus 0: F = 2V - 4
-    if target >= len(sphere.faces):
-        return v, np.asarray(sphere.faces, dtype=np.int64)
-    vs, fs = fast_simplification.simplify(
-        v.astype(np.float32), np.asarray(sphere.faces, np.int32), target_reduction=1.0 - target / len(sphere.faces)
-    )
-    return vs.astype(np.float64), fs.astype(np.int64)
-
-
-def deformed_batch(vertices: np.ndarray, batch: int, seed: int = 0,
-                   dtype: torch.dtype = torch.float32) -> tuple[torch.Tensor, torch.Tensor]:
-    """Rest meshes and ARAP guesses: ``(B, V, 3)`` of ``dtype`` each.
-
-    The rest is the mesh itself; each guess is it bent and twisted by a random amount along its height,
-    plus noise of 0.5 % of its size: a proxy that is close to, but not, a rigid motion of the rest.
-    """
-    g = torch.Generator().manual_seed(seed)
-    x = torch.as_tensor(vertices, dtype=dtype).expand(batch, -1, -1).contiguous()
-    h = (x[..., 2] - x[..., 2].min()) / (x[..., 2].max() - x[..., 2].min())  # 0..1 along z
-    twist = 1.5 * (torch.rand(batch, 1, generator=g, dtype=dtype) - 0.5) * h
-    bend = 0.8 * (torch.rand(batch, 1, generator=g, dtype=dtype) - 0.5) * h
-    y = x.clone()
-    c, s = torch.cos(twist), torch.sin(twist)
-    y[..., 0], y[..., 1] = c * x[..., 0] - s * x[..., 1], s * x[..., 0] + c * x[..., 1]
-    c, s = torch.cos(bend), torch.sin(bend)
-    y0, y2 = y[..., 0].clone(), y[..., 2].clone()
-    y[..., 0], y[..., 2] = c * y0 + s * y2, -s * y0 + c * y2
-    y += 0.005 * torch.randn(y.shape, generator=g, dtype=dtype)
-    return x, y
-
-
-def random_anchors(batch: int, num_vertices: int, fraction: float = ANCHOR_FRACTION, seed: int = 0) -> torch.Tensor:
-    """``(B, K)`` int64 anchors, ``K = max(1, round(fraction V))`` distinct vertices per sample."""
-    g = torch.Generator().manual_seed(seed)
-    k = max(1, int(round(fraction * num_vertices)))
-    return torch.rand((batch, num_vertices), generator=g).argsort(dim=1)[:, :k]
-
-
-def synthetic_dataset(vertices: np.ndarray, faces: np.ndarray, subjects: int, poses: int, seed: int = 0):
-    """A :class:`~warpshape.datasets.MeshDataset` of ``subjects x poses`` meshes on one template.
-
-    Subject ``s`` is the template scaled per axis (its "shape"), pose ``p`` a bend and twist along z (as in
-    :func:`deformed_batch`). Meshes are float32, centred; enough for timing a training step, not for
-    learning anything.
-    """
-    from warpshape.datasets import MeshDataset
-
-    rng = np.random.default_rng(seed)
-    out = np.empty((subjects * poses, len(vertices), 3), dtype=np.float32)
-    for s in range(subjects):
-        shaped = vertices * rng.uniform(0.8, 1.2, size=3)
-        _, posed = deformed_batch(shaped, poses, seed=seed + 1 + s)
-        out[s * poses : (s + 1) * poses] = posed.numpy()
-    out -= out.mean(axis=1, keepdims=True)
-    return MeshDataset(
-        name="synthetic",
-        description=f"{subjects} scaled copies of a closed {len(vertices)}-vertex mesh x {poses} bends/twists",
-        vertices=out,
-        faces=np.asarray(faces, dtype=np.int64),
-        subjects=np.repeat(np.arange(subjects, dtype=np.int64), poses),
-        split="train",
-        options={"subjects": subjects, "poses": poses, "vertices": len(vertices), "seed": seed},
-    )
 
 
 # --------------------------------------------------------------------------------------------------
@@ -329,144 +242,28 @@ def profile_pooling(rep: Report, vertices, faces, batch, channels, repeat, devic
         ], repeat, sync)
 
 
-def _rotations_from_svd(u, vt, lib):
-    """``R = V U^T`` with U's last column negated where ``det R < 0`` (``lib``: torch or numpy)."""
-    if lib is torch:
-        r = vt.transpose(-1, -2) @ u.transpose(-1, -2)
-        sign = torch.where(torch.linalg.det(r) < 0, -1.0, 1.0).to(u.dtype)
-        u = u.clone()
-        u[..., :, 2] *= sign[..., None]
-        return vt.transpose(-1, -2) @ u.transpose(-1, -2)
-    r = np.swapaxes(vt, -1, -2) @ np.swapaxes(u, -1, -2)
-    flip = np.linalg.det(r) < 0
-    u[flip, :, 2] *= -1.0
-    r[flip] = np.swapaxes(vt[flip], -1, -2) @ np.swapaxes(u[flip], -1, -2)
-    return r
-
-
-class TorchARAP:
-    """One uniform-weight ARAP iteration in plain torch: the torch counterpart of every ARAP kernel.
-
-    Args:
-        faces: ``(F, 3)`` int64; num_vertices: ``V``; device: torch device.
-
-    Edges are the directed one-ring ``(src, dst)``, both directions, ``(E,)`` int64; the Laplacian is a
-    coalesced torch sparse COO ``(V, V)`` float32; CG vectors are ``(V, B*3)`` so one sparse product serves the batch.
-    """
-
-    def __init__(self, faces, num_vertices: int, device):
-        from warpshape.mesh import Template
-
-        t = Template.from_faces(faces, num_vertices)
-        deg = np.diff(t.adj_indptr)
-        self.src = torch.as_tensor(np.repeat(np.arange(num_vertices), deg), device=device)
-        self.dst = torch.as_tensor(t.adj_indices.astype(np.int64), device=device)
-        rows = torch.cat([torch.arange(num_vertices, device=device), self.src])
-        cols = torch.cat([torch.arange(num_vertices, device=device), self.dst])
-        vals = torch.cat([torch.as_tensor(deg, dtype=torch.float32, device=device),
-                          -torch.ones(len(self.src), device=device)])
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", UserWarning)  # torch: "sparse CSR support is in beta"
-            lap = torch.sparse_coo_tensor(torch.stack([rows, cols]), vals, (num_vertices,) * 2, check_invariants=False)
-            # COO: torch's CPU product with it measured 2x faster than with CSR here (20 vs 45 ms, V = 6890).
-            self.lap = lap.coalesce()
-        self.deg = torch.as_tensor(deg, dtype=torch.float32, device=device)
-        self.V = num_vertices
-
-    def covariances(self, x, y):
-        """``S (B, V, 3, 3)`` from rest ``x`` and guess ``y`` ``(B, V, 3)``."""
-        ex = x[:, self.dst] - x[:, self.src]
-        ey = y[:, self.dst] - y[:, self.src]
-        s = x.new_zeros(x.shape[0], self.V, 3, 3)
-        return s.index_add_(1, self.src, ex[..., :, None] * ey[..., None, :])
-
-    @staticmethod
-    def rotations(s):
-        u, _, vt = torch.linalg.svd(s)
-        return _rotations_from_svd(u, vt, torch)
-
-    def rhs(self, x, rot):
-        """``b (B, V, 3)``: ``sum_j 1/2 (R_i + R_j)(x_i - x_j)``."""
-        e = 0.5 * ((rot[:, self.src] + rot[:, self.dst]) @ (x[:, self.src] - x[:, self.dst])[..., None])[..., 0]
-        return x.new_zeros(x.shape).index_add_(1, self.src, e)
-
-    def cg_state(self, y, b, anchors):
-        """Jacobi-PCG state for ``L_ff y_f = b_f + A_fd y_d``, warm-started at ``y``; vectors ``(V, B*3)``."""
-        B = y.shape[0]
-        free = torch.ones(B, self.V, device=y.device)
-        free.scatter_(1, anchors, 0.0)
-        free = free.T.repeat_interleave(3, dim=1)  # (V, B*3), column b*3 + c
-        inv_diag = free / self.deg.clamp(min=1)[:, None]
-        xk = y.permute(1, 0, 2).reshape(self.V, B * 3).clone()
-        bk = b.permute(1, 0, 2).reshape(self.V, B * 3)
-        f = free * (bk - torch.sparse.mm(self.lap, xk * (1 - free)))  # Dirichlet values moved to the right-hand side
-        r = free * (bk - torch.sparse.mm(self.lap, xk))
-        z = r * inv_diag
-        return {"x": xk, "r": r, "z": z, "p": z.clone(), "rz": (r * z).sum(0), "ff": (f * f).sum(0),
-                "free": free, "inv_diag": inv_diag}
-
-    def cg_iteration(self, s):
-        """One PCG iteration in place: one sparse product, three reductions."""
-        q = s["free"] * torch.sparse.mm(self.lap, s["p"])
-        pq = (s["p"] * q).sum(0)
-        alpha = torch.where(pq != 0, s["rz"] / pq, torch.zeros_like(pq))
-        s["x"] += alpha * s["p"]
-        s["r"] -= alpha * q
-        s["z"] = s["r"] * s["inv_diag"]
-        rz = (s["r"] * s["z"]).sum(0)
-        beta = torch.where(s["rz"] != 0, rz / s["rz"], torch.zeros_like(rz))
-        s["p"] = s["z"] + beta * s["p"]
-        s["rz"] = rz
-
-    def step(self, x, y, anchors, tol: float = 1e-6, max_iter: int = 2000, check_every: int = 4):
-        """One ARAP iteration, CG to relative residual ``tol``; returns ``(B, V, 3)``."""
-        b = self.rhs(x, self.rotations(self.covariances(x, y)))
-        s = self.cg_state(y, b, anchors)
-        for k in range(max_iter):
-            if k % check_every == 0 and bool(((s["r"] * s["r"]).sum(0) <= tol * tol * s["ff"]).all()):
-                break
-            self.cg_iteration(s)
-        return s["x"].reshape(self.V, x.shape[0], 3).permute(1, 0, 2)
-
-
 def profile_arap(rep: Report, vertices, faces, batch, repeat, device, sync) -> None:
-    """Each ARAP kernel, one CG iteration and the whole step, Warp vs torch vs NumPy/SciPy."""
-    import scipy.sparse as sp
-    import warp as wp
+    """Each ARAP kernel, one CG iteration and the whole step, Warp vs torch vs NumPy/SciPy.
 
-    from warpshape import _warp
-    from warpshape.arap import ARAPSolver, _reference_operators, _reference_rhs, arap
-    from warpshape.kernels import arap as K
-    from warpshape.kernels import cg as C
-    from warpshape.mesh import Template
+    The Warp rows run the steps of one :class:`~warpshape.arap.ARAPWorkspace` (what the solver runs),
+    one by one.
+    """
+    import scipy.sparse as sp
+
+    from warpshape.arap import ARAPSolver, arap, reference_operators, reference_rhs
 
     V = len(vertices)
     rest, guess = deformed_batch(vertices, batch)
     rest, guess = rest.to(device), guess.to(device)
     anchors = random_anchors(batch, V).to(device)
     shape = {"B": batch, "V": V}
-    wdev = _warp.device_of(rest)
-    stream = _warp.stream_of(rest)
-    t = Template.from_faces(faces, V)
-    ip_t = torch.as_tensor(t.adj_indptr.astype(np.int32), device=device)
-    ix_t = torch.as_tensor(t.adj_indices.astype(np.int32), device=device)
-    ip, ix = _warp.to_warp(ip_t), _warp.to_warp(ix_t)
-    x_w = _warp.to_warp(rest, dtype=wp.vec3f)
-    y_w = _warp.to_warp(guess, dtype=wp.vec3f)
-    cov_t = torch.empty(batch, V, 3, 3, device=device)
-    rot_t = torch.empty(batch, V, 3, 3, device=device)
-    rhs_t = torch.empty(batch, V, 3, device=device)
-    cov_w, rot_w = _warp.to_warp(cov_t, dtype=wp.mat33f), _warp.to_warp(rot_t, dtype=wp.mat33f)
-    rhs_w = _warp.to_warp(rhs_t, dtype=wp.vec3f)
-    dims = (batch, V)
-
-    def launch(kernel, inputs, outputs, dim=dims):
-        wp.launch(kernel, dim, inputs=inputs, outputs=outputs, device=wdev, stream=stream)
-
     tarap = TorchARAP(faces, V, device)
-    adj, src, dst, scatter = _reference_operators(np.asarray(faces), V)
+    adj, src, dst, scatter = reference_operators(np.asarray(faces), V)
     x_np, y_np = rest.cpu().numpy().astype(np.float64), guess.cpu().numpy().astype(np.float64)
     scatter_b = scatter.tocsr()
+    # tol = 0 keeps every CG system active, so each timed iteration does the full work.
+    solver = ARAPSolver(faces, V, device, fused_local_step=False)
+    work = solver.workspace(rest, guess, anchors, tol=1e-30, max_iter=3 * repeat + 3)
 
     def numpy_cov():
         ex = x_np[:, dst] - x_np[:, src]  # (B, E, 3)
@@ -476,57 +273,38 @@ def profile_arap(rep: Report, vertices, faces, batch, repeat, device, sync) -> N
 
     rep.section("ARAP local and global step kernels (float32; NumPy in float64 as the reference runs)")
     rep.group("edge covariance", shape, [
-        ("warp", lambda: launch(K.accumulate_covariances, [x_w, y_w, ip, ix], [cov_w])),
+        ("warp", work.covariances),
         ("torch", lambda: tarap.covariances(rest, guess)),
         ("numpy", numpy_cov),
     ], repeat, sync)
+    cov_t = torch.as_tensor(work.w["covariances"].numpy()).to(device)
     s_np = cov_t.cpu().numpy().reshape(-1, 3, 3).astype(np.float64)
 
     def numpy_svd():
         u, _, vt = np.linalg.svd(s_np)
-        return _rotations_from_svd(u, vt, np)
+        return rotations_from_svd(u, vt, np)
 
     rep.group("svd rotations", shape, [
-        ("warp", lambda: launch(K.fit_rotations, [cov_w], [rot_w])),
+        ("warp", work.rotations),
         ("torch", lambda: tarap.rotations(cov_t.reshape(-1, 3, 3))),
         ("numpy", numpy_svd),
     ], repeat, sync)
-    rep.group("local step fused", shape, [
-        ("warp", lambda: launch(K.fit_rotations_fused, [x_w, y_w, ip, ix], [rot_w])),
-    ], repeat, sync)
+    solver.fused_local_step = True
+    rep.group("local step fused", shape, [("warp", work.local_step)], repeat, sync)
+    rot_t = torch.as_tensor(work.w["rotations"].numpy()).to(device)
     rot_np = rot_t.cpu().numpy().astype(np.float64)
     rep.group("rhs assembly", shape, [
-        ("warp", lambda: launch(K.assemble_rhs, [x_w, rot_w, ip, ix], [rhs_w])),
+        ("warp", work.assemble_rhs),
         ("torch", lambda: tarap.rhs(rest, rot_t)),
-        ("numpy", lambda: [_reference_rhs(x_np[b], rot_np[b], src, dst, scatter) for b in range(batch)]),
+        ("numpy", lambda: [reference_rhs(x_np[b], rot_np[b], src, dst, scatter) for b in range(batch)]),
     ], repeat, sync)
+    rhs_t = torch.as_tensor(work.w["rhs"].numpy()).to(device)
 
-    # One CG iteration: tol = 0 keeps every system active, so each timed iteration does the full work.
-    solver = ARAPSolver(faces, V, device)
-    threads = solver._threads(wdev, batch)
-    inv_deg = 1.0 / torch.as_tensor(np.maximum(t.degrees, 1), dtype=torch.float32, device=device)
-    inv_diag = inv_deg.expand(batch, V).clone().scatter_(1, anchors, 0.0)
-    inv_diag_w = _warp.to_warp(inv_diag)
-    ell = [_warp.to_warp(torch.as_tensor(a, device=device))
-           for a in C.ell_adjacency(t.adj_indptr, t.adj_indices, int(C.ELL_WIDTH))]
-    history = repeat + 3
-    y_cg = guess.clone()
-    y_cg_w = _warp.to_warp(y_cg, dtype=wp.vec3f)
-    vec = [wp.zeros(dims, dtype=wp.vec3f, device=wdev) for _ in range(4)]
-    r_w, z_w, p_w, q_w = vec
-    rz, rr, pq = (wp.zeros((history, batch), dtype=wp.vec3f, device=wdev) for _ in range(3))
-    bb = wp.zeros(batch, dtype=wp.vec3f, device=wdev)
-    tol2 = wp.float32(0.0)
-    with wp.ScopedStream(stream):
-        launch(C.cg_initial_residual, [y_cg_w, rhs_w, inv_diag_w, ip, ix, threads],
-               [r_w, z_w, p_w, q_w, rz, rr, bb], dim=(batch, threads))
+    work.cg_begin()
     k = [0]
 
     def warp_cg_iteration():
-        launch(C.cg_direction_matvec, [z_w, inv_diag_w, *ell, rz, rr, bb, tol2, k[0], threads], [p_w, q_w, pq],
-               dim=(batch, threads))
-        launch(C.cg_update, [p_w, q_w, inv_diag_w, rz, rr, pq, bb, tol2, k[0], threads], [y_cg_w, r_w, z_w],
-               dim=(batch, threads))
+        work.cg_iteration(k[0])
         k[0] += 1
 
     state_t = tarap.cg_state(guess, rhs_t, anchors)
@@ -545,7 +323,7 @@ def profile_arap(rep: Report, vertices, faces, batch, repeat, device, sync) -> N
         s["p"] = s["z"] + beta * s["p"]
         s["rz"] = rz_
 
-    rep.group("cg iteration", {**shape, "threads/mesh": threads}, [
+    rep.group("cg iteration", {**shape, "threads/mesh": work.T}, [
         ("warp", warp_cg_iteration),
         ("torch", lambda: tarap.cg_iteration(state_t)),
         ("numpy", numpy_cg_iteration),

@@ -1,0 +1,129 @@
+"""One launch helper for every kernel of warpshape: all CPU cores on the CPU, one launch on CUDA.
+
+Warp's CPU backend runs a launch on the calling thread, one kernel thread after the other, but it
+releases the GIL while the kernel runs. :func:`launch` therefore splits a CPU launch along its leading
+dimension into contiguous chunks and runs them on a persistent pool of Python threads, so ``n``
+threads keep ``n`` cores busy. On CUDA it is a single ``wp.launch``, as the device schedules threads
+itself.
+
+A chunkable kernel takes, as one of its inputs, the index of the first item of the leading dimension
+that the launch covers (by convention an ``int`` named ``start``), and adds it to its first thread
+index; the launch site passes :data:`START` in that position and :func:`launch` fills it in, chunk by
+chunk (0 on CUDA). Chunks are disjoint and every item is computed by the same code as in one launch,
+so for kernels without atomics the result is bitwise the same for any thread count; kernels that
+reduce (the CG's dot products) must reduce only within one leading item (a mesh), which keeps them
+deterministic too.
+"""
+
+from __future__ import annotations
+
+import threading
+from concurrent.futures import ThreadPoolExecutor
+
+import warp as wp
+
+__all__ = ["START", "launch", "chunks"]
+
+
+class _Start:
+    """Placeholder for a kernel's ``start`` argument (the first leading index of a chunk)."""
+
+    def __repr__(self) -> str:
+        return "START"
+
+
+START = _Start()
+
+# A chunk of less work than this (in units of the cheapest kernels' per-thread work, a few ns each)
+# costs more in dispatch (a pool hand-off, ~30 us) than it saves; such launches stay on one thread.
+MIN_CHUNK_WORK = 8192
+
+_pool: ThreadPoolExecutor | None = None
+_pool_size = 0
+_pool_lock = threading.Lock()
+# Kernels that have launched once per (kernel, device, argument types): Warp builds and loads a module
+# on its first launch, which must not happen from several threads at once.
+_warm: set = set()
+
+
+def _executor(workers: int) -> ThreadPoolExecutor:
+    global _pool, _pool_size
+    with _pool_lock:
+        if _pool is None or _pool_size < workers:
+            if _pool is not None:
+                _pool.shutdown(wait=True)
+            _pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="warpshape-launch")
+            _pool_size = workers
+        return _pool
+
+
+def chunks(n: int, parts: int) -> list[tuple[int, int]]:
+    """``parts`` contiguous ``(start, stop)`` ranges covering ``range(n)``, sizes differing by at most 1."""
+    parts = max(1, min(int(parts), int(n)))
+    base, extra = divmod(int(n), parts)
+    out, start = [], 0
+    for k in range(parts):
+        stop = start + base + (1 if k < extra else 0)
+        out.append((start, stop))
+        start = stop
+    return out
+
+
+def _signature(kernel, args) -> tuple:
+    return (kernel, *(getattr(a, "dtype", type(a)) for a in args))
+
+
+def launch(kernel, dim, inputs, outputs=(), device=None, stream=None, threads: int = 1,
+           thread_work: int = 1) -> None:
+    """``wp.launch(kernel, dim, inputs, outputs)``, split over ``threads`` CPU threads along ``dim[0]``.
+
+    Args:
+        kernel: a Warp kernel whose inputs include an ``int`` first leading index (see the module
+            docstring), passed as :data:`START` in ``inputs``; without one, the launch is never split.
+        dim: launch dimensions, an ``int`` or up to 4 ``int``; the first one is split.
+        inputs, outputs: as for ``wp.launch``.
+        device: Warp device (``None``: the device of the first array argument, else Warp's default).
+        stream: Warp stream on CUDA (the torch stream), or ``None``.
+        threads: CPU threads to use (``torch.get_num_threads()`` at the torch-facing call sites); the
+            launch uses fewer where a chunk would hold less than :data:`MIN_CHUNK_WORK`. Ignored on CUDA.
+        thread_work: work of one kernel thread in :data:`MIN_CHUNK_WORK`'s units (e.g. the vertices one
+            thread sweeps, or ~50 for a 3x3 SVD); only sizes the chunks, never changes the result.
+    """
+    dims = (int(dim),) if isinstance(dim, int) else tuple(int(d) for d in dim)
+    inputs, outputs = list(inputs), list(outputs)
+    at = [k for k, a in enumerate(inputs) if a is START]
+    if device is None:
+        device = next((a.device for a in inputs + outputs if isinstance(a, wp.array)), None)
+    device = wp.get_device(device)
+    if dims[0] == 0:
+        return
+    total = 1
+    for d in dims:
+        total *= d
+    parts = 1
+    if not device.is_cuda and at and threads > 1:
+        parts = max(1, min(int(threads), dims[0], total * int(thread_work) // MIN_CHUNK_WORK))
+
+    def run(start: int, stop: int) -> None:
+        args = list(inputs)
+        for k in at:
+            args[k] = start
+        wp.launch(kernel, (stop - start, *dims[1:]), inputs=args, outputs=outputs, device=device, stream=stream)
+
+    if parts == 1:
+        run(0, dims[0])
+        return
+    ranges = chunks(dims[0], parts)
+    key = _signature(kernel, inputs + outputs)
+    if key not in _warm:
+        run(*ranges[0])  # builds and loads the module on this thread first
+        _warm.add(key)
+        ranges = ranges[1:]
+        if len(ranges) == 1:
+            run(*ranges[0])
+            return
+    pool = _executor(len(ranges) - 1)
+    futures = [pool.submit(run, *r) for r in ranges[1:]]
+    run(*ranges[0])
+    for f in futures:
+        f.result()

@@ -1,0 +1,82 @@
+"""The kernel modules themselves: they build for CUDA without a GPU, and chunked CPU launches are exact."""
+
+from __future__ import annotations
+
+import importlib
+
+import numpy as np
+import pytest
+import torch
+
+from warpshape import _warp
+
+KERNEL_MODULES = ("spiral", "sparse", "arap", "cg")
+
+
+@pytest.mark.parametrize("name", KERNEL_MODULES)
+def test_module_builds_for_cuda(name, tmp_path):
+    """Every kernel module compiles to CUDA code with NVRTC (here, no GPU needed): a CUDA code-generation
+    error fails here, not on a user's GPU. Generic kernels need declared overloads for this."""
+    wp = pytest.importorskip("warp")
+    _warp.init()
+    module = importlib.import_module(f"warpshape.kernels.{name}")
+    paths = wp.compile_aot_module(module, arch=[80, 90], module_dir=tmp_path, use_ptx=False)
+    assert len(paths) == 2 and all(p.is_file() and p.stat().st_size > 0 for p in paths)
+
+
+def test_chunks_cover_the_range_evenly():
+    from warpshape.kernels.launch import chunks
+
+    for n, parts in [(10, 3), (1, 4), (7, 7), (5, 1), (3, 8)]:
+        r = chunks(n, parts)
+        assert r[0][0] == 0 and r[-1][1] == n
+        assert all(a[1] == b[0] for a, b in zip(r, r[1:]))
+        sizes = [b - a for a, b in r]
+        assert min(sizes) >= 1 and max(sizes) - min(sizes) <= 1 and len(r) == min(parts, n)
+
+
+@pytest.mark.parametrize("batch", [1, 3, 5])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_chunked_gather_and_spmm_are_bitwise_the_same(batch, dtype, monkeypatch, sphere):
+    """Any thread count, including more threads than meshes and B not divisible by it, gives the bits
+    of one thread (no kernel here reduces across its leading dimension)."""
+    from warpshape.kernels import launch as L
+    from warpshape.ops import spiral_gather, spiral_index
+    from warpshape.spirals import build_spirals
+
+    monkeypatch.setattr(L, "MIN_CHUNK_WORK", 1)  # split even these small launches
+    v, f = sphere
+    index = spiral_index(build_spirals(f, len(v), 9), dtype)
+    x = torch.randn(batch, len(v), 8, dtype=dtype, requires_grad=True)
+    results = []
+    threads = torch.get_num_threads()
+    try:
+        for n in (1, 2, 3, 8):
+            torch.set_num_threads(n)
+            y = spiral_gather(x, index)
+            (g,) = torch.autograd.grad(y, x, torch.arange(y.numel(), dtype=dtype).reshape(y.shape).sin())
+            results.append((y.detach(), g))
+    finally:
+        torch.set_num_threads(threads)
+    for y, g in results[1:]:
+        assert torch.equal(y, results[0][0]) and torch.equal(g, results[0][1])
+
+
+def test_launch_without_start_argument_runs_once(monkeypatch):
+    """A kernel with no ``start`` input is never split (it could not know its chunk)."""
+    import warp as wp
+
+    from warpshape.kernels import launch as L
+
+    _warp.init()
+    calls = []
+    real = wp.launch
+    monkeypatch.setattr(wp, "launch", lambda *a, **k: (calls.append(a[1]), real(*a, **k)))
+    monkeypatch.setattr(L, "MIN_CHUNK_WORK", 1)
+    @wp.kernel
+    def fill(out: wp.array(dtype=wp.float32)):
+        out[wp.tid()] = 1.0
+
+    out = wp.zeros(100, dtype=wp.float32)
+    L.launch(fill, 100, [], [out], threads=4)
+    assert calls == [(100,)] and np.all(out.numpy() == 1.0)
