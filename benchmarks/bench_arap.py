@@ -3,6 +3,7 @@ release style and libigl. Run by hand; never part of the test suite.
 
     pip install libigl        # benchmark only, not a warpshape dependency
     python benchmarks/bench_arap.py [--batch 64] [--vertices 6890] [--anchors 0.05] [--repeats 3]
+                                    [--threads 1 2] [--device cpu|cuda] [--skip-slow]
 
 Inputs: a closed mesh of about 6,900 vertices made on the spot (an icosphere, simplified by quadric
 edge collapse and stretched into a body-sized ellipsoid, 1.7 units tall), a batch of guesses that are
@@ -23,8 +24,9 @@ they change every batch). Every peer solves the same problem from the same input
   uniform-weight ARAP of the paper; only its time is compared.
 
 Prints milliseconds per mesh, ratios, the per-kernel split of the Warp step and the CG iterations.
-Single-threaded everywhere: Warp runs a CPU launch on one thread, and NumPy/SciPy/libigl here do not
-thread these operations.
+warpshape's float32 rows run at 1 thread and at torch's default thread count (``--threads`` to
+choose), so the line ``threads 1 -> N`` is the CPU scaling of the solver; NumPy/SciPy/libigl do not
+thread these operations. ``--device cuda`` runs the warpshape rows on a GPU (the peers stay on the CPU).
 """
 
 from __future__ import annotations
@@ -174,7 +176,12 @@ def main(argv=None):
     parser.add_argument("--anchors", type=float, default=0.05, help="anchor fraction per sample")
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--skip-slow", action="store_true", help="skip the release-style and libigl peers")
+    parser.add_argument("--device", default="cpu", help="device of the warpshape rows (the peers run on the CPU)")
+    parser.add_argument("--threads", type=int, nargs="+", default=None,
+                        help="CPU thread counts of the warpshape float32 rows (default: 1 and torch's default)")
     args = parser.parse_args(argv)
+    default_threads = torch.get_num_threads()
+    thread_counts = args.threads or sorted({1, default_threads})
 
     from warpshape.arap import ARAPSolver, arap
 
@@ -183,29 +190,47 @@ def main(argv=None):
     rest, guess, anchors = make_batch(v, B, args.anchors)
     diag = float(np.linalg.norm(v.max(0) - v.min(0)))
     print(f"mesh: V = {V}, F = {len(f)}, batch B = {B}, anchors {anchors.shape[1]} per sample "
-          f"({100 * anchors.shape[1] / V:.1f} %), one ARAP iteration, CPU: {torch.get_num_threads()} torch threads")
+          f"({100 * anchors.shape[1] / V:.1f} %), one ARAP iteration, warpshape on {args.device}; "
+          f"peers on the CPU with {default_threads} torch threads")
 
     rows: list[tuple[str, float]] = []
     warp_runs = {}
-    for dtype, tol in ((torch.float32, 1e-6), (torch.float64, 1e-6), (torch.float32, 1e-4)):
-        solver = ARAPSolver(f, V, "cpu")
-        x, y = rest.to(dtype), guess.to(dtype)
+    dev = torch.device(args.device)
+    sync = torch.cuda.synchronize if dev.type == "cuda" else (lambda: None)
+    configs = [(torch.float32, 1e-6, n) for n in thread_counts]
+    configs += [(torch.float64, 1e-6, default_threads), (torch.float32, 1e-4, default_threads)]
+    for dtype, tol, threads in configs:
+        torch.set_num_threads(threads)
+        solver = ARAPSolver(f, V, dev)
+        x, y, a = rest.to(dev, dtype), guess.to(dev, dtype), anchors.to(dev)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # the warm-up is a 2-mesh batch (compiles the kernels)
-            solver(x[:2], y[:2], anchors[:2], tol=tol)
-        sec, out = timed(lambda: solver(x, y, anchors, tol=tol), args.repeats)
-        name = f"warpshape warp {str(dtype).split('.')[-1]} tol={tol:g}"
+            solver(x[:2], y[:2], a[:2], tol=tol)
+
+        def run():
+            out = solver(x, y, a, tol=tol)
+            sync()
+            return out
+
+        sec, out = timed(run, args.repeats)
+        name = f"warpshape warp {str(dtype).split('.')[-1]} tol={tol:g} threads={threads}"
         rows.append((name, sec))
-        warp_runs[name] = (out, solver.last_stats)
+        warp_runs[name] = (out.cpu(), solver.last_stats)
+    torch.set_num_threads(default_threads)
+    if len(thread_counts) > 1 and dev.type == "cpu":
+        one = dict(rows)[f"warpshape warp float32 tol=1e-06 threads={thread_counts[0]}"]
+        for n in thread_counts[1:]:
+            print(f"threads {thread_counts[0]} -> {n}: "
+                  f"{one / dict(rows)[f'warpshape warp float32 tol=1e-06 threads={n}']:.2f}x (float32, tol 1e-6)")
 
     # Per-kernel split of the default configuration (float32, tol 1e-6), unfused local step.
-    solver = ARAPSolver(f, V, "cpu", fused_local_step=False)
-    x32, y32 = rest.float(), guess.float()
-    solver(x32[:2], y32[:2], anchors[:2])
+    solver = ARAPSolver(f, V, dev, fused_local_step=False)
+    x32, y32, anchors_d = rest.to(dev, torch.float32), guess.to(dev, torch.float32), anchors.to(dev)
+    solver(x32[:2], y32[:2], anchors_d[:2])
     solver.profile = True
     split: dict = {}
     for _ in range(args.repeats):  # per phase, the best of the repeats
-        solver(x32, y32, anchors)
+        solver(x32, y32, anchors_d)
         for k, sec in solver.last_stats.phases.items():
             split[k] = min(split.get(k, math.inf), sec)
 
@@ -236,15 +261,15 @@ def main(argv=None):
     print("\nratios (peer time / warpshape time, per mesh):")
     peers = [n for n in per_mesh if not n.startswith("warpshape")]
     ours = [n for n in per_mesh if n.startswith("warpshape")]
-    print(f"{'':48s} " + " ".join(f"{n.split('warp ')[1]:>16s}" for n in ours))
+    print(f"{'':48s} " + " ".join(f"{n.split('warp ')[1]:>30s}" for n in ours))
     for p in peers:
-        print(f"{p:48s} " + " ".join(f"{per_mesh[p] / per_mesh[o]:15.1f}x" for o in ours))
+        print(f"{p:48s} " + " ".join(f"{per_mesh[p] / per_mesh[o]:29.1f}x" for o in ours))
 
     print("\nwarpshape accuracy against the reference (max vertex distance / bbox diagonal) and CG iterations:")
     for name, (out, st) in warp_runs.items():
         err = float((out.double() - ref).norm(dim=-1).max()) / diag
         it = st.cg_iterations
-        print(f"  {name:36s} err {err:.2e}   CG iterations min/mean/max {it.min()}/{it.mean():.1f}/{it.max()}"
+        print(f"  {name:48s} err {err:.2e}   CG iterations min/mean/max {it.min()}/{it.mean():.1f}/{it.max()}"
               f"   worst residual {st.residuals.max():.2e}")
 
     if not args.skip_slow:

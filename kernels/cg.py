@@ -26,9 +26,11 @@ the history every few iterations to stop early.
 Reductions: a launch is ``(B, T)`` with ``T`` threads per mesh; thread ``t`` visits vertices
 ``t, t + T, t + 2T, ...`` (consecutive threads, consecutive vertices: coalesced on CUDA) and adds its
 partial sum with a single ``atomic_add``, ``T`` atomics per mesh and launch instead of ``V``. ``T`` is
-a launch width, not a semantic choice: enough to fill the device (thousands on a GPU), 1 on Warp's
-single-threaded CPU, where one thread then sweeps a mesh in memory order (measured 1.3-1.6x faster than
-``T = 256`` there). Results differ only in summation order.
+a launch width, not a semantic choice: enough to fill the device (thousands on a GPU), 1 on the CPU,
+where one kernel thread then sweeps a mesh in memory order (measured faster than ``T = 256`` there) and
+the launch is split over meshes between CPU threads instead (``kernels/launch.py``). With ``T = 1`` a
+mesh's sums have one fixed order, so CPU results do not depend on the thread count; with ``T > 1``
+(CUDA) the ``T`` partial sums arrive by ``atomic_add`` in any order and differ in the last bits.
 """
 
 from __future__ import annotations
@@ -183,7 +185,7 @@ def cg_direction_matvec(
     The one-ring comes as ELL (see :func:`ell_adjacency`): ``ell (ELL_WIDTH, V)`` holds the first
     ``ELL_WIDTH`` neighbours of each vertex, padded with the vertex itself, and ``ell_diag[i] = deg_i +
     padding`` cancels the padding; the rare neighbours beyond it are in the CSR ``extra_*``. The fixed,
-    unrolled gather is ~1.7x faster than a CSR row loop on the CPU, and ``(ELL_WIDTH, V)`` keeps the
+    unrolled gather measured faster than a CSR row loop on the CPU, and ``(ELL_WIDTH, V)`` keeps the
     index loads coalesced on CUDA.
     """
     b, t = wp.tid()

@@ -7,11 +7,11 @@ by one thread, so the result is deterministic and needs no atomics; a transposed
 the transposed matrix precomputed in CSR, never by scattering.
 
 Features are passed as flat, contiguous 1-D views (``x`` is ``(B, N, C)`` in row-major order): on
-Warp's CPU backend, flat offsets measured 1.3-2x faster than 3-D indexing, whose per-access stride
+Warp's CPU backend, flat offsets measured faster than 3-D indexing, whose per-access stride
 arithmetic the compiler cannot hoist. Where ``C`` allows, the views hold short vectors (``vec4`` or
-``vec2`` of the scalar type, see :func:`feature_dtype`) rather than scalars: at ``B = 32``,
-``V = 6890``, ``C = 32`` on the CPU this measured 2.3x faster for the product and 2.9x for the spiral
-gather, and a 16-byte access is also the efficient one on CUDA. Index arrays are int32; values
+``vec2`` of the scalar type, see :func:`feature_dtype`) rather than scalars: on the CPU this measured
+2-3x faster for the product and the spiral gather (``benchmarks/RESULTS.md``), and a 16-byte access is
+also the efficient one on CUDA. Index arrays are int32; values
 float32 or float64, features the same scalar type.
 """
 
@@ -68,9 +68,9 @@ def csr_spmm(
     x_base = b * num_cols * num_channels
     o = n * num_channels
     # The channel loop stays inside the thread: a CPU launch chunk runs its threads one after the
-    # other, and one thread per (row, channel) measured 3.5x slower there than one per row. Looping
-    # over the nonzeros outside the channels (accumulating in out's row) measured the same, within 3 %,
-    # and keeps the sum of each output in one register here.
+    # other, and one thread per (row, channel) measured several times slower there than one per row.
+    # Looping over the nonzeros outside the channels (accumulating in out's row) measured the same;
+    # this order keeps the sum of each output in one register.
     for c in range(num_channels):
         acc = out.dtype(0.0)
         for k in range(first, end):

@@ -28,8 +28,8 @@ def gather_spiral(
 
     One thread per ``(b, v)`` writes its whole ``L * C`` output row, contiguous: on the CPU, where a
     launch chunk runs its threads one after the other, this streams through ``out`` in memory order
-    (measured 1.0-1.3x faster than a thread per ``(b, v, l)``, and 3.5x faster than one per element);
-    on CUDA consecutive threads still write consecutive rows.
+    (measured faster than a thread per ``(b, v, l)``, and several times faster than one per element;
+    ``benchmarks/RESULTS.md``); on CUDA consecutive threads still write consecutive rows.
     """
     n = wp.tid() + start
     num_vertices = spirals.shape[0]

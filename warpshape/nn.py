@@ -49,9 +49,7 @@ class SpiralConv(nn.Module):
     ``Z (B, V, L*C_out)``, then sums ``Z`` along the spiral with a Warp sparse product; it moves
     ``L*C_out`` instead of ``L*C_in`` numbers per vertex. ``"auto"`` takes the form that moves fewer
     (``gather-sum`` when ``C_out < C_in``), which is also the one that measured faster on every pair
-    of the release's widths (``benchmarks/bench_spiral.py``, B = 32, V = 6890, L = 9, forward +
-    backward, 2-core CPU): 3->12 gather 60 ms vs gather-sum 182 ms; 12->24 135 vs 339; 32->16 359 vs
-    240; 16->3 187 vs 84.
+    of the release's widths (``benchmarks/bench_spiral.py``; figures in ``benchmarks/RESULTS.md``).
 
     Args:
         in_channels: ``C_in``.
@@ -134,10 +132,9 @@ class Pool(nn.Module):
 
     Used with the hierarchy's ``D`` (down-sampling, a selection) and ``U`` (barycentric up-sampling).
 
-    The Warp CSR kernel is the default: measured forward + backward at B = 32 on the 2-core CPU, it took
-    47 / 174 ms for ``D`` (6890 -> 1723, C = 16 / 64) against 120 / 255 ms for ``torch.sparse.mm``, and
-    136 / 550 ms for ``U`` (1723 -> 6890) against 152 / 436 ms; it is also deterministic (no atomics)
-    and needs no dense transposes of the features.
+    The Warp CSR kernel is the default: it measured faster than ``torch.sparse.mm`` for ``D`` and on par
+    for ``U`` (``warpshape-profile``; figures in ``benchmarks/RESULTS.md``), and it is deterministic (no
+    atomics) and needs no dense transposes of the features.
 
     Args:
         matrix: scipy sparse matrix or :class:`~warpshape.ops.CSR`.

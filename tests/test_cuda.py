@@ -1,0 +1,93 @@
+"""The same checks on CUDA, where a GPU is present (skipped elsewhere; ``benchmarks/gpu_check.sh`` runs them).
+
+On CUDA every op is one launch on torch's stream; these tests compare it with the CPU path and with the
+independent references, at the tolerances the CPU tests use.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+pytestmark = [
+    pytest.mark.cuda,
+    pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device"),
+]
+
+
+@pytest.fixture(scope="module")
+def mesh():
+    from warpshape.synthetic import closed_mesh
+
+    return closed_mesh(1200)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("channels", [3, 8, 16])
+def test_spiral_gather_and_its_gradient_match_the_cpu(mesh, dtype, channels):
+    from warpshape.ops import spiral_gather, spiral_index
+    from warpshape.spirals import build_spirals
+
+    v, f = mesh
+    index = spiral_index(build_spirals(f, len(v), 9), dtype)
+    x = torch.randn(4, len(v), channels, dtype=dtype, requires_grad=True)
+    xc = x.detach().cuda().requires_grad_(True)
+    y, yc = spiral_gather(x, index), spiral_gather(xc, index.to("cuda"))
+    assert torch.equal(y, yc.cpu())
+    g = torch.randn_like(y)
+    (gx,) = torch.autograd.grad(y, x, g)
+    (gxc,) = torch.autograd.grad(yc, xc, g.cuda())
+    torch.testing.assert_close(gx, gxc.cpu())
+
+
+@pytest.mark.parametrize("kernels", ["warp", "torch"])
+def test_model_forward_and_backward_match_the_cpu(mesh, kernels):
+    from warpshape.model import ModelConfig, ShapePoseAutoencoder
+
+    v, f = mesh
+    torch.manual_seed(0)
+    model = ShapePoseAutoencoder(v, f, ModelConfig(kernels=kernels)).double()
+    x = torch.as_tensor(v)[None].repeat(2, 1, 1) + 0.01 * torch.randn(2, len(v), 3, dtype=torch.float64)
+    out = model.decode(*model.encode(x))
+    out.square().mean().backward()
+    grads = [p.grad.clone() for p in model.parameters()]
+    model.zero_grad()
+    model.cuda()
+    out_c = model.decode(*model.encode(x.cuda()))
+    out_c.square().mean().backward()
+    torch.testing.assert_close(out, out_c.cpu(), rtol=1e-9, atol=1e-9)
+    for g, p in zip(grads, model.parameters()):
+        torch.testing.assert_close(g, p.grad.cpu(), rtol=1e-8, atol=1e-9)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_arap_matches_the_reference(mesh, dtype):
+    from warpshape.arap import arap
+    from warpshape.synthetic import deformed_batch, random_anchors
+
+    v, f = mesh
+    rest, guess = deformed_batch(v, 5, dtype=dtype)
+    anchors = random_anchors(5, len(v))
+    ref = arap(rest, guess, f, anchors, backend="numpy")
+    out = arap(rest.cuda(), guess.cuda(), f, anchors.cuda())
+    assert out.device.type == "cuda" and out.arap_stats.converged
+    size = float((rest[0].max(0).values - rest[0].min(0).values).norm())
+    assert float((out.cpu().double() - ref.double()).abs().max()) < (2e-5 if dtype == torch.float32 else 1e-4) * size
+    idx = anchors.cuda()[..., None].expand(-1, -1, 3)
+    assert torch.equal(torch.gather(out, 1, idx), torch.gather(guess.cuda(), 1, idx))
+
+
+def test_a_training_step_runs_on_cuda(tmp_path, mesh):
+    from warpshape.model import ShapePoseAutoencoder
+    from warpshape.synthetic import synthetic_dataset
+    from warpshape.train.trainer import TrainConfig, Trainer
+
+    v, f = mesh
+    data = synthetic_dataset(v, f, 4, 3)
+    model = ShapePoseAutoencoder(data.vertices.mean(0), data.faces)
+    trainer = Trainer(model, data, None, TrainConfig(epochs=1, batch_size=4), tmp_path, device="cuda", quiet=True)
+    idx = trainer.sampler.triplets(0)[:4]
+    timings = dict.fromkeys(("data", "forward", "arap", "backward", "optimizer"), 0.0)
+    losses = trainer.step(idx, torch.Generator(device="cuda").manual_seed(0), timings)
+    assert all(np.isfinite(x) for x in losses.values())
