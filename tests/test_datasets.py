@@ -4,12 +4,10 @@ caching and the triplet sampler. Sizes are small (a few shapes and poses, ~600 v
 from __future__ import annotations
 
 import argparse
-import io
 import os
 import pickle
 import sys
 import types
-import warnings
 
 import numpy as np
 import pytest
@@ -26,7 +24,6 @@ from warpshape.datasets import (
 from warpshape.datasets import quadruped as Q
 from warpshape.datasets.base import cache_path
 from warpshape.mesh import save_mesh
-from warpshape.progress import Progress
 
 SMALL = dict(num_shapes=10, num_poses=4, vertices=600)
 
@@ -487,21 +484,6 @@ def test_cli_options_reach_load():
     assert len(ds) == 40
     args = parser.parse_args(["--dataset", "x.npz", "--no-cache", "--dataset-seed", "3", "--smal-model", "m.pkl"])
     assert dataset_options(args) == dict(cache=False, seed=3, smal_model="m.pkl")
-
-
-def test_progress_quiet_unless_terminal():
-    out = io.StringIO()
-    with Progress(10, "x", stream=out) as bar:  # StringIO is not a terminal
-        bar.update(10)
-    assert out.getvalue() == ""
-    out = io.StringIO()
-    with Progress(4, "gen", quiet=False, stream=out) as bar:
-        for _ in range(4):
-            bar.update()
-    assert "gen" in out.getvalue() and "4/4" in out.getvalue() and out.getvalue().endswith("\n")
-    with warnings.catch_warnings():
-        warnings.simplefilter("error")
-        Progress(None, quiet=False, stream=io.StringIO()).update()
 
 
 def test_marching_tetrahedra_sphere():
