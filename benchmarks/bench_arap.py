@@ -14,7 +14,7 @@ they change every batch). Every peer solves the same problem from the same input
   the default ``tol = 1e-6``; also ``tol = 1e-4`` to show what accuracy costs.
 * ``numpy reference``: ``arap(..., backend="numpy")``: NumPy SVD, SciPy sparse LU (SuperLU via
   ``factorized``), one factorisation per distinct anchor set, so per sample here.
-* ``release style``: what the authors' release does per training step (method.md): per mesh, NumPy
+* ``release style``: what the authors' release does per training step (docs/method.md): per mesh, NumPy
   SVDs and a fresh factorisation of the Dirichlet-restricted Laplacian, in a Python loop. The release
   used CHOLMOD; SciPy's ``splu`` stands in (scikit-sparse is not installed here), so its factorisation
   time is SuperLU's, not CHOLMOD's.

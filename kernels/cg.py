@@ -45,7 +45,7 @@ import warp as wp
 ELL_WIDTH = wp.constant(8)
 
 
-def ell_adjacency(indptr: np.ndarray, indices: np.ndarray, width: int = 8):
+def ell_adjacency(indptr: np.ndarray, indices: np.ndarray, width: int = int(ELL_WIDTH)):
     """Split a CSR one-ring into ELL + overflow CSR for :func:`cg_direction_matvec`.
 
     Returns ``ell (width, V)``, ``ell_diag (V,)`` (degree + number of self-padded slots) and the overflow

@@ -484,13 +484,10 @@ class Components:
     """
 
     def __init__(self, template: Template, device):
-        import scipy.sparse as sp
         from scipy.sparse.csgraph import connected_components
 
         V = template.num_vertices
-        adj = sp.csr_matrix((np.ones(len(template.adj_indices)), template.adj_indices, template.adj_indptr),
-                            shape=(V, V))
-        _, raw = connected_components(adj, directed=False)
+        _, raw = connected_components(template.adjacency(), directed=False)
         used = template.degrees > 0
         kept, labels = np.unique(raw[used], return_inverse=True)
         self.count = len(kept)
@@ -566,7 +563,11 @@ def _warn_unconverged(stats: ARAPStats) -> None:
 # NumPy / SciPy reference
 # --------------------------------------------------------------------------------------------------
 def reference_operators(faces: np.ndarray, num_vertices: int):
-    """Adjacency ``A`` (V, V) 0/1 CSR, directed edges ``(src, dst)`` and the scatter ``M`` (V, E): src."""
+    """Adjacency ``A`` (V, V) 0/1 CSR, directed edges ``(src, dst)`` and the scatter ``M`` (V, E): src.
+
+    Built from the faces here rather than taken from :class:`~warpshape.mesh.Template`, which the Warp
+    backend uses: the reference shares no code with what it checks.
+    """
     import scipy.sparse as sp
 
     f = faces

@@ -242,6 +242,13 @@ class Template:
         """One-ring of vertex ``i``, ascending."""
         return self.adj_indices[self.adj_indptr[i] : self.adj_indptr[i + 1]]
 
+    def adjacency(self, dtype=np.float64):
+        """The one-ring as a symmetric ``(V, V)`` SciPy CSR matrix of ones (no diagonal), of ``dtype``."""
+        import scipy.sparse as sp
+
+        data = np.ones(len(self.adj_indices), dtype=dtype)
+        return sp.csr_matrix((data, self.adj_indices, self.adj_indptr), shape=(self.num_vertices,) * 2)
+
     def check(self, vertices, name: str = "vertices") -> None:
         """Raise ``ValueError`` unless ``vertices`` is ``(..., V, 3)``, finite, with this template's ``V``."""
         check_vertices(vertices, self.num_vertices, name)

@@ -12,7 +12,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from .mesh import check_faces
+from .mesh import Template, check_faces
 
 
 def one_ring_cycles(faces: np.ndarray, num_vertices: int) -> list[list[int]]:
@@ -91,12 +91,9 @@ def build_spirals(faces, num_vertices: int, seq_length: int, dilation: int = 1) 
 
 def ring_sizes(faces, num_vertices: int, hops: int) -> np.ndarray:
     """``(V,)`` number of vertices within ``hops`` rings of each vertex, the vertex included."""
-    f = check_faces(faces, num_vertices)
-    e = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
     import scipy.sparse as sp
 
-    adj = sp.coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(num_vertices,) * 2).tocsr()
-    adj = ((adj + adj.T) > 0).astype(np.int32)
+    adj = Template.from_faces(check_faces(faces, num_vertices), num_vertices).adjacency(np.int32)
     reach = sp.identity(num_vertices, dtype=np.int32, format="csr")
     step = reach + adj
     for _ in range(hops):

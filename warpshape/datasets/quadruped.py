@@ -395,12 +395,9 @@ def _relax(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     Each vertex moves towards the centroid of its one-ring, minus the normal component of that move,
     so triangles become rounder while the surface stays where it is (to second order).
     """
-    import scipy.sparse as sp
+    from warpshape.mesh import Template
 
-    e = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
-    n = len(vertices)
-    A = sp.coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n, n)).tocsr()
-    A = ((A + A.T) > 0).astype(np.float64)
+    A = Template.from_faces(faces, len(vertices)).adjacency()
     inv_deg = 1.0 / np.asarray(A.sum(axis=1)).ravel()
     v = vertices.copy()
     for _ in range(RELAX_ITERATIONS):
