@@ -7,7 +7,10 @@ fast-simplification's quadric-error decimation proposes the collapse order, and 
 vertex to the barycentric coordinates of its nearest point on the coarse surface (as COMA does).
 
 The result is deterministic and cached under ``cache_dir("hierarchy")``, keyed by the vertices, faces
-and factors that made it.
+and factors that made it. :func:`to_arrays` / :func:`from_arrays` turn it into plain arrays and back (the
+cache entries and the checkpoints hold those); :func:`from_arrays` checks every array first, so a
+corrupt entry or an edited checkpoint is a ``ValueError`` naming the array, never an index out of bounds
+in a kernel.
 """
 
 from __future__ import annotations
@@ -85,6 +88,12 @@ def build_hierarchy(vertices, faces, factors=(4, 4, 4, 4), use_cache: bool = Tru
         raise ValueError(f"factors must all be >= 1, got {factors}")
     if len(np.unique(f)) != len(v):
         raise ValueError("vertices: every vertex must belong to a face to build a hierarchy")
+    extent = float(np.ptp(v, axis=0).max())
+    if not extent > 0:
+        raise ValueError(f"vertices: all {len(v)} vertices are at one point; a mesh hierarchy needs a surface")
+    area = 0.5 * np.linalg.norm(np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]), axis=1)
+    if not area.sum() > 1e-12 * extent**2:
+        raise ValueError(f"faces: all {len(f)} faces have zero area; a mesh hierarchy needs a surface")
     sizes = level_sizes(len(v), factors)
     if sizes[-1] < 4:
         raise ValueError(f"a mesh of {len(v)} vertices is too small for factors {factors} (levels {sizes})")
@@ -94,13 +103,16 @@ def build_hierarchy(vertices, faces, factors=(4, 4, 4, 4), use_cache: bool = Tru
     if use_cache:
         cached = load_npz(path)
         if cached is not None:
-            return _from_arrays(cached, len(factors))
+            try:
+                return from_arrays(cached, len(factors))
+            except ValueError:  # a damaged entry: rebuilt below
+                path.unlink(missing_ok=True)
 
     levels = [Level(v, f, None, None, None)]
     for target in sizes[1:]:
         levels.append(_coarsen(levels[-1], target))
     if use_cache:
-        save_npz(path, **_to_arrays(levels))
+        save_npz(path, **to_arrays(levels))
     return levels
 
 
@@ -137,9 +149,12 @@ def _replay_to_count(fine: Level, target: int, agg: float):
     # Ask the decimator for more than needed (it targets faces, not vertices; a closed surface has
     # about two faces per vertex), then replay just enough of its collapses.
     target_faces = max(4, int(2 * target * 0.9) - 4)
-    _, _, collapses = fast_simplification.simplify(
-        fine.vertices, fine.faces.astype(np.int32), target_count=target_faces, return_collapses=True, agg=agg
-    )
+    try:
+        _, _, collapses = fast_simplification.simplify(
+            fine.vertices, fine.faces.astype(np.int32), target_count=target_faces, return_collapses=True, agg=agg
+        )
+    except Exception as exc:  # the decimator's own errors, in one type for the callers
+        raise ValueError(f"quadric simplification of {n} vertices failed ({type(exc).__name__}: {exc})") from exc
     collapses = np.asarray(collapses, dtype=np.int64)
     # A vertex whose faces all degenerate (a collapsed cap) drops out of the surface, so fewer
     # collapses than n - target may be needed; the count of survivors falls monotonically with them.
@@ -265,7 +280,9 @@ def _barycentric_upsampling(fine: np.ndarray, coarse: np.ndarray, faces: np.ndar
     return up
 
 
-def _to_arrays(levels: list[Level]) -> dict[str, np.ndarray]:
+def to_arrays(levels: list[Level]) -> dict[str, np.ndarray]:
+    """The hierarchy as flat named arrays (``v{k}``, ``f{k}``, ``kept{k}``, ``up_indptr{k}``,
+    ``up_indices{k}``, ``up_data{k}``), as the cache and the checkpoints store it."""
     out = {}
     for k, lv in enumerate(levels):
         out[f"v{k}"] = lv.vertices
@@ -277,12 +294,87 @@ def _to_arrays(levels: list[Level]) -> dict[str, np.ndarray]:
     return out
 
 
-def _from_arrays(a: dict[str, np.ndarray], num_factors: int) -> list[Level]:
-    levels = [Level(a["v0"], a["f0"], None, None, None)]
+def check_index(a, high: int, name: str, shape=None) -> np.ndarray:
+    """``a`` as int64 after checking it is an integer array (of ``shape``) with values in ``[0, high)``.
+
+    Raises:
+        ValueError: naming ``name``, for another dtype or shape, or a value out of range.
+    """
+    a = np.asarray(a)
+    if not np.issubdtype(a.dtype, np.integer):
+        raise ValueError(f"{name}: expected integers, got {a.dtype}")
+    if shape is not None and a.shape != tuple(shape):
+        raise ValueError(f"{name}: expected shape {tuple(shape)}, got {a.shape}")
+    a = a.astype(np.int64)
+    if a.size and (a.min() < 0 or a.max() >= high):
+        bad = int(a.min()) if a.min() < 0 else int(a.max())
+        raise ValueError(f"{name}: index {bad} out of range [0, {high})")
+    return a
+
+
+def check_csr(indptr, indices, values, shape, names=("indptr", "indices", "values")) -> None:
+    """Raise ``ValueError`` (naming the array by ``names``) unless the arrays are a valid CSR matrix of
+    ``shape``: ``indptr`` has ``rows + 1`` integers rising from 0 to ``nnz``, ``indices`` ``nnz``
+    integers in ``[0, cols)``, ``values`` ``nnz`` finite numbers."""
+    rows, cols = (int(x) for x in shape)
+    p_name, i_name, v_name = names
+    indptr = check_index(indptr, np.iinfo(np.int64).max, p_name, (rows + 1,))
+    nnz = len(np.asarray(indices).reshape(-1))
+    if indptr[0] != 0:
+        raise ValueError(f"{p_name}: starts at {indptr[0]}, not 0")
+    drop = np.flatnonzero(np.diff(indptr) < 0)
+    if drop.size:
+        raise ValueError(f"{p_name}: decreases at row {int(drop[0])}")
+    if indptr[-1] != nnz:
+        raise ValueError(f"{p_name}: ends at {indptr[-1]}, but {i_name} holds {nnz} entries")
+    check_index(indices, cols, i_name, (nnz,))
+    values = np.asarray(values)
+    if values.shape != (nnz,) or not np.issubdtype(values.dtype, np.floating):
+        raise ValueError(f"{v_name}: expected ({nnz},) floats, got {values.shape} {values.dtype}")
+    if not np.isfinite(values).all():
+        raise ValueError(f"{v_name}: contains NaN or inf")
+
+
+def from_arrays(a: dict[str, np.ndarray], num_factors: int, name: str = "hierarchy") -> list[Level]:
+    """The levels of :func:`to_arrays`' arrays, every array checked first.
+
+    Raises:
+        ValueError: naming the array (``"{name} up_indices2"``, ...), for a missing one, another shape or
+            dtype, an index out of range, a CSR row pointer that is not monotone from 0 to ``nnz``, or
+            NaN/inf.
+    """
+
+    def get(key):
+        if key not in a:
+            raise ValueError(f"{name}: missing array {key!r}")
+        return np.asarray(a[key])
+
+    def vertices(key):
+        v = get(key)
+        if v.ndim != 2 or v.shape[1] != 3 or not np.issubdtype(v.dtype, np.floating) or not len(v):
+            raise ValueError(f"{name} {key}: expected (n, 3) float vertices, got {v.shape} {v.dtype}")
+        if not np.isfinite(v).all():
+            raise ValueError(f"{name} {key}: contains NaN or inf")
+        return v
+
+    def faces(key, n):
+        f = get(key)
+        if f.ndim != 2 or f.shape[1] != 3 or not len(f):
+            raise ValueError(f"{name} {key}: expected (f, 3) triangles, got {f.shape}")
+        return check_index(f, n, f"{name} {key}", f.shape)
+
+    v0 = vertices("v0")
+    levels = [Level(v0, faces("f0", len(v0)), None, None, None)]
     for k in range(1, num_factors + 1):
-        kept = a[f"kept{k}"].astype(np.int64)
-        n_prev, m = len(a[f"v{k - 1}"]), len(kept)
+        n_prev = levels[-1].num_vertices
+        vk = vertices(f"v{k}")
+        m = len(vk)
+        kept = check_index(get(f"kept{k}"), n_prev, f"{name} kept{k}", (m,))
+        if len(np.unique(kept)) != m:
+            raise ValueError(f"{name} kept{k}: repeats a vertex")
+        indptr, indices, data = get(f"up_indptr{k}"), get(f"up_indices{k}"), get(f"up_data{k}")
+        check_csr(indptr, indices, data, (n_prev, m), tuple(f"{name} up_{x}{k}" for x in ("indptr", "indices", "data")))
         down = sp.csr_matrix((np.ones(m), (np.arange(m), kept)), shape=(m, n_prev))
-        up = sp.csr_matrix((a[f"up_data{k}"], a[f"up_indices{k}"], a[f"up_indptr{k}"]), shape=(n_prev, m))
-        levels.append(Level(a[f"v{k}"], a[f"f{k}"].astype(np.int64), down, up, kept))
+        up = sp.csr_matrix((data, indices, indptr), shape=(n_prev, m))
+        levels.append(Level(vk, faces(f"f{k}", m), down, up, kept))
     return levels

@@ -7,7 +7,13 @@ coarsest level, then on each level up-samples (``U``) and convolves; the last co
 no activation. Encoders share no weights.
 
 Vertices are ``(B, V, 3)`` in metres, centred per mesh; codes are ``beta (B, shape_dim)`` and
-``theta (B, pose_dim)``.
+``theta (B, pose_dim)``. Inputs of another floating dtype (float64 NumPy data, say) are cast to the
+model's dtype (float32 unless the model was converted), and results come in the model's dtype.
+
+A saved model is checked before it is used: :func:`load_model` and
+:meth:`ShapePoseAutoencoder.load_state_dict` refuse, with a ``ValueError`` naming the array, a hierarchy,
+spiral table or pooling matrix that is out of range, malformed or inconsistent with the template, and
+weights that are not finite.
 """
 
 from __future__ import annotations
@@ -19,7 +25,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from .hierarchy import Level, _from_arrays, _to_arrays, build_hierarchy, level_sizes
+from .hierarchy import Level, build_hierarchy, check_csr, check_index, from_arrays, level_sizes, to_arrays
 from .mesh import check_faces, check_vertices
 from .nn import Pool, SpiralConv
 from .spirals import build_spirals, spiral_length
@@ -87,6 +93,15 @@ class ModelConfig:
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
+
+
+def default_code_sizes(dataset) -> tuple[int, int]:
+    """``(shape_dim, pose_dim)`` for a model of ``dataset``, the one rule every tool follows.
+
+    Data with expression classes (``faces``, a COMA-layout folder) gets the paper's COMA model, 4 + 4;
+    everything else the release's AMASS model, 16 + 112.
+    """
+    return (4, 4) if getattr(dataset, "expressions", None) is not None else (16, 112)
 
 
 def _act() -> nn.Module:
@@ -157,7 +172,8 @@ class ShapePoseAutoencoder(nn.Module):
         self.config = config
         if hierarchy is None:
             hierarchy = build_hierarchy(v, f, config.factors)
-        if len(hierarchy) != len(config.factors) + 1 or hierarchy[0].num_vertices != len(v):
+        if (len(hierarchy) != len(config.factors) + 1 or hierarchy[0].num_vertices != len(v)
+                or not np.array_equal(hierarchy[0].faces, f)):
             raise ValueError("hierarchy does not match the template and config")
         self.hierarchy = hierarchy
         n = len(config.factors)
@@ -214,28 +230,40 @@ class ShapePoseAutoencoder(nn.Module):
             shape = tuple(x.shape) if hasattr(x, "shape") else type(x).__name__
             raise ValueError(f"{name}: expected meshes of the template's topology, shape (B, {self.num_vertices}, 3), got {shape}")
 
+    def _input(self, x: torch.Tensor, name: str) -> torch.Tensor:
+        """``x`` on the model's device, cast to the model's dtype (float64 input is fine)."""
+        if x.device != self.data_mean.device:
+            raise ValueError(f"{name}: is on {x.device}, the model on {self.data_mean.device}; move one of them")
+        if x.is_complex() or x.dtype == torch.bool:
+            raise ValueError(f"{name}: expected real numbers, got {x.dtype}")
+        return x.to(self.data_mean.dtype)
+
     def encode(self, vertices: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """``(B, V, 3)`` meshes -> ``beta (B, shape_dim)``, ``theta (B, pose_dim)``."""
+        """``(B, V, 3)`` meshes -> ``beta (B, shape_dim)``, ``theta (B, pose_dim)`` (in the model's dtype)."""
         self._check(vertices, "vertices")
-        x = self._normalized(vertices)
+        x = self._normalized(self._input(vertices, "vertices"))
         return self.shape_encoder(x), self.pose_encoder(x)
 
     def encode_shape(self, vertices: torch.Tensor) -> torch.Tensor:
         """``(B, V, 3)`` -> ``beta (B, shape_dim)``."""
         self._check(vertices, "vertices")
-        return self.shape_encoder(self._normalized(vertices))
+        return self.shape_encoder(self._normalized(self._input(vertices, "vertices")))
 
     def encode_pose(self, vertices: torch.Tensor) -> torch.Tensor:
         """``(B, V, 3)`` -> ``theta (B, pose_dim)``."""
         self._check(vertices, "vertices")
-        return self.pose_encoder(self._normalized(vertices))
+        return self.pose_encoder(self._normalized(self._input(vertices, "vertices")))
 
     def decode(self, beta: torch.Tensor, theta: torch.Tensor) -> torch.Tensor:
         """``beta (B, shape_dim)``, ``theta (B, pose_dim)`` -> ``(B, V, 3)`` meshes."""
-        if beta.dim() != 2 or theta.dim() != 2 or beta.shape[0] != theta.shape[0]:
+        if (not isinstance(beta, torch.Tensor) or not isinstance(theta, torch.Tensor) or beta.dim() != 2
+                or theta.dim() != 2 or beta.shape[0] != theta.shape[0]
+                or beta.shape[1] != self.config.shape_dim or theta.shape[1] != self.config.pose_dim):
+            shapes = [tuple(c.shape) if hasattr(c, "shape") else type(c).__name__ for c in (beta, theta)]
             raise ValueError(f"decode: expected beta (B, {self.config.shape_dim}) and theta (B, {self.config.pose_dim}), "
-                             f"got {tuple(beta.shape)} and {tuple(theta.shape)}")
-        return self.data_mean + self.data_std * self.decoder(torch.cat([beta, theta], dim=1))
+                             f"got {shapes[0]} and {shapes[1]}")
+        z = torch.cat([self._input(beta, "beta"), self._input(theta, "theta")], dim=1)
+        return self.data_mean + self.data_std * self.decoder(z)
 
     def transfer(self, shape_vertices: torch.Tensor, pose_vertices: torch.Tensor) -> torch.Tensor:
         """The shape of ``shape_vertices`` in the pose of ``pose_vertices`` (both ``(B, V, 3)``)."""
@@ -254,14 +282,98 @@ class ShapePoseAutoencoder(nn.Module):
             "config": self.config.to_dict(),
             "template_vertices": self.hierarchy[0].vertices,
             "faces": self.hierarchy[0].faces,
-            "hierarchy": _to_arrays(self.hierarchy),
+            "hierarchy": to_arrays(self.hierarchy),
         }
 
     @classmethod
     def from_export(cls, data: dict) -> "ShapePoseAutoencoder":
-        config = ModelConfig(**data["config"])
-        hierarchy = _from_arrays({k: np.asarray(a) for k, a in data["hierarchy"].items()}, len(config.factors))
-        return cls(data["template_vertices"], data["faces"], config, hierarchy)
+        """The model :meth:`export` described (untrained), every array checked first.
+
+        Raises:
+            ValueError: naming the entry, for a missing one, an unknown config key, or a template,
+                faces or hierarchy array that is malformed or out of range.
+        """
+        if not isinstance(data, dict):
+            raise ValueError(f"model export: expected a dict, got {type(data).__name__}")
+        missing = [k for k in ("config", "template_vertices", "faces", "hierarchy") if k not in data]
+        if missing:
+            raise ValueError(f"model export: missing {', '.join(missing)}")
+        try:
+            config = ModelConfig(**data["config"])
+        except TypeError as exc:
+            raise ValueError(f"model export config: {exc}") from None
+        template = np.asarray(data["template_vertices"])
+        if template.ndim != 2 or not np.issubdtype(template.dtype, np.floating):
+            raise ValueError("model export template_vertices: expected (V, 3) floats, got "
+                             f"{template.shape} {template.dtype}")
+        check_vertices(template, name="model export template_vertices")
+        faces = check_faces(data["faces"], len(template), name="model export faces")
+        if not isinstance(data["hierarchy"], dict):
+            raise ValueError("model export hierarchy: expected a dict of arrays")
+        arrays = {k: np.asarray(a) for k, a in data["hierarchy"].items()}
+        hierarchy = from_arrays(arrays, len(config.factors), name="model export hierarchy")
+        return cls(template, faces, config, hierarchy)
+
+    def load_state_dict(self, state_dict, strict: bool = True, assign: bool = False):
+        """``nn.Module.load_state_dict`` after checking ``state_dict`` against this model.
+
+        Every tensor must have this model's shape, floats must be finite, and the index buffers (spiral
+        tables, pooling CSR ``indptr`` / ``indices``) must be in range, well formed and the same as the
+        ones this model built from its hierarchy: they come from the topology, not from training.
+
+        Raises:
+            ValueError: naming the entry that does not fit.
+        """
+        _check_state(self, state_dict, strict)
+        return super().load_state_dict(state_dict, strict=strict, assign=assign)
+
+
+def _check_state(model: nn.Module, state, strict: bool) -> None:
+    own = model.state_dict()
+    if not hasattr(state, "items"):
+        raise ValueError(f"state dict: expected a mapping of names to tensors, got {type(state).__name__}")
+    if strict:
+        missing, unexpected = sorted(set(own) - set(state)), sorted(set(state) - set(own))
+        if missing or unexpected:
+            parts = [f"{what} {', '.join(keys[:3])}{' ...' if len(keys) > 3 else ''}"
+                     for what, keys in (("missing", missing), ("unexpected", unexpected)) if keys]
+            raise ValueError(f"state dict does not fit this model: {'; '.join(parts)}")
+    for key, value in state.items():
+        if key not in own:
+            continue
+        mine = own[key]
+        if not isinstance(value, torch.Tensor):
+            raise ValueError(f"{key}: expected a tensor, got {type(value).__name__}")
+        if tuple(value.shape) != tuple(mine.shape):
+            raise ValueError(f"{key}: has shape {tuple(value.shape)}, this model's is {tuple(mine.shape)}")
+        if mine.is_floating_point():
+            if not value.is_floating_point():
+                raise ValueError(f"{key}: expected floats, got {value.dtype}")
+            if not bool(torch.isfinite(value).all()):
+                raise ValueError(f"{key}: contains NaN or inf")
+        elif value.is_floating_point() or value.is_complex() or value.dtype == torch.bool:
+            raise ValueError(f"{key}: expected integers, got {value.dtype}")
+    if "data_std" in state and not float(state["data_std"]) > 0:
+        raise ValueError(f"data_std: must be > 0, got {float(state['data_std'])}")
+    # Index buffers: well formed (so nothing reads out of bounds), then the same as the topology's.
+    for name, module in model.named_modules():
+        prefix = f"{name}." if name else ""
+        if isinstance(module, Pool) and f"{prefix}a_indptr" in state and f"{prefix}a_indices" in state:
+            check_csr(state[f"{prefix}a_indptr"].numpy(force=True), state[f"{prefix}a_indices"].numpy(force=True),
+                      state.get(f"{prefix}a_values", own[f"{prefix}a_values"]).numpy(force=True), module.shape,
+                      tuple(f"{prefix}a_{x}" for x in ("indptr", "indices", "values")))
+        elif isinstance(module, SpiralConv) and f"{prefix}spirals" in state:
+            s = state[f"{prefix}spirals"].numpy(force=True)
+            check_index(s, module.num_vertices + 1, f"{prefix}spirals", s.shape)  # V is the padding
+        else:
+            continue
+        for key in [k for k in own if k.startswith(prefix) and "." not in k[len(prefix):] and k in state]:
+            value, mine = state[key].to(own[key].device), own[key]
+            same = (torch.allclose(value.to(mine.dtype), mine, rtol=1e-6, atol=1e-7) if mine.is_floating_point()
+                    else torch.equal(value.to(mine.dtype), mine))
+            if not same:
+                raise ValueError(f"{key}: differs from the one built from the model's mesh hierarchy "
+                                 "(these buffers follow from the topology; a state dict must come with its hierarchy)")
 
 
 def load_model(path, device=None) -> ShapePoseAutoencoder:
@@ -277,9 +389,15 @@ def load_model(path, device=None) -> ShapePoseAutoencoder:
     from .checkpoint import read_checkpoint
 
     ckpt = read_checkpoint(path)
-    model = ShapePoseAutoencoder.from_export(ckpt["model_export"])
-    model.load_state_dict(ckpt["model"])
+    for key in ("model_export", "model"):
+        if key not in ckpt:
+            raise ValueError(f"{path}: the checkpoint has no {key!r}")
+    try:
+        model = ShapePoseAutoencoder.from_export(ckpt["model_export"])
+        model.load_state_dict(ckpt["model"])
+    except ValueError as exc:
+        raise ValueError(f"{path}: {exc}") from None
     return model.to(device or "cpu").eval()
 
 
-__all__ = ["ModelConfig", "ShapePoseAutoencoder", "load_model"]
+__all__ = ["ModelConfig", "ShapePoseAutoencoder", "default_code_sizes", "load_model"]
