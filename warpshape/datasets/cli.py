@@ -1,13 +1,20 @@
-"""Command-line options for choosing a dataset (``warpshape-train --dataset smal --num-shapes 40 ...``)."""
+"""Command-line options for choosing a dataset (``warpshape-train --dataset smal --num-shapes 40 ...``).
+
+The dataset's size preset is ``--data-preset`` (``small`` / ``paper``), so that it lives beside a tool's
+own ``--preset`` (the training schedule of ``warpshape-train`` and ``warpshape-experiment``) instead of
+being shadowed by it.
+"""
 
 from __future__ import annotations
 
 import argparse
 
+from .._cli import int_at_least, positive_float
+
 # argparse destination -> load() option; only options the user sets are passed on, so each source's
 # own defaults apply and an option that does not fit the source is reported by load()
 _OPTIONS = {
-    "preset": "preset",
+    "data_preset": "preset",
     "num_shapes": "num_shapes",
     "num_poses": "num_poses",
     "vertices": "vertices",
@@ -26,17 +33,18 @@ def add_dataset_arguments(parser: argparse.ArgumentParser) -> argparse._Argument
     g = parser.add_argument_group("dataset")
     g.add_argument("--dataset", default="smal",
                    help="smal (default), humans, hands, faces, a folder root/<subject>/.../*.ply|obj|off, or an .npz")
-    g.add_argument("--preset", choices=("small", "paper"), default=None,
+    g.add_argument("--data-preset", choices=("small", "paper"), default=None,
                    help="smal sizes: small = 40 shapes x 24 poses at 2500 vertices (default); paper = 100 x 160")
-    g.add_argument("--num-shapes", type=int, default=None, help="number of subjects (shapes / identities)")
-    g.add_argument("--num-poses", type=int, default=None, help="poses (or expression frames) per subject")
-    g.add_argument("--vertices", type=int, default=None, help="template vertex count (warpshape's quadruped)")
+    g.add_argument("--num-shapes", type=int_at_least(1), default=None, help="number of subjects (shapes / identities)")
+    g.add_argument("--num-poses", type=int_at_least(1), default=None, help="poses (or expression frames) per subject")
+    g.add_argument("--vertices", type=int_at_least(4, " (the fewest a closed surface has)"), default=None,
+                   help="template vertex count (warpshape's quadruped)")
     g.add_argument("--dataset-seed", type=int, default=None, help="seed of the shapes, poses and split (default 0)")
     g.add_argument("--test-fraction", type=float, default=None, help="share of subjects held out (default 0.1)")
     g.add_argument("--smal-model", default=None,
                    help="path to smal_CVPR2017.pkl (default $WARPSHAPE_SMAL_MODEL; unset: warpshape's quadruped)")
     g.add_argument("--smal-data", default=None, help="path to smal_CVPR2017_data.pkl (default: beside the model)")
-    g.add_argument("--scale", type=float, default=None, help="user data: factor to metres (e.g. 0.001 for mm)")
+    g.add_argument("--scale", type=positive_float, default=None, help="user data: factor to metres (e.g. 0.001 for mm)")
     g.add_argument("--topology", default=None, help="anny datasets: mesh topology (see warpshape.datasets.anny_sets)")
     g.add_argument("--no-cache", action="store_true", default=None, help="neither read nor write the dataset cache")
     return g

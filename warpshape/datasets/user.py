@@ -11,7 +11,10 @@ folder, keyed by every file's path, modification time and size; nothing is writt
 
 Vertices are taken in the files' units times ``scale`` (warpshape works in metres: pass ``scale=0.001``
 for millimetres) and centred per mesh. A subject with a single mesh cannot give a training pair: it is
-dropped with a warning naming it.
+dropped with a warning naming it. A mesh whose vertices all lie at one point is an error naming it.
+
+Both loaders take the options every source takes (``cache``, ``quiet``); an ``.npz`` is read as it is,
+so for it they change nothing.
 """
 
 from __future__ import annotations
@@ -26,6 +29,22 @@ from ..mesh import check_faces, list_mesh_files, load_mesh
 from .base import DEFAULT_TEST_FRACTION, MeshDataset, cached_arrays, centre, split_dataset
 
 FOLDER_VERSION = 1
+
+
+def _check_extent(vertices: np.ndarray, where: str, names=None) -> None:
+    """Raise ``ValueError`` naming the first mesh of ``(N, V, 3)`` whose vertices all coincide."""
+    flat = np.flatnonzero(~(np.ptp(vertices, axis=1).max(axis=1) > 0))
+    if flat.size:
+        what = f"file {names[flat[0]]}" if names is not None else f"mesh {int(flat[0])}"
+        more = f" (and {flat.size - 1} more)" if flat.size > 1 else ""
+        raise ValueError(f"{where}: {what}{more} has all its vertices at one point; meshes need a surface")
+
+
+def _check_scale(scale: float) -> float:
+    scale = float(scale)
+    if not 0 < scale < float("inf"):
+        raise ValueError(f"scale must be a finite number > 0, got {scale}")
+    return scale
 
 
 def _drop_single_mesh_subjects(subjects: np.ndarray, names: list[str], where: str, paths=None) -> np.ndarray:
@@ -49,6 +68,7 @@ def load_folder(root, split: str = "train", *, scale: float = 1.0, seed: int = 0
             mesh, NaN/inf coordinates, another vertex count or other faces than the first mesh.
     """
     root = Path(root)
+    scale = _check_scale(scale)
     files = list_mesh_files(root)
     if not files:
         raise ValueError(f"{root}: no mesh files (.obj, .ply, .off) found")
@@ -84,6 +104,7 @@ def load_folder(root, split: str = "train", *, scale: float = 1.0, seed: int = 0
         return arrays
 
     a = cached_arrays("folder", (FOLDER_VERSION, str(root.resolve()), stamp), build, use_cache=cache)
+    _check_extent(a["vertices"], str(root), [str(p) for p in a["paths"]])
     names = [str(s) for s in a["subject_names"]]
     keep = _drop_single_mesh_subjects(a["subjects"], names, str(root), [str(p) for p in a["paths"]])
     ds = MeshDataset(
@@ -100,19 +121,38 @@ def load_folder(root, split: str = "train", *, scale: float = 1.0, seed: int = 0
 
 
 def load_npz_dataset(path, split: str = "train", *, scale: float = 1.0, seed: int = 0,
-                     test_fraction: float = DEFAULT_TEST_FRACTION) -> MeshDataset:
+                     test_fraction: float = DEFAULT_TEST_FRACTION, cache: bool = True,
+                     quiet: bool | None = None) -> MeshDataset:
     """One ``.npz`` of registered meshes (see the module docstring).
 
+    ``cache`` and ``quiet`` are accepted as by every source and change nothing: the file is read as is.
+
     Raises:
-        ValueError: naming the file, for a missing or unreadable file, a missing key, wrong shapes or
-            NaN/inf coordinates.
+        ValueError: naming the file, for a missing file, one that is not an ``.npz`` archive or holds
+            object (pickled) arrays, a missing key, wrong shapes, NaN/inf coordinates, or a mesh whose
+            vertices all coincide.
     """
     path = Path(path)
+    scale = _check_scale(scale)
+    try:
+        with open(path, "rb") as fh:
+            magic = fh.read(6)
+    except OSError as exc:
+        raise ValueError(f"{path}: cannot read ({exc.strerror or exc})") from None
+    if not magic.startswith(b"PK"):  # an .npz is a zip archive of .npy files
+        what = "it is a single .npy array" if magic.startswith(b"\x93NUMPY") else "it is not a zip archive"
+        raise ValueError(f"{path}: not a valid .npz file ({what}; expected numpy.savez(path, vertices=..., "
+                         "faces=..., subjects=...))")
     try:
         with np.load(path, allow_pickle=False) as z:
             data = {k: z[k] for k in z.files}
+    except ValueError as exc:
+        if "pickle" not in str(exc).lower():
+            raise ValueError(f"{path}: not a valid .npz file ({exc})") from None
+        raise ValueError(f"{path}: holds object (pickled) arrays, which are not read; "
+                         "save plain numeric arrays") from None
     except Exception as exc:
-        raise ValueError(f"{path}: cannot read ({type(exc).__name__}: {exc})") from exc
+        raise ValueError(f"{path}: not a valid .npz file ({type(exc).__name__}: {exc})") from None
     for key in ("vertices", "faces", "subjects"):
         if key not in data:
             raise ValueError(f"{path}: missing array {key!r} (have {sorted(data)})")
@@ -122,6 +162,7 @@ def load_npz_dataset(path, split: str = "train", *, scale: float = 1.0, seed: in
     if not np.all(np.isfinite(v)):
         bad = int(np.flatnonzero(~np.isfinite(v).all(axis=(1, 2)))[0])
         raise ValueError(f"{path}: 'vertices' of mesh {bad} contain NaN or inf")
+    _check_extent(v, str(path))
     try:
         faces = check_faces(data["faces"], v.shape[1], name=f"{path}: 'faces'")
     except ValueError as exc:
