@@ -7,6 +7,8 @@
 
 Input meshes must have the model's template topology (same vertex count and faces, in the same order);
 they are centred before encoding, and results are written centred, in the model's units (metres).
+Outputs are checked before any work: a place that cannot be written, or an output that is one of the
+inputs (``-o B.obj --pose B.obj``), is refused in one line with exit code 2.
 """
 
 from __future__ import annotations
@@ -19,7 +21,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ._cli import ArgumentParser
+from ._cli import ArgumentParser, check_writable, os_error_message, parse_device, refuse_overwriting_inputs
 from .cache import atomic_write
 from .mesh import MESH_SUFFIXES, list_mesh_files, load_mesh, save_mesh
 
@@ -128,18 +130,32 @@ def _run_cli(parser: argparse.ArgumentParser, body, argv) -> int:
     args = parser.parse_args(argv)
     try:
         return body(args) or 0
-    except (UsageError, ValueError, ImportError) as exc:
-        parser.exit(2, f"{parser.prog}: error: {exc}\n")
+    except (ValueError, ImportError) as exc:  # UsageError included
+        parser.error(str(exc))
+    except OSError as exc:
+        parser.error(os_error_message(exc))
 
 
 def _model(args):
     from .model import load_model
 
-    try:
-        device = torch.device(args.device)
-    except RuntimeError as exc:
-        raise UsageError(f"--device {args.device!r}: {exc}") from None
-    return load_model(args.checkpoint, device=device)
+    return load_model(args.checkpoint, device=parse_device(args.device))
+
+
+def _checkpoint_files(args) -> list[Path]:
+    """The checkpoint as given and, for a run folder, the file in it (inputs no output may replace)."""
+    return [Path(args.checkpoint), Path(args.checkpoint) / "checkpoint.pt"]
+
+
+def _check_outputs(files, inputs, folder=None) -> None:
+    """Refuse, before any work, output ``files`` ``[(option, path or None), ...]`` (and an output
+    ``folder`` ``(option, path)``) that cannot be written, or files that are among the ``inputs``."""
+    if folder is not None:
+        check_writable(folder[1], folder[0], folder=True)
+    files = [(option, path) for option, path in files if path is not None]
+    for option, path in files:
+        check_writable(path, option)
+    refuse_overwriting_inputs([path for _, path in files], inputs)
 
 
 def _checkpoint_dataset(args, split: str):
@@ -174,6 +190,7 @@ def eval_main(argv=None) -> int:
 
         if args.pairs < 2:
             raise UsageError("--pairs must be >= 2")
+        _check_outputs([("--json", args.json)], _checkpoint_files(args))
         model = _model(args)
         ds = _checkpoint_dataset(args, args.split)
         report = evaluate(model, ds, num_pairs=args.pairs, seed=args.seed, device=_device(model))
@@ -224,9 +241,11 @@ def transfer_main(argv=None) -> int:
         out = Path(args.output)
         if out.suffix.lower() not in MESH_SUFFIXES:
             raise UsageError(f"{out}: output must end in one of {', '.join(MESH_SUFFIXES)}")
+        pose_paths = _mesh_inputs(args.pose)
+        outputs = [("-o", path) for path in _numbered(out, len(pose_paths))] + [("--png", args.png)]
+        _check_outputs(outputs, [args.shape, *pose_paths, *_checkpoint_files(args)])
         model = _model(args)
         shape = read_template_mesh(args.shape, model, args.scale)
-        pose_paths = _mesh_inputs(args.pose)
         poses = np.stack([read_template_mesh(q, model, args.scale) for q in pose_paths])
         results = transfer(model, shape, poses)
         faces = model.faces.cpu().numpy()
@@ -259,12 +278,15 @@ def interpolate_main(argv=None) -> int:
     def body(args):
         if args.steps < 2:
             raise UsageError("--steps must be >= 2")
+        out = Path(args.output)
+        steps = [("-o", out / f"step_{i:03d}.{args.format}") for i in range(args.steps)]
+        _check_outputs([*steps, ("--png", args.png)], [args.start, args.end, *_checkpoint_files(args)],
+                       folder=("-o", out))
         model = _model(args)
         a = read_template_mesh(args.start, model, args.scale)
         b = read_template_mesh(args.end, model, args.scale)
         meshes = interpolate(model, a, b, args.what, args.steps)
         faces = model.faces.cpu().numpy()
-        out = Path(args.output)
         for i, mesh in enumerate(meshes):
             save_mesh(out / f"step_{i:03d}.{args.format}", mesh, faces)
         print(f"wrote {len(meshes)} meshes interpolating {args.what} to {out}/")
@@ -292,6 +314,7 @@ def retrieve_main(argv=None) -> int:
     def body(args):
         if args.k < 1:
             raise UsageError("--k must be >= 1")
+        _check_outputs([("--png", args.png)], [args.query, *_checkpoint_files(args)])
         model = _model(args)
         query = read_template_mesh(args.query, model, args.scale)
         if args.folder:
