@@ -1,5 +1,11 @@
 """``warpshape-train``: train the shape/pose autoencoder (also ``python -m warpshape.train``, and
-``torchrun --nproc-per-node N -m warpshape.train ...`` for DistributedDataParallel)."""
+``torchrun --nproc-per-node N -m warpshape.train ...`` for DistributedDataParallel).
+
+Every refusal (a bad argument, a device this machine lacks, an output folder that cannot be written or
+already holds a run, another process training into it) is one line on stderr and exit code 2, decided
+before any data is made or any training starts. A folder that holds a run is continued with
+``--resume`` or replaced with ``--overwrite``; see :mod:`warpshape.train.rundir`.
+"""
 
 from __future__ import annotations
 
@@ -8,9 +14,10 @@ import os
 import sys
 from pathlib import Path
 
-from warpshape._cli import ArgumentParser
+from warpshape._cli import ArgumentParser, check_writable, int_at_least, os_error_message, parse_device, positive_float
 
-from .trainer import PRESETS, VARIANTS
+from .rundir import RunLock, RunLocked, clear_run, holds_run
+from .trainer import PRESETS, VARIANTS, TrainConfig, Trainer, TrainingDiverged, build_model, default_device
 
 DEFAULT_OUT = "runs"
 
@@ -21,141 +28,201 @@ def build_parser() -> argparse.ArgumentParser:
     p = ArgumentParser(
         prog="warpshape-train",
         description="Train the unsupervised shape/pose autoencoder (Zhou et al., ECCV 2020).",
-        conflict_handler="resolve",  # the training --preset below also sets the dataset's size preset
     )
     add_dataset_arguments(p)
     t = p.add_argument_group("training")
     t.add_argument("--preset", choices=sorted(PRESETS), default="quick",
-                   help="quick (default): a useful model in about 15 min on a 2-core CPU; "
-                        "paper: the release's schedule (200 epochs, batch 64) on the paper-sized dataset")
+                   help="training schedule. quick (default): a useful model in about 10 min on a 2-core CPU; "
+                        "paper: the release's (200 epochs, batch 64), with smal's paper-sized data unless "
+                        "--data-preset says otherwise")
     t.add_argument("--out", default=None, help=f"output folder (default {DEFAULT_OUT}/<dataset>)")
-    t.add_argument("--epochs", type=int, default=None, help="epochs (default: the preset's)")
-    t.add_argument("--batch-size", type=int, default=None, help="global batch size (default: the preset's)")
-    t.add_argument("--lr", type=float, default=None, help="AdamW learning rate (default 1e-3)")
+    t.add_argument("--epochs", type=int_at_least(1), default=None, help="epochs (default: the preset's)")
+    t.add_argument("--batch-size", type=int_at_least(1), default=None,
+                   help="global batch size (default: the preset's)")
+    t.add_argument("--lr", type=positive_float, default=None, help="AdamW learning rate (default 1e-3)")
     t.add_argument("--device", default=None, help="cpu, cuda, cuda:1 ... (default: cuda if available)")
     t.add_argument("--seed", type=int, default=0, help="seed of triplets, augmentation, anchors, weights")
-    t.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.pt")
-    t.add_argument("--variant", default="full",
-                   help=f"Table 1 row: {', '.join(VARIANTS)} (default full)")
-    t.add_argument("--arap-backend", default="warp", help="warp (default) or numpy (the reference)")
-    t.add_argument("--kernels", default="warp", help="spiral/pooling ops: warp (default) or torch")
-    t.add_argument("--shape-dim", type=int, default=None, help="shape code size (default 16; faces 4)")
-    t.add_argument("--pose-dim", type=int, default=None, help="pose code size (default 112; faces 4)")
-    t.add_argument("--val-pairs", type=int, default=64, help="held-out pose-transfer pairs per epoch")
+    run = t.add_mutually_exclusive_group()
+    run.add_argument("--resume", action="store_true",
+                     help="continue the run in OUT from its checkpoint (same settings; a larger --epochs trains on)")
+    run.add_argument("--overwrite", action="store_true",
+                     help="replace the run in OUT: its checkpoint, metrics, pictures and TensorBoard logs are "
+                          "removed first (without this or --resume, a folder holding a run is refused)")
+    t.add_argument("--variant", choices=VARIANTS, default="full", help="Table 1 row (default full)")
+    t.add_argument("--arap-backend", choices=("warp", "numpy"), default="warp",
+                   help="warp (default) or numpy (the reference)")
+    t.add_argument("--kernels", choices=("warp", "torch"), default="warp",
+                   help="spiral/pooling ops: warp (default) or torch")
+    t.add_argument("--shape-dim", type=int_at_least(1), default=None,
+                   help="shape code size (default 16; 4 for data with expression classes, e.g. faces)")
+    t.add_argument("--pose-dim", type=int_at_least(1), default=None,
+                   help="pose code size (default 112; 4 for data with expression classes, e.g. faces)")
+    t.add_argument("--val-pairs", type=int_at_least(0), default=64, help="held-out pose-transfer pairs per epoch")
     t.add_argument("--quiet", action="store_true", help="no progress bar")
     return p
-
-
-def _fail(parser: argparse.ArgumentParser, message: str):
-    parser.exit(2, f"{parser.prog}: error: {message}\n")
 
 
 def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    if args.variant not in VARIANTS:
-        _fail(parser, f"unknown variant {args.variant!r} (choose from {', '.join(VARIANTS)})")
-    if args.arap_backend not in ("warp", "numpy"):
-        _fail(parser, f"unknown ARAP backend {args.arap_backend!r} (choose from warp, numpy)")
-    if args.kernels not in ("warp", "torch"):
-        _fail(parser, f"unknown kernels {args.kernels!r} (choose from warp, torch)")
-    for name in ("epochs", "batch_size", "shape_dim", "pose_dim"):
-        value = getattr(args, name)
-        if value is not None and value < 1:
-            _fail(parser, f"--{name.replace('_', '-')} must be >= 1, got {value}")
-    if args.lr is not None and not args.lr > 0:
-        _fail(parser, f"--lr must be > 0, got {args.lr}")
     try:
         return _run(args, parser)
     except KeyboardInterrupt:
-        print(f"{parser.prog}: interrupted; the last epoch's checkpoint is kept", file=sys.stderr)
+        print(f"{parser.prog}: interrupted before training started; nothing was written", file=sys.stderr)
         return 130
+
+
+def _out_dir(args, parser) -> Path:
+    """The run folder, refused unless it can be written and a run in it is continued or replaced."""
+    out = Path(args.out or Path(DEFAULT_OUT) / Path(str(args.dataset)).name)
+    try:
+        check_writable(out, "--out", folder=True)
+    except ValueError as exc:
+        parser.error(str(exc))
+    problem = _refusal(out, args)
+    if problem:
+        parser.error(problem)
+    return out
+
+
+def _refusal(out: Path, args) -> str | None:
+    """Why a run may not start in ``out`` (``None``: it may)."""
+    if args.resume and not (out / "checkpoint.pt").is_file():
+        return f"--resume: {out} holds no checkpoint.pt to continue; leave out --resume to start a run there"
+    found = holds_run(out)
+    if found and not (args.resume or args.overwrite):
+        return (f"{out} already holds a run ({', '.join(found)}); pass --resume to continue it or "
+                "--overwrite to replace it")
+    return None
+
+
+def _agree(ok: bool) -> bool:
+    """Whether every process is ``ok`` (so that one refusing does not leave the others waiting)."""
+    import torch
+    import torch.distributed as dist
+
+    if not dist.is_initialized():
+        return ok
+    flag = torch.tensor([int(ok)], device="cuda" if dist.get_backend() == "nccl" else "cpu")
+    dist.all_reduce(flag, op=dist.ReduceOp.MIN)
+    return bool(flag.item())
 
 
 def _run(args, parser) -> int:
     import torch
     import torch.distributed as dist
 
-    from warpshape.datasets import dataset_options, load
-    from warpshape.model import ModelConfig
-
-    from .trainer import TrainConfig, Trainer, TrainingDiverged, build_model, default_device
-
+    # Checked first and alike in every process (same arguments, same files): nothing starts if one fails.
+    try:
+        device = parse_device(args.device) if args.device else None
+    except ValueError as exc:
+        parser.error(str(exc))
+    out = _out_dir(args, parser)
     world = int(os.environ.get("WORLD_SIZE", "1"))
     if world > 1 and not dist.is_initialized():
-        use_cuda = (args.device or ("cuda" if torch.cuda.is_available() else "cpu")).startswith("cuda")
+        use_cuda = device.type == "cuda" if device is not None else torch.cuda.is_available()
         dist.init_process_group("nccl" if use_cuda else "gloo")
     rank = dist.get_rank() if dist.is_initialized() else 0
     try:
-        options = dataset_options(args)
-        # The training preset picks the dataset's size too: "paper" -> the paper's 100 x 160 animals.
-        options.pop("preset", None)
-        if args.preset == "paper" and args.dataset == "smal":
-            options["preset"] = "paper"
-        if args.quiet or rank:
-            options.setdefault("quiet", True)
-        try:
-            train_set = load(args.dataset, split="train", **options)
-            val_set = load(args.dataset, split="test", **options)
-        except TypeError as exc:
-            _fail(parser, f"dataset {args.dataset}: {exc}")
-        except ValueError as exc:
-            _fail(parser, str(exc))
-        except ImportError as exc:
-            _fail(parser, str(exc))
-        schedule = dict(PRESETS[args.preset])
-        for key in ("epochs", "batch_size", "lr"):
-            if getattr(args, key) is not None:
-                schedule[key] = getattr(args, key)
-        try:
-            config = TrainConfig(**schedule, variant=args.variant, arap_backend=args.arap_backend,
-                                 seed=args.seed, val_pairs=args.val_pairs)
-        except ValueError as exc:
-            _fail(parser, str(exc))
-        if args.device:
-            try:
-                device = torch.device(args.device)
-            except RuntimeError as exc:
-                _fail(parser, f"--device {args.device!r}: {exc}")
-            if device.type == "cuda" and world > 1:
-                device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", 0)))
-        else:
+        if device is None:
             device = default_device()
-        out = Path(args.out or Path(DEFAULT_OUT) / Path(str(args.dataset)).name)
-        if rank == 0:
-            out.mkdir(parents=True, exist_ok=True)
-        faces_model = args.dataset == "faces"
-        model_config = ModelConfig(
-            shape_dim=args.shape_dim or (4 if faces_model else 16),
-            pose_dim=args.pose_dim or (4 if faces_model else 112),
-            kernels=args.kernels,
-        )
-        model = build_model(train_set, model_config, args.seed)
-        info = {"name": str(args.dataset), "options": {k: v for k, v in options.items() if k != "quiet"}}
-        try:
-            trainer = Trainer(model, train_set, val_set, config, out, device=device, dataset_info=info,
-                              quiet=args.quiet)
-        except ValueError as exc:
-            _fail(parser, str(exc))
-        if args.resume:
+        elif device.type == "cuda" and world > 1:
             try:
-                trainer.resume()
+                device = parse_device(f"cuda:{int(os.environ.get('LOCAL_RANK', 0))}", "--device (per process)")
             except ValueError as exc:
-                _fail(parser, str(exc))
-        if rank == 0:
-            print(f"warpshape-train: {train_set.description}; {len(train_set)} training meshes of "
-                  f"{train_set.num_vertices} vertices, {len(val_set)} held out; levels "
-                  f"{[lv.num_vertices for lv in model.hierarchy]}; device {device}; variant {config.variant}; "
-                  f"{config.epochs} epochs, batch {config.batch_size}" + (f" x {world} processes" if world > 1 else ""),
-                  flush=True)
+                parser.error(str(exc))
+        train_set, val_set, config, model, options = _prepare(args, parser, rank)
+        # Only process 0 writes, so only it locks the folder; the others learn whether it could.
+        lock, problem = None, None
         try:
-            trainer.fit(log=(lambda s: print(s, flush=True)) if rank == 0 else (lambda s: None))
-        except TrainingDiverged as exc:
-            print(f"{parser.prog}: {exc}", file=sys.stderr)
-            return 1
-        if rank == 0:
-            print(f"warpshape-train: done; checkpoint {out / 'checkpoint.pt'}, metrics {out / 'metrics.jsonl'}")
-        return 0
+            if rank == 0:
+                try:
+                    lock = RunLock(out).acquire()
+                    problem = _refusal(out, args)  # again, now that no one else can write there
+                except RunLocked as exc:
+                    problem = str(exc)
+                except OSError as exc:
+                    problem = f"--out {out}: {os_error_message(exc)}"
+            if not _agree(problem is None):
+                parser.error(problem or "process 0 could not take the run folder")
+            if args.overwrite and rank == 0:
+                clear_run(out)
+            kept = {k: v for k, v in options.items() if k not in ("quiet", "cache")}  # how, not what, to read
+            info = {"name": str(args.dataset), "options": kept}
+            try:
+                trainer = Trainer(model, train_set, val_set, config, out, device=device, dataset_info=info,
+                                  quiet=args.quiet)
+                if args.resume:
+                    trainer.resume()
+            except ValueError as exc:
+                parser.error(str(exc))
+            return _fit(trainer, parser, rank, world)
+        finally:
+            if lock is not None:
+                lock.release()
     finally:
         if dist.is_initialized():
             dist.destroy_process_group()
+
+
+def _prepare(args, parser, rank: int):
+    """The data, schedule and fresh model the arguments ask for (each refused in one line)."""
+    from warpshape.datasets import dataset_options, load
+    from warpshape.model import ModelConfig, default_code_sizes
+
+    options = dataset_options(args)
+    # The paper schedule trains on the paper's 100 x 160 animals unless --data-preset says otherwise.
+    if args.preset == "paper" and args.dataset == "smal":
+        options.setdefault("preset", "paper")
+    if args.quiet or rank:
+        options["quiet"] = True
+    try:
+        train_set = load(args.dataset, split="train", **options)
+        val_set = load(args.dataset, split="test", **options)
+    except (ValueError, ImportError) as exc:
+        parser.error(str(exc))
+    schedule = dict(PRESETS[args.preset])
+    for key in ("epochs", "batch_size", "lr"):
+        if getattr(args, key) is not None:
+            schedule[key] = getattr(args, key)
+    try:
+        config = TrainConfig(**schedule, variant=args.variant, arap_backend=args.arap_backend,
+                             seed=args.seed, val_pairs=args.val_pairs)
+    except ValueError as exc:
+        parser.error(str(exc))
+    shape_dim, pose_dim = default_code_sizes(train_set)
+    model_config = ModelConfig(shape_dim=args.shape_dim or shape_dim, pose_dim=args.pose_dim or pose_dim,
+                               kernels=args.kernels)
+    try:
+        model = build_model(train_set, model_config, args.seed)
+    except ValueError as exc:
+        parser.error(f"{train_set.name} ({train_set.num_vertices} vertices): cannot build the model: {exc}")
+    return train_set, val_set, config, model, options
+
+
+def _fit(trainer: Trainer, parser, rank: int, world: int) -> int:
+    say = (lambda s: print(s, flush=True)) if rank == 0 else (lambda s: None)
+    out, config, ds = trainer.out_dir, trainer.config, trainer.train_set
+    if trainer.epoch >= config.epochs:
+        done = f"{trainer.epoch} epoch{'s' if trainer.epoch != 1 else ''}"
+        say(f"warpshape-train: nothing to train: {out} already holds {done} and --epochs is {config.epochs}; "
+            "pass a larger --epochs to train on")
+        return 0
+    say(f"warpshape-train: {ds.description}; {len(ds)} training meshes of {ds.num_vertices} vertices, "
+        f"{len(trainer.val_set)} held out; levels {[lv.num_vertices for lv in trainer.model.hierarchy]}; "
+        f"device {trainer.device}; variant {config.variant}; {config.epochs} epochs, batch {config.batch_size}"
+        + (f" x {world} processes" if world > 1 else "")
+        + (f"; resuming after epoch {trainer.epoch}" if trainer.epoch else ""))
+    try:
+        trainer.fit(log=say)
+    except TrainingDiverged as exc:
+        print(f"{parser.prog}: {exc}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print(f"{parser.prog}: interrupted; {trainer.kept()}", file=sys.stderr)
+        return 130
+    except OSError as exc:
+        print(f"{parser.prog}: {os_error_message(exc)}; {trainer.kept()}", file=sys.stderr)
+        return 1
+    say(f"warpshape-train: done; checkpoint {out / 'checkpoint.pt'}, metrics {out / 'metrics.jsonl'}")
+    return 0

@@ -41,7 +41,8 @@ PRESETS = {
 
 
 class TrainingDiverged(RuntimeError):
-    """The loss became NaN or inf; the last good checkpoint is kept."""
+    """The loss became NaN or inf; the run stops, and the checkpoint of its last finished epoch (if it
+    wrote one) stays as it was."""
 
 
 @dataclass
@@ -138,6 +139,7 @@ class Trainer:
             self.arap = ARAPSolver(train_set.faces, train_set.num_vertices, self.device)
         self.faces = torch.as_tensor(train_set.faces)
         self.epoch = 0  # epochs completed
+        self.saved_epoch: int | None = None  # epoch of the checkpoint on disk, written or resumed from
         self.history: list[dict] = []
         self.val_pairs = None
         if val_set is not None and val_set.parametric and config.val_pairs > 0 and val_set.num_subjects >= 2:
@@ -177,10 +179,8 @@ class Trainer:
             proxy = m.decode(m.encode_shape(x3), m.encode_pose(augment(x2, generator)))
             if not bool(torch.isfinite(proxy).all()):
                 # Parameters are the same on every rank, so every rank stops here together.
-                raise TrainingDiverged(
-                    f"the decoded proxy is not finite at epoch {self.epoch + 1}; stopping, the last good "
-                    "checkpoint is kept"
-                )
+                raise TrainingDiverged(f"the decoded proxy is not finite at epoch {self.epoch + 1}; stopping, "
+                                       f"{self.kept()}")
             if variant == "full":
                 t = time.perf_counter()
                 anchors = self._anchors(len(idx), generator)
@@ -215,7 +215,7 @@ class Trainer:
         if finite.item() < 1:
             raise TrainingDiverged(
                 f"loss is not finite at epoch {self.epoch + 1} (cross {loss_cross.item():.4g}, "
-                f"self {loss_self.item():.4g}); stopping, the last good checkpoint is kept"
+                f"self {loss_self.item():.4g}); stopping, {self.kept()}"
             )
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
@@ -336,31 +336,52 @@ class Trainer:
         path = self.out_dir / "checkpoint.pt"
         with atomic_write(path) as fh:
             torch.save(self.checkpoint(), fh)
+        self.saved_epoch = self.epoch
         return path
+
+    def kept(self) -> str:
+        """What a run stopped now leaves behind, in words (for its last message)."""
+        if self.saved_epoch is None:
+            return "no checkpoint was written"
+        return f"the checkpoint of epoch {self.saved_epoch} is kept ({self.out_dir / 'checkpoint.pt'})"
 
     def resume(self, path=None) -> None:
         """Continue from ``checkpoint.pt`` in ``out_dir`` (or ``path``)."""
         path = Path(path) if path else self.out_dir / "checkpoint.pt"
         ckpt = read_checkpoint(path)
-        if ckpt["dataset"] != _jsonable(self.dataset_info):
-            raise ValueError(f"{path}: was trained on {ckpt['dataset']}, not on {_jsonable(self.dataset_info)}")
+        if _data_identity(ckpt["dataset"]) != _data_identity(self.dataset_info):
+            raise ValueError(f"{path}: was trained on {_data_identity(ckpt['dataset'])}, not on "
+                             f"{_data_identity(self.dataset_info)}")
         saved = {k: v for k, v in ckpt["train_config"].items() if k != "epochs"}
         now = {k: v for k, v in _jsonable(dataclasses.asdict(self.config)).items() if k != "epochs"}
         if _jsonable(saved) != now:
             diff = sorted(k for k in now if _jsonable(saved).get(k) != now[k])
             raise ValueError(f"{path}: settings differ from the checkpoint's ({', '.join(diff)}); "
                              "resume with the same settings")
-        self.model.load_state_dict(ckpt["model"])
-        self.optimizer.load_state_dict(ckpt["optimizer"])
-        self.scheduler.load_state_dict(ckpt["scheduler"])
-        torch.set_rng_state(ckpt["rng"]["torch"])
+        saved_model = _jsonable(ckpt["model_export"]["config"])
+        now_model = _jsonable(self.model.config.to_dict())
+        if saved_model != now_model:
+            diff = [f"{k} {saved_model.get(k)} there, {now_model[k]} here" for k in sorted(now_model)
+                    if saved_model.get(k) != now_model[k]]
+            raise ValueError(f"{path}: the model differs from the checkpoint's ({'; '.join(diff)}); "
+                             "resume with the same settings")
+        self.model.load_state_dict(ckpt["model"])  # validates every buffer (ValueError)
+        try:
+            self.optimizer.load_state_dict(ckpt["optimizer"])
+            self.scheduler.load_state_dict(ckpt["scheduler"])
+            torch.set_rng_state(ckpt["rng"]["torch"])
+        except (KeyError, RuntimeError, TypeError, ValueError) as exc:
+            raise ValueError(f"{path}: unusable optimiser or RNG state ({type(exc).__name__}: {exc})") from None
         self.epoch = int(ckpt["epoch"])
+        self.saved_epoch = self.epoch
         self.history = list(ckpt["history"])
         if self.rank == 0:
             # metrics.jsonl holds exactly the checkpoint's epochs (a kill may have left a later line).
-            with atomic_write(self.out_dir / "metrics.jsonl", "w") as fh:
-                for record in self.history:
-                    fh.write(json.dumps(record) + "\n")
+            metrics = self.out_dir / "metrics.jsonl"
+            text = "".join(json.dumps(record) + "\n" for record in self.history)
+            if not metrics.is_file() or metrics.read_text() != text:
+                with atomic_write(metrics, "w") as fh:
+                    fh.write(text)
 
 
 def build_model(train_set, model_config=None, seed: int = 0):
@@ -400,6 +421,18 @@ def _tensors(obj):
 
 def _jsonable(obj):
     return json.loads(json.dumps(obj, default=str))
+
+
+# Dataset options that change how data is read, not which data it is.
+_READING_OPTIONS = ("cache", "quiet")
+
+
+def _data_identity(info: dict) -> dict:
+    """``dataset_info`` without the options that do not change the data (``cache``, ``quiet``)."""
+    info = _jsonable(info)
+    if isinstance(info, dict) and isinstance(info.get("options"), dict):
+        info["options"] = {k: v for k, v in info["options"].items() if k not in _READING_OPTIONS}
+    return info
 
 
 def _append_jsonl(path: Path, record: dict) -> None:
