@@ -7,8 +7,12 @@
 - ``extrapolation``: COMA's leave-one-expression-class-out protocol (12 folds, 4 + 4 latent dimensions)
   on a dataset with expression classes (``faces``), reconstruction error on each held-out class.
 
+All three write into one folder (default ``experiments/<dataset>``), each run in its own sub-folder
+(``full``, ``no-arap``, ..., ``fold_00``, ...), so ``table2`` evaluates the ``full`` run ``table1`` trained.
 Runs resume: a variant or fold whose checkpoint has all its epochs is evaluated, not trained again; one
-that stopped midway continues from its last epoch.
+that stopped midway continues from its last epoch. A run folder is locked while it trains (a second
+``warpshape-experiment`` on the same folder is refused), and a run with other data or settings than the
+checkpoint in its folder is refused rather than mixed with it: pass another ``--out``.
 """
 
 from __future__ import annotations
@@ -21,8 +25,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ._cli import ArgumentParser
+from ._cli import ArgumentParser, check_writable, int_at_least, parse_device
 from .cache import atomic_write
+
+DEFAULT_OUT = "experiments"
 
 PAPER_TABLE1_MM = {"full": 19.43, "no-arap": 20.27, "no-self-consistency": 23.83, "supervised": 15.44}
 PAPER_GDVAE_MM = 54.44
@@ -36,18 +42,32 @@ PAPER_TABLE3_MM = {"ours": 1.28, "Jiang et al.": 1.64, "FLAME": 2.00}
 
 def train_or_resume(train_set, val_set, out_dir: Path, config, model_config, dataset_info: dict, device,
                     log=print, quiet: bool = True):
-    """Train one run in ``out_dir``, continuing from its checkpoint if there is one; return the model."""
+    """Train one run in ``out_dir``, continuing from its checkpoint if there is one; return the model.
+
+    The folder is locked meanwhile. Without a checkpoint, what an earlier start left there (metrics,
+    pictures) is removed first, so a fresh run never appends to another run's metrics.
+
+    Raises:
+        ValueError: if another process trains there, or the checkpoint there has other data or settings.
+    """
+    from .train.rundir import RunLock, clear_run
     from .train.trainer import Trainer, build_model
 
     model = build_model(train_set, model_config, config.seed)
-    trainer = Trainer(model, train_set, val_set, config, out_dir, device=device, dataset_info=dataset_info,
-                      quiet=quiet)
-    if (out_dir / "checkpoint.pt").is_file():
-        trainer.resume()
-        if trainer.epoch >= config.epochs:
-            log(f"{out_dir}: already trained ({trainer.epoch} epochs), not trained again")
-    if trainer.epoch < config.epochs:
-        trainer.fit(log=log)
+    with RunLock(out_dir):
+        trainer = Trainer(model, train_set, val_set, config, out_dir, device=device, dataset_info=dataset_info,
+                          quiet=quiet)
+        if (out_dir / "checkpoint.pt").is_file():
+            try:
+                trainer.resume()
+            except ValueError as exc:
+                raise ValueError(f"{exc}; or pass another --out") from None
+            if trainer.epoch >= config.epochs:
+                log(f"{out_dir}: already trained ({trainer.epoch} epochs), not trained again")
+        else:
+            clear_run(out_dir)
+        if trainer.epoch < config.epochs:
+            trainer.fit(log=log)
     return trainer.model.eval()
 
 
@@ -97,7 +117,7 @@ def table2(args, train_set, val_set, info, schedule, model_config, device, log) 
     model = train_or_resume(train_set, val_set, args.out / "full", config, model_config, info, device, log)
     report = evaluate(model, val_set, num_pairs=args.pairs, seed=args.seed, device=device)
     if "retrieval" not in report:
-        raise ValueError(f"{train_set.name}: {report['skipped']['retrieval']}")
+        raise ValueError(f"{train_set.name}: no retrieval errors for table2: {report['skipped']['retrieval']}")
     r = report["retrieval"]
     rows = ["| method | by beta: E_beta | by beta: E_theta | by theta: E_beta | by theta: E_theta |",
             "|---|---:|---:|---:|---:|"]
@@ -139,8 +159,8 @@ def extrapolation(args, all_set, info, schedule, model_config, device, log) -> d
         test_set = all_set.subset(np.flatnonzero(held), split="test")
         config = TrainConfig(**schedule, variant=args.variant, seed=args.seed, val_pairs=0)
         fold_info = {**info, "fold": name}
-        model = train_or_resume(train_set, None, args.out / f"fold_{int(c):02d}", config, model_config, fold_info,
-                                device, log)
+        folder = f"fold_{int(c):02d}" + ("" if args.variant == "full" else f"_{args.variant}")
+        model = train_or_resume(train_set, None, args.out / folder, config, model_config, fold_info, device, log)
         err = reconstruction_errors(model, test_set.vertices, device=device)
         results[name] = {"mean_mm": float(err.mean()), "median_mm": float(np.median(err)), "meshes": int(held.sum())}
     mean = float(np.mean([r["mean_mm"] for r in results.values()]))
@@ -159,65 +179,67 @@ def extrapolation(args, all_set, info, schedule, model_config, device, log) -> d
 
 def build_parser() -> argparse.ArgumentParser:
     from .datasets import add_dataset_arguments
-    from .train.trainer import PRESETS
+    from .train.trainer import PRESETS, VARIANTS
 
-    p = ArgumentParser(prog="warpshape-experiment", description=__doc__.split("\n\n")[0],
-                                conflict_handler="resolve")
+    p = ArgumentParser(prog="warpshape-experiment", description=__doc__.split("\n\n")[0])
     p.add_argument("experiment", choices=("table1", "table2", "extrapolation"), help="which table to reproduce")
     add_dataset_arguments(p)
     p.add_argument("--preset", choices=sorted(PRESETS), default="quick",
-                   help="training schedule per run (quick: minutes on a CPU; paper: the release's)")
-    p.add_argument("--epochs", type=int, default=None, help="epochs per run (default: the preset's)")
-    p.add_argument("--batch-size", type=int, default=None, help="batch size (default: the preset's)")
+                   help="training schedule per run (quick: minutes on a CPU; paper: the release's, with smal's "
+                        "paper-sized data unless --data-preset says otherwise)")
+    p.add_argument("--epochs", type=int_at_least(1), default=None, help="epochs per run (default: the preset's)")
+    p.add_argument("--batch-size", type=int_at_least(1), default=None, help="batch size (default: the preset's)")
     p.add_argument("--seed", type=int, default=0, help="one seed for every run (default 0)")
-    p.add_argument("--out", default=None, help="folder of the runs and tables (default experiments/<name>_<dataset>)")
+    p.add_argument("--out", default=None,
+                   help=f"folder of the runs and tables, shared by the experiments (default {DEFAULT_OUT}/<dataset>)")
     p.add_argument("--device", default=None, help="cpu, cuda ... (default: cuda if available)")
-    p.add_argument("--pairs", type=int, default=256, help="pose-transfer pairs for evaluation (default 256)")
-    p.add_argument("--val-pairs", type=int, default=64, help="pairs for the per-epoch validation (default 64)")
-    p.add_argument("--variant", default="full", help="extrapolation: the variant to train per fold (default full)")
+    p.add_argument("--pairs", type=int_at_least(2), default=256, help="pose-transfer pairs for evaluation (default 256)")
+    p.add_argument("--val-pairs", type=int_at_least(0), default=64,
+                   help="pairs for the per-epoch validation (default 64)")
+    p.add_argument("--variant", choices=VARIANTS, default="full",
+                   help="extrapolation: the variant to train per fold (default full)")
     return p
 
 
 def main(argv=None) -> int:
     from .datasets import dataset_options, load
-    from .model import ModelConfig
-    from .train.trainer import PRESETS, VARIANTS, default_device
+    from .model import ModelConfig, default_code_sizes
+    from .train.trainer import PRESETS, TrainingDiverged, default_device
 
     parser = build_parser()
     args = parser.parse_args(argv)
-
-    def fail(msg):
-        parser.exit(2, f"{parser.prog}: error: {msg}\n")
-
-    if args.variant not in VARIANTS:
-        fail(f"unknown variant {args.variant!r} (choose from {', '.join(VARIANTS)})")
     schedule = dict(PRESETS[args.preset])
     for key in ("epochs", "batch_size"):
-        value = getattr(args, key)
-        if value is not None:
-            if value < 1:
-                fail(f"--{key.replace('_', '-')} must be >= 1")
-            schedule[key] = value
+        if getattr(args, key) is not None:
+            schedule[key] = getattr(args, key)
     options = dataset_options(args)
-    options.pop("preset", None)
     if args.preset == "paper" and args.dataset == "smal":
-        options["preset"] = "paper"
-    args.out = Path(args.out or Path("experiments") / f"{args.experiment}_{Path(str(args.dataset)).name}")
-    device = torch.device(args.device) if args.device else default_device()
-    faces_like = args.experiment == "extrapolation" or args.dataset == "faces"
-    model_config = ModelConfig(shape_dim=4 if faces_like else 16, pose_dim=4 if faces_like else 112)
-    info = {"name": str(args.dataset), "options": options}
+        options.setdefault("preset", "paper")
+    args.out = Path(args.out or Path(DEFAULT_OUT) / Path(str(args.dataset)).name)
+    try:
+        device = parse_device(args.device) if args.device else default_device()
+        check_writable(args.out, "--out", folder=True)
+    except ValueError as exc:
+        parser.error(str(exc))
+    info = {"name": str(args.dataset), "options": {k: v for k, v in options.items() if k != "cache"}}
     try:
         if args.experiment == "extrapolation":
-            out = extrapolation(args, load(args.dataset, split="all", quiet=True, **options), info, schedule,
-                                model_config, device, print)
+            all_set = load(args.dataset, split="all", quiet=True, **options)
+            shape_dim, pose_dim = default_code_sizes(all_set)
+            model_config = ModelConfig(shape_dim=shape_dim, pose_dim=pose_dim)
+            out = extrapolation(args, all_set, info, schedule, model_config, device, print)
         else:
             train_set = load(args.dataset, split="train", quiet=True, **options)
             val_set = load(args.dataset, split="test", quiet=True, **options)
+            shape_dim, pose_dim = default_code_sizes(train_set)
+            model_config = ModelConfig(shape_dim=shape_dim, pose_dim=pose_dim)
             run = table1 if args.experiment == "table1" else table2
             out = run(args, train_set, val_set, info, schedule, model_config, device, print)
     except (ValueError, ImportError) as exc:
-        fail(str(exc))
+        parser.error(str(exc))
+    except TrainingDiverged as exc:
+        print(f"{parser.prog}: {exc}", file=sys.stderr)
+        return 1
     print(out["markdown"])
     print(f"wrote {args.out}")
     return 0
