@@ -278,9 +278,3 @@ def _template_cached(face_bytes: bytes, num_faces: int, num_vertices: int) -> Te
     for a in (edges, indptr, indices):
         a.setflags(write=False)
     return Template(faces, num_vertices, edges, indptr, indices, digest)
-
-
-def template_of(faces, num_vertices: int | None = None) -> Template:
-    """Shorthand for :meth:`Template.from_faces`."""
-    return Template.from_faces(faces, num_vertices)
-
