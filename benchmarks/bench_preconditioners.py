@@ -1,0 +1,125 @@
+"""Preconditioners for the ARAP global step, counted in CG iterations and in Laplacian products (run by hand).
+
+    python benchmarks/bench_preconditioners.py [--vertices 6890] [--anchors 0.01 0.05 0.10]
+
+The system is the one ``ARAPSolver`` solves: the uniform Laplacian restricted to the free vertices of
+one mesh with random anchors, the right-hand side of one ARAP step on a bent, twisted guess, the CG warm
+started at the guess, relative tolerance 1e-6 on all three coordinates. In NumPy/SciPy float64, so the
+counts are the methods', not an implementation's. A preconditioner can only win in milliseconds if it
+cuts the Laplacian products (the cost of an iteration on every device), not just the iterations:
+
+* ``jacobi``: what warpshape runs (one product per iteration).
+* ``chebyshev k``: a degree-k polynomial in ``D^-1 A`` on ``[0.02, 2]`` (k products per application).
+* ``sgs``: symmetric Gauss-Seidel (~2 products' worth of work, and sequential unless multicoloured).
+* ``two-level``: Jacobi plus an exact coarse correction on the mesh hierarchy's first prolongation
+  ``P`` (``V / 4`` coarse unknowns, Galerkin operator ``P_f^T A_ff P_f`` per anchor set), additive, or
+  multiplicative with one damped-Jacobi smoothing before and after. The exact coarse solve is not
+  counted: this is the best such a method could do.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as sla
+import torch
+
+from warpshape.arap import reference_operators, reference_rhs, reference_rotations
+from warpshape.hierarchy import build_hierarchy
+from warpshape.synthetic import closed_mesh, deformed_batch, random_anchors
+
+
+def pcg(a, rhs, x0, precondition, tol=1e-6, max_iter=1000) -> int:
+    """Iterations of preconditioned CG on ``a x = rhs`` (all columns) to relative residual ``tol``."""
+    x = x0.copy()
+    r = rhs - a @ x
+    z = precondition(r)
+    p = z.copy()
+    rz = (r * z).sum(0)
+    bb = (rhs * rhs).sum(0)
+    for k in range(max_iter):
+        if np.all((r * r).sum(0) <= tol * tol * bb):
+            return k
+        q = a @ p
+        alpha = rz / (p * q).sum(0)
+        x += alpha * p
+        r -= alpha * q
+        z = precondition(r)
+        rz_new = (r * z).sum(0)
+        p = z + rz_new / rz * p
+        rz = rz_new
+    return max_iter
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--vertices", type=int, default=6890)
+    ap.add_argument("--anchors", type=float, nargs="+", default=[0.01, 0.05, 0.10])
+    args = ap.parse_args()
+    v, f = closed_mesh(args.vertices)
+    V = len(v)
+    rest, guess = deformed_batch(v, 1, dtype=torch.float64)
+    x, y = rest[0].numpy(), guess[0].numpy()
+    adj, src, dst, scatter = reference_operators(f, V)
+    deg = np.asarray(adj.sum(1)).ravel()
+    lap = (sp.diags(deg) - adj).tocsr()
+    prolong = build_hierarchy(v, f, (4,))[1].up.tocsr()  # (V, V/4) barycentric up-sampling
+    rhs_all = reference_rhs(x, reference_rotations(x, y, src, dst, scatter), src, dst, scatter)
+    print(f"V = {V}, one mesh, 3 coordinates, tol 1e-6, warm start at the guess")
+    print(f"{'anchors':>8s} {'preconditioner':36s} {'iterations':>10s} {'products':>9s}")
+    for frac in args.anchors:
+        fixed = np.zeros(V, bool)
+        fixed[random_anchors(1, V, frac)[0].numpy()] = True
+        free = ~fixed
+        a = lap[free][:, free].tocsr()
+        rhs = rhs_all[free] + adj[free][:, fixed] @ y[fixed]
+        d_inv = 1.0 / deg[free]
+        p_f = prolong[free].tocsc()
+        p_f = p_f[:, np.diff(p_f.indptr) > 0].tocsr()  # coarse functions living only on anchors drop out
+        coarse = sla.factorized((p_f.T @ a @ p_f).tocsc())
+        lower, upper, diag = sp.tril(a).tocsr(), sp.triu(a).tocsr(), sp.diags(a.diagonal())
+
+        def jacobi(r):
+            return d_inv[:, None] * r
+
+        def correction(r):
+            return p_f @ np.stack([coarse(c) for c in (p_f.T @ r).T], 1)
+
+        def chebyshev(r, k, lo=0.02, hi=2.0):
+            theta, delta = (hi + lo) / 2, (hi - lo) / 2
+            sigma = theta / delta
+            rho = 1 / sigma
+            d = jacobi(r) / theta
+            z = d.copy()
+            for _ in range(k - 1):
+                rho_new = 1 / (2 * sigma - rho)
+                d = rho_new * rho * d + 2 * rho_new / delta * jacobi(r - a @ z)
+                rho = rho_new
+                z = z + d
+            return z
+
+        def multiplicative(r, w=0.6):
+            z = w * jacobi(r)
+            z = z + correction(r - a @ z)
+            return z + w * jacobi(r - a @ z)
+
+        def sgs(r):
+            t = sla.spsolve_triangular(lower, r, lower=True)
+            return sla.spsolve_triangular(upper, diag @ t, lower=False)
+
+        for name, m, products in (
+            ("jacobi (warpshape)", jacobi, 1),
+            ("chebyshev 3", lambda r: chebyshev(r, 3), 3),
+            ("chebyshev 5", lambda r: chebyshev(r, 5), 5),
+            ("symmetric gauss-seidel", sgs, 3),
+            ("two-level additive (exact coarse)", lambda r: jacobi(r) + correction(r), 1),
+            ("two-level V(1,1) (exact coarse)", multiplicative, 3),
+        ):
+            k = pcg(a, rhs, y[free], m)
+            print(f"{frac:8.0%} {name:36s} {k:10d} {k * products:9d}", flush=True)
+
+
+if __name__ == "__main__":
+    main()
