@@ -428,6 +428,31 @@ def test_npz(tmp_path, sphere):
         load(tmp_path / "missing.npz")
 
 
+def test_npz_takes_every_source_option_and_names_bad_files(tmp_path, sphere):
+    v, f = sphere
+    verts = v[None] * (1 + 0.1 * np.arange(4)[:, None, None])
+    np.savez(tmp_path / "ok.npz", vertices=verts, faces=f, subjects=np.array([0, 0, 1, 1]))
+    ds = load(tmp_path / "ok.npz", split="all", quiet=True, cache=False)  # the CLIs pass both
+    assert len(ds) == 4
+    (tmp_path / "noise.npz").write_bytes(np.random.default_rng(0).bytes(1000))
+    with pytest.raises(ValueError, match=r"noise\.npz: not a valid \.npz file \(it is not a zip archive"):
+        load(tmp_path / "noise.npz")
+    np.save(tmp_path / "one.npy", verts)
+    os.replace(tmp_path / "one.npy", tmp_path / "one.npz")
+    with pytest.raises(ValueError, match="it is a single .npy array"):
+        load(tmp_path / "one.npz")
+    np.savez(tmp_path / "objects.npz", vertices=np.array([verts, None], dtype=object), faces=f, subjects=[0, 1])
+    with pytest.raises(ValueError, match=r"holds object \(pickled\) arrays"):
+        load(tmp_path / "objects.npz")
+    flat = verts.copy()
+    flat[2] = 0.5
+    np.savez(tmp_path / "point.npz", vertices=flat, faces=f, subjects=np.array([0, 0, 1, 1]))
+    with pytest.raises(ValueError, match=r"point\.npz: mesh 2 has all its vertices at one point"):
+        load(tmp_path / "point.npz")
+    with pytest.raises(ValueError, match="scale must be a finite number > 0"):
+        load(tmp_path / "ok.npz", scale=0)
+
+
 # --------------------------------------------------------------------------------------------------
 # triplets
 # --------------------------------------------------------------------------------------------------
@@ -484,6 +509,16 @@ def test_cli_options_reach_load():
     assert len(ds) == 40
     args = parser.parse_args(["--dataset", "x.npz", "--no-cache", "--dataset-seed", "3", "--smal-model", "m.pkl"])
     assert dataset_options(args) == dict(cache=False, seed=3, smal_model="m.pkl")
+
+
+def test_data_preset_and_training_preset_are_both_reachable():
+    from warpshape.experiments import build_parser as experiment_parser
+    from warpshape.train.cli import build_parser as train_parser
+
+    for parser, first in ((train_parser(), []), (experiment_parser(), ["table1"])):
+        args = parser.parse_args([*first, "--preset", "paper", "--data-preset", "small"])
+        assert args.preset == "paper" and dataset_options(args) == dict(preset="small")
+        assert dataset_options(parser.parse_args([*first, "--preset", "quick"])) == {}
 
 
 def test_marching_tetrahedra_sphere():

@@ -15,9 +15,11 @@ TINY = ["--num-shapes", "6", "--num-poses", "4", "--vertices", "500", "--test-fr
         "--epochs", "1", "--batch-size", "8", "--pairs", "8", "--val-pairs", "4"]
 
 
-def test_table1_then_table2_reuse_runs(tmp_path, capsys):
-    out = tmp_path / "t"
-    assert main(["table1", "--dataset", "smal", *TINY, "--out", str(out)]) == 0
+def test_table1_then_table2_reuse_runs(tmp_path, capsys, monkeypatch):
+    # Default --out: table2 must find table1's full run by itself, as the README says.
+    monkeypatch.chdir(tmp_path)
+    out = tmp_path / "experiments" / "smal"
+    assert main(["table1", "--dataset", "smal", *TINY]) == 0
     table = (out / "table1.md").read_text()
     for variant, paper in (("full", "19.43"), ("no-arap", "20.27"), ("no-self-consistency", "23.83"),
                            ("supervised", "15.44")):
@@ -28,7 +30,7 @@ def test_table1_then_table2_reuse_runs(tmp_path, capsys):
     assert set(results) == {"full", "no-arap", "no-self-consistency", "supervised"}
     stamp = (out / "full" / "checkpoint.pt").stat().st_mtime_ns
     capsys.readouterr()
-    assert main(["table2", "--dataset", "smal", *TINY, "--out", str(out)]) == 0
+    assert main(["table2", "--dataset", "smal", *TINY]) == 0
     log = capsys.readouterr().out
     assert "already trained" in log and "epoch 1 " not in log
     assert (out / "full" / "checkpoint.pt").stat().st_mtime_ns == stamp  # not trained again

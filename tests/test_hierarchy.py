@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from warpshape.hierarchy import build_hierarchy, level_sizes
+from warpshape.hierarchy import build_hierarchy, from_arrays, level_sizes, to_arrays
 
 
 @pytest.fixture(scope="module")
@@ -108,3 +108,46 @@ def test_bad_input(bumpy):
         build_hierarchy(np.where(np.arange(len(v))[:, None] == 3, np.nan, v), f)
     with pytest.raises(ValueError, match="factors"):
         build_hierarchy(v, f, factors=(0,))
+
+
+def test_degenerate_templates_are_refused(bumpy):
+    v, f = bumpy
+    with pytest.raises(ValueError, match="all 2562 vertices are at one point"):
+        build_hierarchy(np.zeros_like(v), f, use_cache=False)
+    line = np.zeros_like(v)
+    line[:, 0] = np.arange(len(v))  # every face collapses onto one line
+    with pytest.raises(ValueError, match="faces have zero area"):
+        build_hierarchy(line, f, use_cache=False)
+
+
+def test_from_arrays_checks_every_array(bumpy, monkeypatch):
+    v, f = bumpy
+    arrays = to_arrays(build_hierarchy(v, f, factors=(4, 4)))
+    assert len(from_arrays(arrays, 2)) == 3
+
+    def broken(key, index, value):
+        a = {k: x.copy() for k, x in arrays.items()}
+        a[key].reshape(-1)[index] = value
+        return a
+
+    cases = [
+        (broken("up_indices1", 0, 641), "hierarchy up_indices1: index 641 out of range [0, 641)"),
+        (broken("up_indptr2", 0, 1), "hierarchy up_indptr2: starts at 1, not 0"),
+        (broken("up_indptr1", 5, 0), "hierarchy up_indptr1: decreases at row 4"),
+        (broken("up_indptr1", -1, 10**6), "hierarchy up_indptr1: ends at 1000000"),
+        (broken("up_data1", 0, np.nan), "hierarchy up_data1: contains NaN"),
+        (broken("kept2", 0, -1), "hierarchy kept2: index -1 out of range"),
+        (broken("f1", 0, 641), "hierarchy f1: index 641 out of range"),
+        (broken("v0", 0, np.inf), "hierarchy v0: contains NaN or inf"),
+        ({k: x for k, x in arrays.items() if k != "kept1"}, "hierarchy: missing array 'kept1'"),
+    ]
+    for a, message in cases:
+        with pytest.raises(ValueError) as e:
+            from_arrays(a, 2)
+        assert message in str(e.value), (message, str(e.value))
+    # A damaged cache entry is rebuilt, not trusted.
+    import warpshape.hierarchy as h
+
+    monkeypatch.setattr(h, "load_npz", lambda path: cases[0][0])
+    levels = build_hierarchy(v, f, factors=(4, 4))
+    np.testing.assert_array_equal(levels[1].up.indices, arrays["up_indices1"])

@@ -76,3 +76,27 @@ def test_config_validation():
         ModelConfig(kernels="cuda")
     with pytest.raises(ValueError, match="one entry per level"):
         ModelConfig(factors=(4, 4, 4, 4, 4))
+
+
+def test_float64_input_is_cast_to_the_model_dtype(mesh):
+    v, f = mesh
+    model = ShapePoseAutoencoder(v, f, SMALL)
+    x = torch.as_tensor(v)[None]  # float64, as NumPy data comes
+    beta, theta = model.encode(x)
+    assert beta.dtype == theta.dtype == torch.float32
+    b32, t32 = model.encode(x.float())
+    torch.testing.assert_close(beta, b32, rtol=0, atol=0)
+    y = model.decode(beta.double(), theta.double())
+    assert y.dtype == torch.float32
+    torch.testing.assert_close(y, model(x.float()), rtol=0, atol=0)
+    with pytest.raises(ValueError, match="decode: expected beta"):
+        model.decode(beta[:, :-1], theta)
+
+
+def test_one_rule_for_the_code_sizes():
+    from types import SimpleNamespace
+
+    from warpshape.model import default_code_sizes
+
+    assert default_code_sizes(SimpleNamespace(expressions=np.zeros(3, int))) == (4, 4)  # faces, COMA folders
+    assert default_code_sizes(SimpleNamespace(expressions=None)) == (16, 112)

@@ -121,12 +121,17 @@ def test_load_model_round_trip(data, tmp_path):
 
 
 def test_nan_loss_stops_and_keeps_checkpoint(data, tmp_path):
+    fresh = make_trainer(data, tmp_path / "fresh", epochs=2)
+    with torch.no_grad():
+        fresh.model.decoder.head.bias.fill_(float("nan"))
+    with pytest.raises(TrainingDiverged, match="not finite at epoch 1; stopping, no checkpoint was written"):
+        fresh.fit(log=lambda s: None)
     t = make_trainer(data, tmp_path, epochs=2)
     t.fit(log=lambda s: None, until=1)
     good = (tmp_path / "checkpoint.pt").read_bytes()
     with torch.no_grad():
         t.model.decoder.head.bias.fill_(float("nan"))
-    with pytest.raises(TrainingDiverged, match="not finite"):
+    with pytest.raises(TrainingDiverged, match="not finite at epoch 2; stopping, the checkpoint of epoch 1 is kept"):
         t.fit(log=lambda s: None)
     t.config.variant = "no-self-consistency"  # the check on the loss itself
     with pytest.raises(TrainingDiverged, match="loss is not finite"):
@@ -209,9 +214,9 @@ def test_cli_bad_arguments(tmp_path):
     cases = [
         (["--dataset", "nonsense"], "not a dataset name"),
         (["--dataset", str(tmp_path / "missing_folder")], "missing_folder"),
-        (["--dataset", "smal", "--variant", "half", *tiny], "unknown variant"),
+        (["--dataset", "smal", "--variant", "half", *tiny], "argument --variant: invalid choice: 'half'"),
         (["--dataset", "smal", "--batch-size", "100000", *tiny], "larger than the training set"),
-        (["--dataset", "smal", "--epochs", "0", *tiny], "--epochs must be >= 1"),
+        (["--dataset", "smal", "--epochs", "0", *tiny], "argument --epochs: must be >= 1, got 0"),
         (["--dataset", "smal", *tiny, "--vertices", "300"], "too few to keep one closed surface"),
         (["--dataset", "smal", "--bogus"], "unrecognized arguments: --bogus"),
     ]

@@ -1,0 +1,328 @@
+"""Nothing lost, nothing crashes: run folders, checkpoint buffers, .npz data and one-line refusals.
+
+The tools run in-process (``main(argv)``) on a 162-vertex ``.npz`` dataset, which trains an epoch in
+about a second.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import stat
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+import trimesh
+
+from warpshape import apps, experiments
+from warpshape.cache import atomic_write
+from warpshape.mesh import save_mesh
+from warpshape.model import load_model
+from warpshape.train import cli as train_cli
+from warpshape.train.rundir import LOCK_NAME, RunLock
+from warpshape.train.trainer import Trainer
+
+
+def write_npz(path, subdivisions=2, collapse=False):
+    """4 subjects x 3 poses of a stretched, bent icosphere; ``collapse``: every vertex at the origin."""
+    m = trimesh.creation.icosphere(subdivisions=subdivisions)
+    v0 = np.asarray(m.vertices)
+    verts, subjects = [], []
+    for s in range(4):
+        for p in range(3):
+            v = v0 * np.array([1.0 + 0.3 * s, 1.0, 1.0 - 0.1 * s])
+            v[:, 1] += 0.3 * (p - 1) * v0[:, 0] ** 2
+            verts.append(0 * v if collapse else v)
+            subjects.append(s)
+    np.savez(path, vertices=np.array(verts, np.float32), faces=np.asarray(m.faces), subjects=np.array(subjects))
+    return path
+
+
+@pytest.fixture(scope="module")
+def npz(tmp_path_factory):
+    return write_npz(tmp_path_factory.mktemp("data") / "tiny.npz")
+
+
+def train_args(dataset, out, *more):
+    return ["--dataset", str(dataset), "--test-fraction", "0.25", "--epochs", "1", "--batch-size", "4",
+            "--quiet", "--no-cache", "--out", str(out), *more]
+
+
+@pytest.fixture(scope="module")
+def run(npz, tmp_path_factory):
+    """A finished 1-epoch run (``--quiet --no-cache`` on an .npz: both used to be refused)."""
+    out = tmp_path_factory.mktemp("runs") / "run"
+    assert train_cli.main(train_args(npz, out)) == 0
+    return out
+
+
+@pytest.fixture()
+def meshes(npz, tmp_path):
+    data = np.load(npz)
+    a, b = tmp_path / "A.obj", tmp_path / "B.obj"
+    save_mesh(a, data["vertices"][0], data["faces"])
+    save_mesh(b, data["vertices"][4], data["faces"])
+    return a, b
+
+
+def refused(main, argv, capsys, match):
+    """``main(argv)`` exits with code 2 and one line on stderr containing ``match``."""
+    with pytest.raises(SystemExit) as e:
+        main(argv)
+    err = capsys.readouterr().err
+    assert e.value.code == 2, err
+    assert match in err, err
+    assert len(err.strip().splitlines()) == 1 and "Traceback" not in err, err
+    return err
+
+
+def snapshot(folder):
+    return {p.relative_to(folder).as_posix(): (p.stat().st_mtime_ns, p.read_bytes())
+            for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+# --------------------------------------------------------------------------------------------------
+# run folders
+# --------------------------------------------------------------------------------------------------
+def test_a_new_run_into_a_folder_holding_one_is_refused(npz, run, tmp_path, capsys):
+    before = snapshot(run)
+    refused(train_cli.main, train_args(npz, run), capsys, "already holds a run (checkpoint.pt, metrics.jsonl); "
+            "pass --resume to continue it or --overwrite to replace it")
+    # metrics.jsonl alone is a run too (a different dataset would have been appended to it before)
+    (tmp_path / "m").mkdir()
+    (tmp_path / "m" / "metrics.jsonl").write_text('{"epoch": 1}\n')
+    refused(train_cli.main, train_args(npz, tmp_path / "m"), capsys, "already holds a run (metrics.jsonl)")
+    refused(train_cli.main, train_args(npz, run, "--resume", "--overwrite"), capsys, "not allowed with")
+    assert snapshot(run) == before
+    assert (tmp_path / "m" / "metrics.jsonl").read_text() == '{"epoch": 1}\n'
+
+
+def test_overwrite_replaces_the_run_and_nothing_else(npz, run, tmp_path):
+    out = tmp_path / "run"
+    shutil.copytree(run, out)
+    (out / "tensorboard").mkdir(exist_ok=True)
+    (out / "tensorboard" / "old-events").write_text("old")
+    (out / ".checkpoint.pt.x1y2.tmp").write_bytes(b"half a checkpoint from a kill")
+    (out / "notes.txt").write_text("mine")
+    assert train_cli.main(train_args(npz, out, "--overwrite", "--epochs", "2")) == 0
+    assert [json.loads(x)["epoch"] for x in (out / "metrics.jsonl").read_text().splitlines()] == [1, 2]
+    assert not (out / "tensorboard" / "old-events").exists() and not (out / ".checkpoint.pt.x1y2.tmp").exists()
+    assert (out / "notes.txt").read_text() == "mine" and not (out / LOCK_NAME).exists()
+
+
+def test_resume_says_when_nothing_is_left_to_train(npz, run, tmp_path, capsys):
+    out = tmp_path / "run"
+    shutil.copytree(run, out)
+    before = snapshot(out)
+    assert train_cli.main(train_args(npz, out, "--resume")) == 0
+    assert "nothing to train: " in capsys.readouterr().out
+    assert snapshot(out) == before
+    refused(train_cli.main, train_args(npz, out, "--resume", "--shape-dim", "8"), capsys,
+            "the model differs from the checkpoint's (shape_dim 16 there, 8 here)")
+    refused(train_cli.main, train_args(npz, tmp_path / "empty", "--resume"), capsys, "holds no checkpoint.pt")
+    assert snapshot(out) == before and not (tmp_path / "empty").exists()
+
+
+def test_a_second_process_is_refused_and_a_killed_ones_lock_is_taken_over(npz, tmp_path, capsys):
+    out = tmp_path / "run"
+    code = ("import time; from warpshape.train.rundir import RunLock; "
+            f"RunLock({str(out)!r}).acquire(); print('locked', flush=True); time.sleep(300)")
+    holder = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "locked"
+        refused(train_cli.main, train_args(npz, out), capsys, f"process {holder.pid} is training into this folder")
+        assert [p.name for p in out.iterdir()] == [LOCK_NAME]
+    finally:
+        holder.kill()  # SIGKILL: the holder cleans nothing up
+        holder.wait()
+    assert (out / LOCK_NAME).read_text().split() == [str(holder.pid)]  # a stale lock, its PID gone
+    assert train_cli.main(train_args(npz, out)) == 0
+    assert (out / "checkpoint.pt").is_file() and not (out / LOCK_NAME).exists()
+
+
+def test_the_lock_is_released_on_an_exception(npz, tmp_path, monkeypatch, capsys):
+    def boom(self, *a, **k):
+        raise RuntimeError("boom")
+
+    monkeypatch.setattr(Trainer, "fit", boom)
+    with pytest.raises(RuntimeError, match="boom"):
+        train_cli.main(train_args(npz, tmp_path / "run"))
+    assert not (tmp_path / "run").exists()  # the lock made the folder, and took it back empty
+    # In-process, a held lock refuses just as another process's does.
+    with RunLock(tmp_path / "held"):
+        refused(train_cli.main, train_args(npz, tmp_path / "held"), capsys, "is training into this folder")
+
+
+def test_an_interrupt_says_whether_a_checkpoint_exists(npz, tmp_path, monkeypatch, capsys):
+    def interrupted(self):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(Trainer, "train_epoch", interrupted)
+    assert train_cli.main(train_args(npz, tmp_path / "run")) == 130
+    assert capsys.readouterr().err.strip() == "warpshape-train: interrupted; no checkpoint was written"
+
+
+# --------------------------------------------------------------------------------------------------
+# one line, before any work
+# --------------------------------------------------------------------------------------------------
+def test_outputs_that_cannot_be_written_are_refused_up_front(npz, run, meshes, tmp_path, capsys, monkeypatch):
+    a, b = meshes
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    refused(train_cli.main, train_args(npz, blocker), capsys, f"--out {blocker}: is a file, not a folder")
+    refused(train_cli.main, train_args(npz, blocker / "run"), capsys, f"{blocker} is a file, not a folder")
+    refused(experiments.main, ["table1", "--dataset", str(npz), "--out", str(blocker / "x")], capsys,
+            "is a file, not a folder")
+    refused(apps.transfer_main, ["--checkpoint", str(run), "--shape", str(a), "--pose", str(b),
+                                 "-o", str(blocker / "out.obj")], capsys, "is a file, not a folder")
+    # Tests run as root, who may write anywhere: os.access stands in for a read-only folder.
+    import warpshape._cli
+
+    monkeypatch.setattr(warpshape._cli.os, "access", lambda *args, **kw: False)
+    refused(train_cli.main, train_args(npz, tmp_path / "ro" / "run"), capsys, "is not writable")
+    refused(apps.transfer_main, ["--checkpoint", str(run), "--shape", str(a), "--pose", str(b),
+                                 "-o", str(tmp_path / "ro" / "out.obj")], capsys, "is not writable")
+    assert blocker.read_text() == "x" and not (tmp_path / "ro").exists()
+
+
+def test_no_command_overwrites_its_input(run, meshes, tmp_path, capsys):
+    a, b = meshes
+    before = b.read_bytes()
+    refused(apps.transfer_main, ["--checkpoint", str(run), "--shape", str(a), "--pose", str(b), "-o", str(b)],
+            capsys, f"{b}: is also an input")
+    refused(apps.transfer_main, ["--checkpoint", str(run), "--shape", str(a), "--pose", str(b),
+                                 "-o", str(tmp_path / "out.obj"), "--png", str(a)], capsys, "is also an input")
+    refused(apps.eval_main, ["--checkpoint", str(run), "--json", str(run / "checkpoint.pt")], capsys,
+            "is also an input")
+    assert b.read_bytes() == before
+
+
+def test_devices_this_machine_lacks(npz, run, meshes, tmp_path, capsys, monkeypatch):
+    a, b = meshes
+    transfer = ["--checkpoint", str(run), "--shape", str(a), "--pose", str(b), "-o", str(tmp_path / "o.obj")]
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    for device in ("cuda", "cuda:7"):
+        refused(train_cli.main, train_args(npz, tmp_path / "r", "--device", device), capsys, "CUDA is not available")
+        refused(apps.eval_main, ["--checkpoint", str(run), "--device", device], capsys, "CUDA is not available")
+        refused(apps.transfer_main, [*transfer, "--device", device], capsys, "CUDA is not available")
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    monkeypatch.setattr(torch.cuda, "device_count", lambda: 1)
+    for main, argv in ((train_cli.main, train_args(npz, tmp_path / "r")), (apps.transfer_main, transfer),
+                       (apps.eval_main, ["--checkpoint", str(run)])):
+        refused(main, [*argv, "--device", "cuda:7"], capsys, "--device cuda:7: this machine has 1 CUDA device (cuda:0)")
+    refused(train_cli.main, train_args(npz, tmp_path / "r", "--device", "gpu"), capsys, "not a device name")
+    assert not (tmp_path / "r").exists() and not (tmp_path / "o.obj").exists()
+
+
+def test_data_that_cannot_make_a_model(tmp_path, capsys):
+    refused(train_cli.main, ["--vertices", "3", "--out", str(tmp_path / "r")], capsys,
+            "argument --vertices: must be >= 4 (the fewest a closed surface has), got 3")
+    refused(train_cli.main, ["--vertices", "0", "--out", str(tmp_path / "r")], capsys, "got 0")
+    flat = write_npz(tmp_path / "point.npz", collapse=True)
+    refused(train_cli.main, train_args(flat, tmp_path / "r"), capsys, "has all its vertices at one point")
+    tiny = write_npz(tmp_path / "ico.npz", subdivisions=0)  # 12 vertices: too few for one coarser level
+    refused(train_cli.main, train_args(tiny, tmp_path / "r"), capsys, "(12 vertices): cannot build the model")
+    assert not (tmp_path / "r").exists()
+
+
+# --------------------------------------------------------------------------------------------------
+# .npz data through every tool
+# --------------------------------------------------------------------------------------------------
+def test_npz_datasets_work_in_every_tool(npz, run, meshes, tmp_path, capsys, monkeypatch):
+    a, _ = meshes
+    assert apps.eval_main(["--checkpoint", str(run), "--json", str(tmp_path / "eval.json")]) == 0
+    assert json.loads((tmp_path / "eval.json").read_text())["reconstruction_mm"]["mean"] > 0
+    assert apps.retrieve_main(["--checkpoint", str(run), "--query", str(a), "--by", "pose", "--k", "2",
+                               "--dataset", str(npz)]) == 0
+    assert len([line for line in capsys.readouterr().out.splitlines() if "tiny.npz[" in line]) == 2
+    monkeypatch.chdir(tmp_path)
+    common = ["--dataset", str(npz), "--test-fraction", "0.25", "--epochs", "1", "--batch-size", "4",
+              "--pairs", "4", "--val-pairs", "0", "--no-cache"]
+    assert experiments.main(["table1", *common]) == 0
+    assert (tmp_path / "experiments" / "tiny.npz" / "no-arap" / "checkpoint.pt").is_file()
+    # table2 reuses the full run; this data has no parameters to score retrieval by, which it says
+    with RunLock(tmp_path / "experiments" / "tiny.npz" / "full"):
+        refused(experiments.main, ["table2", *common], capsys, "is training into this folder")
+    refused(experiments.main, ["table2", *common], capsys, "retrieval")
+
+
+# --------------------------------------------------------------------------------------------------
+# checkpoints are checked before a kernel sees them
+# --------------------------------------------------------------------------------------------------
+def test_edited_checkpoint_buffers_are_refused(run, meshes, tmp_path, capsys):
+    a, b = meshes
+    model = load_model(run)
+    cols = model.shape_encoder.downs[0].shape[1]
+    v0 = model.num_vertices
+
+    def edit(change):
+        c = torch.load(run / "checkpoint.pt", weights_only=True)
+        change(c)
+        path = tmp_path / "edited.pt"
+        torch.save(c, path)
+        return path
+
+    def setitem(group, key, index, value):
+        def change(c):
+            c[group][key].view(-1)[index] = value if not callable(value) else value(c[group][key])
+        return change
+
+    cases = [
+        (setitem("model", "shape_encoder.downs.0.a_indices", 0, 10**6),
+         "shape_encoder.downs.0.a_indices: index 1000000 out of range"),
+        (setitem("model", "shape_encoder.downs.0.a_indices", 0, cols),  # just past the end
+         f"shape_encoder.downs.0.a_indices: index {cols} out of range [0, {cols})"),
+        (setitem("model", "decoder.ups.0.a_indices", -1, -1), "decoder.ups.0.a_indices: index -1 out of range"),
+        (setitem("model", "decoder.ups.1.a_indptr", 3, 0), "decoder.ups.1.a_indptr: decreases at row"),
+        (setitem("model", "decoder.ups.1.a_indptr", -1, lambda t: t[-1] + 1), "decoder.ups.1.a_indptr: ends at"),
+        # (the encoders share one spiral table: the first to be checked is named)
+        (setitem("model", "pose_encoder.convs.0.spirals", 5, v0 + 1), "encoder.convs.0.spirals: index"),
+        (setitem("model", "pose_encoder.convs.0.spirals", 5, lambda t: (t.view(-1)[5] + 1) % v0),
+         "encoder.convs.0.spirals: differs from the one built from the model's mesh hierarchy"),
+        (setitem("model", "decoder.ups.0.a_values", 0, float("nan")), "decoder.ups.0.a_values: contains NaN"),
+        (setitem("model", "data_std", 0, 0.0), "data_std: must be > 0"),
+        (lambda c: c["model"].__setitem__("decoder.head.bias", c["model"]["decoder.head.bias"][:-1]),
+         "decoder.head.bias: has shape"),
+        (lambda c: c["model"].pop("decoder.ups.0.a_indptr"), "missing decoder.ups.0.a_indptr"),
+        (lambda c: c["model_export"]["hierarchy"]["up_indices1"].view(-1).__setitem__(0, 10**6),
+         "model export hierarchy up_indices1: index 1000000 out of range"),
+        (lambda c: c["model_export"]["hierarchy"]["kept2"].view(-1).__setitem__(0, 10**6),
+         "model export hierarchy kept2: index"),
+        (lambda c: c["model_export"]["faces"].view(-1).__setitem__(0, v0), "model export faces: face index"),
+    ]
+    for change, message in cases:
+        path = edit(change)
+        with pytest.raises(ValueError, match=None) as e:
+            load_model(path)
+        assert message in str(e.value), (message, str(e.value))
+    path = edit(cases[1][0])
+    refused(apps.transfer_main, ["--checkpoint", str(path), "--shape", str(a), "--pose", str(b),
+                                 "-o", str(tmp_path / "o.obj")], capsys, "out of range")
+    assert not (tmp_path / "o.obj").exists()
+
+
+# --------------------------------------------------------------------------------------------------
+# files
+# --------------------------------------------------------------------------------------------------
+def test_written_files_follow_the_umask(run, tmp_path):
+    mode = lambda p: stat.S_IMODE(p.stat().st_mode)  # noqa: E731
+    expected = mode(run / "metrics.jsonl")  # written with open(): what the umask gives
+    for name in ("checkpoint.pt", "curves.png"):
+        assert mode(run / name) == expected, name
+    old = os.umask(0o027)
+    try:
+        with atomic_write(tmp_path / "new.bin") as fh:
+            fh.write(b"x")
+        assert mode(tmp_path / "new.bin") == 0o640
+        os.chmod(tmp_path / "new.bin", 0o604)
+        with atomic_write(tmp_path / "new.bin") as fh:  # a file it replaces keeps its mode
+            fh.write(b"y")
+        assert mode(tmp_path / "new.bin") == 0o604
+        save_mesh(tmp_path / "m.obj", np.eye(3), [[0, 1, 2]])
+        assert mode(tmp_path / "m.obj") == 0o640
+    finally:
+        os.umask(old)
