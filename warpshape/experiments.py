@@ -23,7 +23,6 @@ import sys
 from pathlib import Path
 
 import numpy as np
-import torch
 
 from ._cli import ArgumentParser, check_writable, int_at_least, parse_device
 from .cache import atomic_write
