@@ -43,8 +43,9 @@ def edge_covariance(
 
 
 @wp.func
-def rotation_from_covariance(s: Any):
-    """The proper rotation ``R = V U^T`` closest to the covariance ``S = U diag(sigma) V^T``.
+def svd_rotation(s: Any):
+    """The proper rotation ``R = V U^T`` closest to the covariance ``S = U diag(sigma) V^T``, by ``wp.svd3``
+    (the fallback of :func:`polar_rotation` on rank-1 or strongly reflected cells).
 
     ``wp.svd3`` returns ``U`` and ``V`` with determinant +1 and puts the sign of ``det S`` on the
     smallest singular value, which is exactly the textbook reflection fix (flip ``U``'s column of the
@@ -54,10 +55,10 @@ def rotation_from_covariance(s: Any):
     ``wp.svd3`` diagonalises ``S^T S`` by a fixed number of Jacobi sweeps, which squares the condition
     number: in float32 its backward error reaches 1e-4..4e-3 of ``|S|`` on nearly flat or nearly
     collinear one-rings (``sigma_3 / sigma_1`` below ~1e-3), which moves ``R`` by up to 2e-2 (rescaling
-    ``S`` does not help). Where the factors do not reproduce ``S`` to 1e-6 the SVD is redone in float64:
-    ~1 % of the cells of the noisy test meshes, ~20 % of a smooth 6,890-vertex mesh; in float64 the
-    check never fires. Always running it in float64 would cost twice as much on the CPU. For ``S = 0`` (a cell collapsed to a point) ``wp.svd3`` returns an
-    arbitrary rotation; the identity is returned instead, never NaN.
+    ``S`` does not help). Where the factors do not reproduce ``S`` to 1e-6 the SVD is redone in float64
+    (a sizeable share of the cells of smooth float32 meshes); in float64 the check never fires. For
+    ``S = 0`` (a cell collapsed to a point) ``wp.svd3`` returns an arbitrary rotation; the identity is
+    returned instead, never NaN.
     """
     n2 = wp.ddot(s, s)
     if n2 == s.dtype(0.0):
@@ -74,6 +75,77 @@ def rotation_from_covariance(s: Any):
         wp.svd3(wp.mat33d(s), ud, sd, vd)
         return type(s)(vd * wp.transpose(ud))
     return v * wp.transpose(u)
+
+
+@wp.func
+def cofactor33(a: Any):
+    """``cof(A) = det(A) A^{-T}``, rows ``a1 x a2, a2 x a0, a0 x a1``; exact for singular ``A`` too."""
+    return wp.matrix_from_rows(wp.cross(a[1], a[2]), wp.cross(a[2], a[0]), wp.cross(a[0], a[1]))
+
+
+@wp.func
+def polar_rotation(s: Any):
+    """The proper rotation maximising ``tr(R S)`` (= ``V U^T`` of the signed SVD ``S = U diag(s) V^T``)
+    as the orthogonal polar factor of ``A' = A + cof(A)``, ``A = S^T / |S|``, by scaled Newton.
+
+    With ``U``, ``V`` proper and ``s3`` carrying the sign of ``det S`` (|s_i| <= 1 after the
+    normalisation), ``cof(A) = U diag(s2 s3, s1 s3, s1 s2) V^T``: ``A'`` has the singular vectors of
+    ``A`` and the values ``(s1 + s2 s3, s2 + s1 s3, s3 + s1 s2)``. The first two are never negative;
+    the third is ``>= s1 s2 > 0`` whenever ``det S >= 0`` and stays positive for mild reflections, so
+    the polar factor of ``A'`` is exactly the reflection-fixed rotation, also for rank-2 ``S`` (flat
+    one-rings, ``s3 = 0``), and ``A'`` is conditioned like ``s1 / s2`` instead of ``s1 / s3``.
+    Newton ``X <- (g X + X^{-T} / g) / 2`` (Frobenius scaling ``g``, ``X^{-T} = cof(X) / det X``)
+    then converges in 3-5 steps on every test family; it stops when a step moves ``X`` by less than
+    1e-2 (float32) / 1e-4 (float64) and one unscaled step more squares the remaining error.
+    Where ``det A' <= 1e-6`` (rank <= 1, or a strong reflection ``|s3| >= s1 s2``: <0.05 % of mesh
+    cells) it falls back to :func:`svd_rotation`. ``S = 0`` gives the
+    identity. Where ``|S|^2`` would under- or overflow, ``S`` is first scaled by its largest entry, so
+    every finite ``S`` (float32: 1e-38..3e38) gives a rotation.
+    """
+    one = s.dtype(1.0)
+    sn = s
+    n2 = wp.ddot(s, s)
+    if not (n2 >= s.dtype(1.0e-30) and n2 <= s.dtype(1.0e30)):  # S = 0, |S|^2 under/overflowing (rare)
+        m = wp.max(wp.max(wp.max(wp.abs(s[0])), wp.max(wp.abs(s[1]))), wp.max(wp.abs(s[2])))
+        if m == s.dtype(0.0):
+            return wp.identity(n=3, dtype=s.dtype)
+        k = one  # the 1e30 pre-scale keeps 1/m finite for a denormal m
+        if m < s.dtype(1.0e-30):
+            k = s.dtype(1.0e30)
+        sn = (s * k) * (one / (m * k))  # entries in [-1, 1]
+        n2 = wp.ddot(sn, sn)
+    a = wp.transpose(sn) * (one / wp.sqrt(n2))
+    x = a + cofactor33(a)
+    c = cofactor33(x)
+    d = wp.dot(x[0], c[0])
+    if d <= s.dtype(1.0e-6):
+        return svd_rotation(sn)
+    tol2 = s.dtype(1.0e-4)  # |step|^2: error after the last unscaled step ~ (tol2 / 2)^2
+    if one + s.dtype(1.0e-10) != one:  # float64 (folded at compile time): converge to its precision
+        tol2 = s.dtype(1.0e-8)
+    for _k in range(12):
+        g = wp.sqrt(wp.sqrt(wp.ddot(c, c) / wp.ddot(x, x)) / d)
+        xn = s.dtype(0.5) * (g * x + c * (one / (g * d)))
+        e = xn - x
+        x = xn
+        c = cofactor33(x)
+        d = wp.dot(x[0], c[0])
+        if wp.ddot(e, e) < tol2:
+            break
+    return s.dtype(0.5) * (x + c * (one / d))
+
+
+@wp.func
+def rotation_from_covariance(s: Any):
+    """The proper rotation ``R`` maximising ``tr(R S)`` for a one-ring covariance ``S`` (mat33, float32 or
+    float64), as the local step uses it: :func:`polar_rotation` computed in float64 for both dtypes.
+
+    In float64 arithmetic the polar fit reproduces the NumPy SVD reference to the rounding of the output
+    on smooth, noisy, flat, collinear and reflected one-rings alike, and on the CPU it is still faster
+    than ``wp.svd3`` in float32 with its float64 re-runs (``benchmarks/RESULTS.md``); on a GPU with slow
+    float64 units :func:`polar_rotation` in float32 is the alternative.
+    """
+    return type(s)(polar_rotation(wp.mat33d(s)))
 
 
 @wp.kernel(enable_backward=False)

@@ -12,8 +12,8 @@ from warpshape.arap import ARAPSolver, arap, arap_energy
 
 # Differences allowed between the Warp (CG to tol=1e-6) and the reference (direct) backends, as
 # fractions of the bounding-box diagonal: float64 as the issue asks; float32 carries ~1e-7 rounding
-# through S_i and ~50 CG iterations (wp.svd3 in float32 is off by up to 2e-2 in R on near-planar cells;
-# the kernel redoes those in float64), and measures ~2e-6 here.
+# through S_i and ~50 CG iterations (the rotations themselves are fitted in float64 arithmetic, see
+# kernels/arap.py), and measures ~2e-6 here.
 TOL64 = 1e-4
 TOL32 = 2e-5
 

@@ -57,6 +57,8 @@ class TrainConfig:
         anchor_fraction: range of the share of ARAP anchors, drawn per batch (release: 1-10 %).
         seed: seeds triplets, augmentation, anchors and the initial weights.
         val_pairs: held-out pose-transfer pairs evaluated per epoch (parametric data only).
+        augment_proxy: apply the augmentation ``T`` to the ARAP-refined proxy before the pose encoder
+            (the paper's Fig. 2); the authors' release feeds it without ``T`` (``docs/method.md``).
     """
 
     epochs: int = 20
@@ -69,6 +71,7 @@ class TrainConfig:
     anchor_fraction: tuple[float, float] = (0.01, 0.10)
     seed: int = 0
     val_pairs: int = 64
+    augment_proxy: bool = True
 
     def __post_init__(self):
         if self.variant not in VARIANTS:
@@ -203,7 +206,10 @@ class Trainer:
         arap_before = timings["arap"]
         proxy = self._proxy(idx, x2, x3, generator, timings)
         x1_aug = augment(x1, generator)
-        proxy_aug = None if proxy is None else augment(proxy, generator)
+        if proxy is None or not self.config.augment_proxy:
+            proxy_aug = proxy
+        else:
+            proxy_aug = augment(proxy, generator)
         loss_cross, loss_self = self.loss_module(x1, x2, x1_aug, proxy_aug)
         loss = 0.5 * loss_cross + 0.5 * loss_self
         _sync(self.device)
