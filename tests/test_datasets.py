@@ -531,3 +531,12 @@ def test_marching_tetrahedra_sphere():
     assert m.is_watertight and m.is_winding_consistent and len(m.split(only_watertight=False)) == 1
     assert abs(m.volume - 4 / 3 * np.pi) < 0.02 * 4 / 3 * np.pi  # outward facing, the right size
     np.testing.assert_allclose(np.linalg.norm(v, axis=1), 1.0, atol=0.01)
+
+
+@pytest.mark.parametrize("vertices", [0, 3])
+def test_smal_refuses_too_few_vertices_from_python(vertices):
+    """The library says what was asked, not what the decimator inside it would complain about."""
+    from warpshape.datasets import load
+
+    with pytest.raises(ValueError, match=f"vertices must be >= 4.*got {vertices}"):
+        load("smal", num_shapes=4, num_poses=2, vertices=vertices, cache=False)

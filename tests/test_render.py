@@ -318,3 +318,15 @@ def test_transfer_cells_centre_predictions_as_the_truth():
     assert rows == sorted(rows) and cols[0] == 0 and cols[-1] == len(test) - 1
     with pytest.raises(ValueError, match="at least one"):
         render.transfer_cells(oracle, [], test, cols)
+
+
+def test_cli_refuses_to_write_over_its_input_or_under_a_file(tmp_path, capsys):
+    """The output is checked before any work: never one of the inputs, never under a file."""
+    metrics = tmp_path / "m.png"  # an input that happens to be named like the output
+    metrics.write_text('{"epoch": 1, "loss": 1.0}\n')
+    before = metrics.read_bytes()
+    for out, why in ((metrics, "is also an input"), (metrics / "x.png", "is a file")):
+        with pytest.raises(SystemExit) as exit_:
+            render.main(["--curves", str(metrics), "-o", str(out)])
+        assert exit_.value.code == 2 and why in capsys.readouterr().err
+    assert metrics.read_bytes() == before

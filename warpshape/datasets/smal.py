@@ -91,6 +91,8 @@ def load_smal(
             p[k] = int(v)
     if p["num_shapes"] < 2 or p["num_poses"] < 2:
         raise ValueError(f"smal: need at least 2 shapes and 2 poses, got {p['num_shapes']} x {p['num_poses']}")
+    if p["vertices"] < 4:
+        raise ValueError(f"smal: vertices must be >= 4 (a closed template), got {p['vertices']}")
     smal_model = smal_model if smal_model is not None else os.environ.get(ENV_MODEL) or None
     if smal_model is not None:
         ds = _real_smal(p["num_shapes"], p["num_poses"], seed, pose_std, Path(smal_model), smal_data, cache, quiet)

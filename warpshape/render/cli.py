@@ -7,7 +7,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from .._cli import ArgumentParser
+from .._cli import ArgumentParser, check_writable, refuse_overwriting_inputs
 from .camera import VIEWS, View, resolve_view
 from .curves import training_curves
 from .figures import mesh_row
@@ -83,6 +83,9 @@ def main(argv=None) -> int:
         parser.error(f"--grid must be between 1 and 12, got {args.grid}")
     try:
         _view_from(args, "smal")  # a bad --view, axis or angle fails here, before any loading
+        check_writable(args.output, "--output")
+        inputs = list(args.meshes) + [x for x in (args.curves, args.checkpoint) if x is not None]
+        refuse_overwriting_inputs([args.output], inputs)
     except ValueError as exc:
         parser.error(str(exc))
     try:
