@@ -58,7 +58,7 @@ import warnings
 import numpy as np
 import torch
 
-from ._cli import ArgumentParser
+from ._cli import ArgumentParser, int_at_least
 from .synthetic import closed_mesh, deformed_batch, random_anchors, synthetic_dataset
 from .torch_arap import TorchARAP, rotations_from_svd
 
@@ -400,20 +400,6 @@ def profile_train_step(rep: Report, vertices, faces, batch, repeat, device, sync
 # --------------------------------------------------------------------------------------------------
 # command line
 # --------------------------------------------------------------------------------------------------
-def _positive(name: str, minimum: int = 1):
-    def parse(text: str) -> int:
-        try:
-            value = int(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
-        if value < minimum:
-            raise argparse.ArgumentTypeError(f"must be at least {minimum}, got {value}")
-        return value
-
-    parse.__name__ = name  # argparse names the type in its message
-    return parse
-
-
 def build_parser() -> argparse.ArgumentParser:
     p = ArgumentParser(
         prog="warpshape-profile",
@@ -422,15 +408,15 @@ def build_parser() -> argparse.ArgumentParser:
                     "CPU; benchmarks/ has the issue's larger batches.",
     )
     p.add_argument("--device", choices=("cpu", "cuda"), default="cpu", help="where to run (default: cpu)")
-    p.add_argument("--vertices", type=_positive("vertices", 200), default=6890,
+    p.add_argument("--vertices", type=int_at_least(200), default=6890,
                    help="mesh size V (default 6890, the SMPL template's; at least 200)")
-    p.add_argument("--batch", type=_positive("batch"), default=8,
+    p.add_argument("--batch", type=int_at_least(1), default=8,
                    help="meshes per batch B (default 8, kept small for the CPU; training uses 64)")
-    p.add_argument("--channels", type=_positive("channels"), default=16,
+    p.add_argument("--channels", type=int_at_least(1), default=16,
                    help="feature channels C of the gather and pooling ops (default 16)")
-    p.add_argument("--repeat", type=_positive("repeat"), default=5,
+    p.add_argument("--repeat", type=int_at_least(1), default=5,
                    help="timed calls per op after the first (default 5)")
-    p.add_argument("--threads", type=_positive("threads"), default=None,
+    p.add_argument("--threads", type=int_at_least(1), default=None,
                    help="torch intra-op threads (default: torch's choice; 1 matches Warp's one CPU thread and "
                         "avoids stalls when other jobs share the cores)")
     p.add_argument("--json", metavar="OUT.json", help="also write the records to this file")
