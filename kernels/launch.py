@@ -38,6 +38,13 @@ START = _Start()
 # costs more in dispatch (a pool hand-off, ~30 us) than it saves; such launches stay on one thread.
 MIN_CHUNK_WORK = 8192
 
+# Recorded launches (``wp.launch(..., record_cmd=True)``) per (kernel, device, argument types, chunk,
+# thread): a later launch only swaps the arguments in. ``wp.launch`` packs every argument with type
+# checks on each call, which costs more than a small kernel runs (tens of microseconds for a CSR
+# product of a few thousand rows); swapping prepared ``ctypes`` arguments costs a few.
+_recorded: dict = {}
+MAX_RECORDED = 4096
+
 _pool: ThreadPoolExecutor | None = None
 _pool_size = 0
 _pool_lock = threading.Lock()
@@ -70,7 +77,31 @@ def chunks(n: int, parts: int) -> list[tuple[int, int]]:
 
 
 def _signature(kernel, args) -> tuple:
-    return (kernel, *(getattr(a, "dtype", type(a)) for a in args))
+    return (kernel, *((a.dtype, a.ndim) if isinstance(a, wp.array) else type(a) for a in args))
+
+
+def _invoke(kernel, dims, inputs, outputs, device, stream, slot) -> None:
+    """One ``wp.launch``; from the second call on (same kernel, device, argument types and ``slot``) a
+    recorded launch with the new arguments swapped in."""
+    args = inputs + outputs
+    key = (_signature(kernel, args), device.alias, slot, threading.get_ident())
+    cmd = _recorded.get(key)
+    if cmd is None:
+        # The first launch of a signature goes through wp.launch, which checks every argument's type
+        # (and picks the overload of a generic kernel) and records the packed launch for next time.
+        cmd = wp.launch(kernel, dims, inputs=inputs, outputs=outputs, device=device, stream=stream, record_cmd=True)
+        if len(_recorded) >= MAX_RECORDED:
+            _recorded.clear()
+        _recorded[key] = cmd
+    else:
+        cmd.set_dim(dims)
+        for i, a in enumerate(args):
+            if isinstance(a, wp.array):
+                # Same dtype and rank as the recorded argument (the key says so): its ctypes view is exact.
+                cmd.set_param_at_index_from_ctype(i, a.__ctype__())
+            else:
+                cmd.set_param_at_index(i, a)
+    cmd.launch(stream)
 
 
 def launch(kernel, dim, inputs, outputs=(), device=None, stream=None, threads: int = 1,
@@ -104,11 +135,11 @@ def launch(kernel, dim, inputs, outputs=(), device=None, stream=None, threads: i
     if not device.is_cuda and at and threads > 1:
         parts = max(1, min(int(threads), dims[0], total * int(thread_work) // MIN_CHUNK_WORK))
 
-    def run(start: int, stop: int) -> None:
+    def run(start: int, stop: int, slot: int = 0) -> None:
         args = list(inputs)
         for k in at:
             args[k] = start
-        wp.launch(kernel, (stop - start, *dims[1:]), inputs=args, outputs=outputs, device=device, stream=stream)
+        _invoke(kernel, (stop - start, *dims[1:]), args, outputs, device, stream, slot)
 
     if parts == 1:
         run(0, dims[0])
@@ -116,14 +147,13 @@ def launch(kernel, dim, inputs, outputs=(), device=None, stream=None, threads: i
     ranges = chunks(dims[0], parts)
     key = _signature(kernel, inputs + outputs)
     if key not in _warm:
-        run(*ranges[0])  # builds and loads the module on this thread first
+        # Warp builds and loads a module at its first launch: do that here, then the chunks in parallel.
+        for k, r in enumerate(ranges):
+            run(*r, slot=k)
         _warm.add(key)
-        ranges = ranges[1:]
-        if len(ranges) == 1:
-            run(*ranges[0])
-            return
+        return
     pool = _executor(len(ranges) - 1)
-    futures = [pool.submit(run, *r) for r in ranges[1:]]
-    run(*ranges[0])
+    futures = [pool.submit(run, *r, k + 1) for k, r in enumerate(ranges[1:])]
+    run(*ranges[0], slot=0)
     for f in futures:
         f.result()

@@ -70,8 +70,8 @@ def test_launch_without_start_argument_runs_once(monkeypatch):
 
     _warp.init()
     calls = []
-    real = wp.launch
-    monkeypatch.setattr(wp, "launch", lambda *a, **k: (calls.append(a[1]), real(*a, **k)))
+    real = L._invoke
+    monkeypatch.setattr(L, "_invoke", lambda kernel, dims, *a: (calls.append(dims), real(kernel, dims, *a)))
     monkeypatch.setattr(L, "MIN_CHUNK_WORK", 1)
     @wp.kernel
     def fill(out: wp.array(dtype=wp.float32)):
@@ -80,3 +80,24 @@ def test_launch_without_start_argument_runs_once(monkeypatch):
     out = wp.zeros(100, dtype=wp.float32)
     L.launch(fill, 100, [], [out], threads=4)
     assert calls == [(100,)] and np.all(out.numpy() == 1.0)
+
+
+def test_recorded_launches_take_the_new_arguments():
+    """From the second call on a launch is replayed with its arguments swapped in: it must see the new
+    arrays, scalars and sizes, never the recorded ones."""
+    import warp as wp
+
+    from warpshape.kernels import launch as L
+
+    _warp.init()
+
+    @wp.kernel
+    def scaled(start: int, x: wp.array(dtype=wp.float32), a: float, out: wp.array(dtype=wp.float32)):
+        i = wp.tid() + start
+        out[i] = a * x[i]
+
+    for n, a in ((10, 2.0), (37, -1.5), (5, 0.25)):
+        x = wp.array(np.arange(n, dtype=np.float32), dtype=wp.float32)
+        out = wp.zeros(n, dtype=wp.float32)
+        L.launch(scaled, n, [L.START, x, a], [out])
+        np.testing.assert_array_equal(out.numpy(), a * np.arange(n, dtype=np.float32))

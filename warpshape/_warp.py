@@ -64,6 +64,35 @@ def to_warp(tensor, dtype=None):
     return wp.from_torch(tensor.detach(), dtype=dtype, requires_grad=False)
 
 
+_STATIC: "collections.OrderedDict" = None  # see static_view
+MAX_STATIC_VIEWS = 512
+
+
+def static_view(tensor, dtype=None):
+    """:func:`to_warp` of a tensor whose storage outlives many launches (a module buffer), made once.
+
+    Kept in a small LRU keyed by the storage address, shape, strides, dtype and device; the entry holds
+    the tensor, so no other tensor can take that address while the view is cached. Building a Warp view
+    costs about as much as a small kernel runs, so the operators' constant index and value arrays are
+    viewed this way; features, which are new tensors every call, are not.
+    """
+    global _STATIC
+    import collections
+
+    if _STATIC is None:
+        _STATIC = collections.OrderedDict()
+    key = (tensor.data_ptr(), tuple(tensor.shape), tuple(tensor.stride()), tensor.dtype, str(tensor.device), dtype)
+    hit = _STATIC.get(key)
+    if hit is not None:
+        _STATIC.move_to_end(key)
+        return hit[1]
+    view = to_warp(tensor, dtype)
+    _STATIC[key] = (tensor, view)
+    if len(_STATIC) > MAX_STATIC_VIEWS:
+        _STATIC.popitem(last=False)
+    return view
+
+
 def stream_of(tensor):
     """The Warp stream that orders launches after torch's work on ``tensor`` (``None`` on CPU)."""
     if tensor.device.type != "cuda":

@@ -20,13 +20,17 @@ def _register_csr(module: nn.Module, prefix: str, csr: CSR, persistent: bool) ->
     module.register_buffer(f"{prefix}_values", csr.values, persistent=persistent)
 
 
-def _csr_buffer(module: nn.Module, prefix: str, shape) -> CSR:
-    return CSR(
-        getattr(module, f"{prefix}_indptr"),
-        getattr(module, f"{prefix}_indices"),
-        getattr(module, f"{prefix}_values"),
-        tuple(shape),
-    )
+def _csr_buffer(module: nn.Module, prefix: str, shape, dtype: torch.dtype | None = None) -> CSR:
+    """The CSR held in ``module``'s buffers, its values in ``dtype``: a cast is made once and kept until
+    the buffer changes (``load_state_dict``, ``.to``), not in every forward pass."""
+    values = getattr(module, f"{prefix}_values")
+    if dtype is not None and values.dtype != dtype:
+        cache = module.__dict__.setdefault("_cast_values", {})
+        hit = cache.get((prefix, dtype))
+        if hit is None or hit[0] is not values or hit[1] != values._version:
+            hit = cache[(prefix, dtype)] = (values, values._version, values.to(dtype))
+        values = hit[2]
+    return CSR(getattr(module, f"{prefix}_indptr"), getattr(module, f"{prefix}_indices"), values, tuple(shape))
 
 
 def _gather_sum_csr(spirals: torch.Tensor) -> CSR:
@@ -116,9 +120,9 @@ class SpiralConv(nn.Module):
         # W (C_out, L*C_in) -> (C_in, L*C_out): block l maps x[u] to its contribution at spiral slot l.
         w = self.layer.weight.reshape(c_out, length, c_in).permute(2, 1, 0).reshape(c_in, length * c_out)
         z = (x @ w).reshape(b, v * length, c_out)
-        a = _csr_buffer(self, "gsum", (v, v * length))
-        a_t = _csr_buffer(self, "gsum_t", (v * length, v))
-        return sparse_matmul(z, a.to(dtype=z.dtype), a_t.to(dtype=z.dtype)) + self.layer.bias
+        a = _csr_buffer(self, "gsum", (v, v * length), z.dtype)
+        a_t = _csr_buffer(self, "gsum_t", (v * length, v), z.dtype)
+        return sparse_matmul(z, a, a_t) + self.layer.bias
 
     def extra_repr(self) -> str:
         return (
@@ -152,8 +156,8 @@ class Pool(nn.Module):
         _register_csr(self, "a_t", a.transpose(), persistent=False)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        a = _csr_buffer(self, "a", self.shape).to(dtype=x.dtype)
-        a_t = _csr_buffer(self, "a_t", self.shape[::-1]).to(dtype=x.dtype)
+        a = _csr_buffer(self, "a", self.shape, x.dtype)
+        a_t = _csr_buffer(self, "a_t", self.shape[::-1], x.dtype)
         return sparse_matmul(x, a, a_t, backend=self.backend)
 
     def extra_repr(self) -> str:

@@ -122,9 +122,9 @@ def _spmm_warp(a: CSR, x: torch.Tensor) -> torch.Tensor:
     out = torch.empty((x.shape[0], a.shape[0], x.shape[2]), dtype=x.dtype, device=x.device)
     width = ksparse.vector_width(x.shape[2])
     ksparse.spmm(
-        _warp.to_warp(a.indptr),
-        _warp.to_warp(a.indices),
-        _warp.to_warp(a.values),
+        _warp.static_view(a.indptr),
+        _warp.static_view(a.indices),
+        _warp.static_view(a.values),
         _feature_view(x, width),
         _feature_view(out, width),
         batch=x.shape[0],
@@ -248,7 +248,7 @@ class _SpiralGather(torch.autograd.Function):
         width = vector_width(c)
         kspiral.gather(
             _feature_view(x, width),
-            _warp.to_warp(index.spirals),
+            _warp.static_view(index.spirals),
             _feature_view(out, width),
             batch=b,
             num_channels=c // width,
