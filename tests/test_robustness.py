@@ -277,8 +277,8 @@ def test_edited_checkpoint_buffers_are_refused(run, meshes, tmp_path, capsys):
         (setitem("model", "shape_encoder.downs.0.a_indices", 0, cols),  # just past the end
          f"shape_encoder.downs.0.a_indices: index {cols} out of range [0, {cols})"),
         (setitem("model", "decoder.ups.0.a_indices", -1, -1), "decoder.ups.0.a_indices: index -1 out of range"),
-        (setitem("model", "decoder.ups.1.a_indptr", 3, 0), "decoder.ups.1.a_indptr: decreases at row"),
-        (setitem("model", "decoder.ups.1.a_indptr", -1, lambda t: t[-1] + 1), "decoder.ups.1.a_indptr: ends at"),
+        (setitem("model", "decoder.ups.0.a_indptr", 3, 0), "decoder.ups.0.a_indptr: decreases at row"),
+        (setitem("model", "decoder.ups.0.a_indptr", -1, lambda t: t[-1] + 1), "decoder.ups.0.a_indptr: ends at"),
         # (the encoders share one spiral table: the first to be checked is named)
         (setitem("model", "pose_encoder.convs.0.spirals", 5, v0 + 1), "encoder.convs.0.spirals: index"),
         (setitem("model", "pose_encoder.convs.0.spirals", 5, lambda t: (t.view(-1)[5] + 1) % v0),
@@ -290,8 +290,8 @@ def test_edited_checkpoint_buffers_are_refused(run, meshes, tmp_path, capsys):
         (lambda c: c["model"].pop("decoder.ups.0.a_indptr"), "missing decoder.ups.0.a_indptr"),
         (lambda c: c["model_export"]["hierarchy"]["up_indices1"].view(-1).__setitem__(0, 10**6),
          "model export hierarchy up_indices1: index 1000000 out of range"),
-        (lambda c: c["model_export"]["hierarchy"]["kept2"].view(-1).__setitem__(0, 10**6),
-         "model export hierarchy kept2: index"),
+        (lambda c: c["model_export"]["hierarchy"]["kept1"].view(-1).__setitem__(0, 10**6),
+         "model export hierarchy kept1: index"),
         (lambda c: c["model_export"]["faces"].view(-1).__setitem__(0, v0), "model export faces: face index"),
     ]
     for change, message in cases:

@@ -17,7 +17,7 @@ from pathlib import Path
 from warpshape._cli import ArgumentParser, check_writable, int_at_least, os_error_message, parse_device, positive_float
 
 from .rundir import RunLock, RunLocked, clear_run, holds_run
-from .trainer import PRESETS, VARIANTS, TrainConfig, Trainer, TrainingDiverged, build_model, default_device
+from .trainer import PRESET_MODELS, PRESETS, VARIANTS, TrainConfig, Trainer, TrainingDiverged, build_model, default_device
 
 DEFAULT_OUT = "runs"
 
@@ -191,8 +191,8 @@ def _prepare(args, parser, rank: int):
     except ValueError as exc:
         parser.error(str(exc))
     shape_dim, pose_dim = default_code_sizes(train_set)
-    model_config = ModelConfig(shape_dim=args.shape_dim or shape_dim, pose_dim=args.pose_dim or pose_dim,
-                               kernels=args.kernels)
+    model_config = ModelConfig(**PRESET_MODELS[args.preset], shape_dim=args.shape_dim or shape_dim,
+                               pose_dim=args.pose_dim or pose_dim, kernels=args.kernels)
     try:
         model = build_model(train_set, model_config, args.seed)
     except ValueError as exc:

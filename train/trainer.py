@@ -31,12 +31,20 @@ VARIANTS = ("full", "no-arap", "no-self-consistency", "supervised")
 
 # Schedules. "paper": the release (200 epochs, batch 64, AdamW 1e-3, cosine warm restarts every 50
 # epochs down to 1e-5, stepped every iteration). "quick": one cosine cycle sized to train the default
-# dataset on a 2-core CPU in about ten minutes (about 30 s per epoch of 864 meshes at 2500 vertices
-# there). Batch 8 rather than 16: on a 20 x 12 quadruped set, six epochs reached 158 mm of
-# held-out pose-transfer error at batch 8 and 190 mm at batch 16, for about the same compute.
+# dataset on a 2-core CPU in about ten minutes. Batch 8 rather than 16: on a 20 x 12 quadruped set,
+# six epochs reached 158 mm of held-out pose-transfer error at batch 8 and 190 mm at batch 16, for
+# about the same compute. docs/learning_curves.md has the measurements behind these choices.
 PRESETS = {
     "quick": dict(epochs=20, batch_size=8, lr=1e-3, eta_min=1e-5, restart_epochs=None),
     "paper": dict(epochs=200, batch_size=64, lr=1e-3, eta_min=1e-5, restart_epochs=50),
+}
+# ModelConfig fields a preset sets. "quick" keeps the coarsest level at no fewer than the 27 vertices
+# the release's SMPL model ends at: on the default 2,500-vertex quadruped that is three levels
+# (2500 -> 625 -> 157 -> 40) instead of four (-> 10), which learned faster and ran faster per step
+# (docs/learning_curves.md). "paper" is the release's architecture as it is.
+PRESET_MODELS = {
+    "quick": dict(min_coarse_vertices=27),
+    "paper": {},
 }
 
 
@@ -464,4 +472,4 @@ def _tensorboard(out_dir: Path):
     return SummaryWriter(str(out_dir / "tensorboard"))
 
 
-__all__ = ["PRESETS", "VARIANTS", "TrainConfig", "Trainer", "TrainingDiverged", "build_model", "read_checkpoint"]
+__all__ = ["PRESETS", "PRESET_MODELS", "VARIANTS", "TrainConfig", "Trainer", "TrainingDiverged", "build_model", "read_checkpoint"]

@@ -203,7 +203,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv=None) -> int:
     from .datasets import dataset_options, load
     from .model import ModelConfig, default_code_sizes
-    from .train.trainer import PRESETS, TrainingDiverged, default_device
+    from .train.trainer import PRESET_MODELS, PRESETS, TrainingDiverged, default_device
 
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -225,13 +225,13 @@ def main(argv=None) -> int:
         if args.experiment == "extrapolation":
             all_set = load(args.dataset, split="all", quiet=True, **options)
             shape_dim, pose_dim = default_code_sizes(all_set)
-            model_config = ModelConfig(shape_dim=shape_dim, pose_dim=pose_dim)
+            model_config = ModelConfig(**PRESET_MODELS[args.preset], shape_dim=shape_dim, pose_dim=pose_dim)
             out = extrapolation(args, all_set, info, schedule, model_config, device, print)
         else:
             train_set = load(args.dataset, split="train", quiet=True, **options)
             val_set = load(args.dataset, split="test", quiet=True, **options)
             shape_dim, pose_dim = default_code_sizes(train_set)
-            model_config = ModelConfig(shape_dim=shape_dim, pose_dim=pose_dim)
+            model_config = ModelConfig(**PRESET_MODELS[args.preset], shape_dim=shape_dim, pose_dim=pose_dim)
             run = table1 if args.experiment == "table1" else table2
             out = run(args, train_set, val_set, info, schedule, model_config, device, print)
     except (ValueError, ImportError) as exc:

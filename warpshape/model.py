@@ -49,6 +49,9 @@ class ModelConfig:
         normalize: encoders see ``(x - mean) / std`` and the decoder's output is mapped back with
             ``mean + std * y``, with the per-vertex mean mesh and one global std of the training set
             (SpiralNet++'s practice; the losses stay in metres). Off: raw coordinates.
+        min_coarse_vertices: levels are dropped (finest kept) while the coarsest would have fewer
+            vertices than this. The release's SMPL model ends at 27 vertices; the default 8 keeps all
+            four levels down to tiny templates (see the training presets and ``docs/learning_curves.md``).
     """
 
     shape_dim: int = 16
@@ -61,6 +64,7 @@ class ModelConfig:
     dilation: tuple[int, ...] = (1, 1, 1, 1)
     kernels: str = "warp"
     normalize: bool = True
+    min_coarse_vertices: int = MIN_COARSE_VERTICES
 
     def __post_init__(self):
         for name in ("shape_channels", "pose_channels", "decoder_channels", "factors", "hops", "dilation"):
@@ -77,7 +81,7 @@ class ModelConfig:
     def fitted_to(self, num_vertices: int) -> "ModelConfig":
         """This config with as many levels as a template of ``num_vertices`` supports."""
         n = len(self.factors)
-        while n > 1 and level_sizes(num_vertices, self.factors[:n])[-1] < MIN_COARSE_VERTICES:
+        while n > 1 and level_sizes(num_vertices, self.factors[:n])[-1] < self.min_coarse_vertices:
             n -= 1
         if n == len(self.factors):
             return self

@@ -1,0 +1,168 @@
+"""Learning curves of the default run: held-out error against training minutes, one setting per run.
+
+    python benchmarks/study_learning_curves.py --setting baseline [--steps 2160] [--threads 1] [--out DIR]
+    python benchmarks/study_learning_curves.py --plot DIR [DIR ...] -o docs/learning_curves.png
+
+Each run trains the paper's full method (cross- and self-consistency, one ARAP step per batch) on the
+default ``smal`` data and evaluates on the held-out subjects every ``--eval-every`` steps: pose-transfer
+error (the eval's protocol: 64 pairs of different held-out subjects, centred, no alignment) and
+reconstruction error (64 held-out meshes). ``DIR/<setting>.jsonl`` gets one line per evaluation:
+``step``, ``train_seconds`` (wall time of the training steps only, evaluations excluded),
+``pose_transfer_mm``, ``reconstruction_mm``, ``lr``. Settings differ from ``baseline`` (the quick
+preset as it was: 864 meshes, batch 8, AdamW 1e-3 in one cosine cycle, 4 levels) in one lever each;
+see :data:`SETTINGS`. Runs are independent processes; two can share the 2-core machine with
+``--threads 1`` each (their minutes then come from the same contention, so curves stay comparable).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+# name -> overrides: "data" (smal options), "model" (ModelConfig fields), "train" (TrainConfig fields),
+# "batch", "lr", "warmup" (linear warm-up steps before the cosine), "steps_scale" (of --steps).
+SETTINGS = {
+    "baseline": {},
+    "fresh-poses": {"data": {"num_poses": 240}},  # ~8,600 training meshes: each seen about twice
+    "lr3e-3-warmup": {"lr": 3e-3, "warmup": 200},
+    "lr3e-3": {"lr": 3e-3},
+    "levels3": {"model": {"factors": (4, 4, 4)}},
+    "batch16": {"batch": 16, "lr": 2e-3, "steps_scale": 0.5},
+    "proxy-unaugmented": {"train": {"augment_proxy": False}},
+    "no-normalize": {"model": {"normalize": False}},
+    "levels2": {"model": {"factors": (4, 4)}},
+    "levels3-proxy-unaugmented": {"model": {"factors": (4, 4, 4)}, "train": {"augment_proxy": False}},
+    "levels3-fresh-poses": {"model": {"factors": (4, 4, 4)}, "data": {"num_poses": 240}},
+    "levels1": {"model": {"factors": (4,)}},
+    "levels2-proxy-unaugmented": {"model": {"factors": (4, 4)}, "train": {"augment_proxy": False}},
+}
+
+
+def lr_lambda(total: int, warmup: int, floor: float):
+    """Multiplier of the base learning rate at a step: linear warm-up, then one cosine to ``floor``."""
+    def f(step: int) -> float:
+        if step < warmup:
+            return (step + 1) / warmup
+        t = min(1.0, (step - warmup) / max(1, total - warmup))
+        return floor + (1 - floor) * 0.5 * (1 + math.cos(math.pi * t))
+    return f
+
+
+def run(args) -> None:
+    from warpshape.datasets import load
+    from warpshape.evaluation import pose_transfer_errors, pose_transfer_pairs, reconstruction_errors
+    from warpshape.model import ModelConfig
+    from warpshape.train.trainer import TrainConfig, Trainer, build_model
+
+    torch.set_num_threads(args.threads)
+    s = SETTINGS[args.setting]
+    data = dict(quiet=True, **s.get("data", {}))
+    train_set, val_set = load("smal", split="train", **data), load("smal", split="test", **data)
+    batch = s.get("batch", 8)
+    lr = s.get("lr", 1e-3)
+    steps = int(round(args.steps * s.get("steps_scale", 1.0)))
+    per_epoch = len(train_set) // batch
+    epochs = max(1, math.ceil(steps / per_epoch))
+    model = build_model(train_set, ModelConfig(**s.get("model", {})), args.seed)
+    config = TrainConfig(epochs=epochs, batch_size=batch, lr=lr, seed=args.seed, val_pairs=0, **s.get("train", {}))
+    with tempfile.TemporaryDirectory() as tmp:
+        trainer = Trainer(model, train_set, None, config, tmp, device="cpu", quiet=True)
+    trainer.scheduler = torch.optim.lr_scheduler.LambdaLR(
+        trainer.optimizer, lr_lambda(steps, s.get("warmup", 0), 1e-5 / lr))
+    pairs = pose_transfer_pairs(val_set.subjects, 64, seed=0)
+    recon = val_set.vertices[np.random.default_rng(0).permutation(len(val_set))[:64]]
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    log = out / f"{args.setting}.jsonl"
+    log.write_text("")
+
+    def evaluate(step: int, seconds: float) -> None:
+        model.eval()
+        rec = {"setting": args.setting, "step": step, "train_seconds": seconds,
+               "pose_transfer_mm": float(pose_transfer_errors(model, val_set, pairs).mean()),
+               "reconstruction_mm": float(reconstruction_errors(model, recon).mean()),
+               "lr": trainer.optimizer.param_groups[0]["lr"], "threads": args.threads,
+               "train_meshes": len(train_set), "batch": batch}
+        model.train()
+        with open(log, "a") as fh:
+            fh.write(json.dumps(rec) + "\n")
+        print(json.dumps(rec), flush=True)
+
+    timings = dict.fromkeys(("data", "forward", "arap", "backward", "optimizer"), 0.0)
+    done, seconds = 0, 0.0
+    evaluate(0, 0.0)
+    for epoch in range(1, epochs + 1):
+        generator = torch.Generator().manual_seed(1000 * args.seed + epoch)
+        for idx in trainer.sampler.batches(epoch, batch, drop_last=True):
+            t = time.perf_counter()
+            trainer.step(idx, generator, timings)
+            seconds += time.perf_counter() - t
+            done += 1
+            if done % args.eval_every == 0 or done == steps:
+                evaluate(done, seconds)
+            if done == steps:
+                return
+
+
+def plot(dirs, out_png: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    runs: dict = {}
+    for d in dirs:
+        for f in sorted(Path(d).glob("*.jsonl")):
+            recs = [json.loads(line) for line in f.read_text().splitlines() if line.strip()]
+            if recs:
+                runs[f.stem] = recs
+    fig, axes = plt.subplots(1, 2, figsize=(12, 4.5))
+    for name, recs in sorted(runs.items()):
+        minutes = [r["train_seconds"] / 60 for r in recs]
+        for ax, key in zip(axes, ("pose_transfer_mm", "reconstruction_mm")):
+            ax.plot(minutes, [r[key] for r in recs], marker=".", label=name)
+    for ax, title in zip(axes, ("held-out pose transfer (mm)", "held-out reconstruction (mm)")):
+        ax.set_xlabel("training minutes (2-core CPU)")
+        ax.set_title(title)
+        ax.set_yscale("log")
+        ax.grid(True, which="both", alpha=0.3)
+    axes[0].legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(out_png, dpi=110)
+    for name, recs in sorted(runs.items()):
+        last = recs[-1]
+        best = min(r["pose_transfer_mm"] for r in recs)
+        print(f"{name:22s} steps {last['step']:5d}  {last['train_seconds'] / 60:5.1f} min  pose transfer "
+              f"{last['pose_transfer_mm']:6.1f} mm (best {best:6.1f})  reconstruction {last['reconstruction_mm']:6.1f} mm")
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--setting", choices=sorted(SETTINGS))
+    p.add_argument("--steps", type=int, default=2160, help="training steps of batch 8 (quick preset: 2160)")
+    p.add_argument("--eval-every", type=int, default=180)
+    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", default=os.path.join("experiments", "study"))
+    p.add_argument("--plot", nargs="+", help="draw the curves of these run folders instead of training")
+    p.add_argument("-o", "--output", default="learning_curves.png")
+    args = p.parse_args()
+    if args.plot:
+        plot(args.plot, args.output)
+    elif args.setting:
+        run(args)
+    else:
+        p.error("give --setting or --plot")
+
+
+if __name__ == "__main__":
+    sys.exit(main())
