@@ -44,6 +44,11 @@ SETTINGS = {
     "levels3-fresh-poses": {"model": {"factors": (4, 4, 4)}, "data": {"num_poses": 240}},
     "levels1": {"model": {"factors": (4,)}},
     "levels2-proxy-unaugmented": {"model": {"factors": (4, 4)}, "train": {"augment_proxy": False}},
+    "levels2-lr2e-3": {"model": {"factors": (4, 4)}, "lr": 2e-3},
+    # twice the widths at the two levels kept (decoder: its last two entries, 32 and 16, doubled)
+    "levels2-wide": {"model": {"factors": (4, 4), "shape_channels": (8, 16), "pose_channels": (24, 48),
+                               "decoder_channels": (64, 32)}},
+    "levels2-long": {"model": {"factors": (4, 4)}, "steps_scale": 2.0},
 }
 
 

@@ -23,7 +23,7 @@ from tqdm.auto import tqdm
 from warpshape.cache import atomic_write
 from warpshape.checkpoint import CHECKPOINT_FORMAT, read_checkpoint
 from warpshape.datasets import TripletSampler
-from warpshape.evaluation import pose_transfer_errors, pose_transfer_pairs
+from warpshape.evaluation import pose_transfer_errors, pose_transfer_pairs, reconstruction_errors
 
 from .losses import ConsistencyLoss, augment
 
@@ -31,19 +31,21 @@ VARIANTS = ("full", "no-arap", "no-self-consistency", "supervised")
 
 # Schedules. "paper": the release (200 epochs, batch 64, AdamW 1e-3, cosine warm restarts every 50
 # epochs down to 1e-5, stepped every iteration). "quick": one cosine cycle sized to train the default
-# dataset on a 2-core CPU in about ten minutes. Batch 8 rather than 16: on a 20 x 12 quadruped set,
-# six epochs reached 158 mm of held-out pose-transfer error at batch 8 and 190 mm at batch 16, for
-# about the same compute. docs/learning_curves.md has the measurements behind these choices.
+# dataset on a 2-core CPU in about twelve minutes (30 epochs of 108 steps). Batch 8 rather than 16: on
+# a 20 x 12 quadruped set, six epochs reached 158 mm of held-out pose-transfer error at batch 8 and
+# 190 mm at batch 16, for about the same compute. docs/learning_curves.md has the measurements.
 PRESETS = {
-    "quick": dict(epochs=20, batch_size=8, lr=1e-3, eta_min=1e-5, restart_epochs=None),
+    "quick": dict(epochs=30, batch_size=8, lr=1e-3, eta_min=1e-5, restart_epochs=None),
     "paper": dict(epochs=200, batch_size=64, lr=1e-3, eta_min=1e-5, restart_epochs=50),
 }
-# ModelConfig fields a preset sets. "quick" keeps the coarsest level at no fewer than the 27 vertices
-# the release's SMPL model ends at: on the default 2,500-vertex quadruped that is three levels
-# (2500 -> 625 -> 157 -> 40) instead of four (-> 10), which learned faster and ran faster per step
-# (docs/learning_curves.md). "paper" is the release's architecture as it is.
+# ModelConfig fields a preset sets. "quick" keeps the coarsest level at 100 vertices or more: on the
+# default 2,500-vertex quadruped that is two levels (2500 -> 625 -> 157) instead of the release's four
+# (-> 10). Measured over the quick preset's 2,160 steps of batch 8 (docs/learning_curves.md): held-out
+# pose transfer 64 mm with two levels, 68 with three, 74 with four, and two levels also run 1.3x faster
+# per step; one level reconstructs well but does not disentangle (115+ mm). "paper" is the release's
+# architecture as it is.
 PRESET_MODELS = {
-    "quick": dict(min_coarse_vertices=27),
+    "quick": dict(min_coarse_vertices=100),
     "paper": {},
 }
 
@@ -280,11 +282,15 @@ class Trainer:
 
     @torch.no_grad()
     def validate(self) -> dict:
+        """Held-out errors (mm): pose transfer on ``val_pairs`` pairs of different subjects, and the
+        reconstruction of the same pairs' first meshes; ``{}`` without parametric held-out data."""
         if self.val_pairs is None:
             return {}
         self.model.eval()
         err = pose_transfer_errors(self.model, self.val_set, self.val_pairs, device=self.device)
-        return {"val_pose_transfer_mm": float(err.mean())}
+        meshes = self.val_set.vertices[np.unique(self.val_pairs[:, 0])]
+        rec = reconstruction_errors(self.model, meshes, device=self.device)
+        return {"val_pose_transfer_mm": float(err.mean()), "val_reconstruction_mm": float(rec.mean())}
 
     def fit(self, log=print, until: int | None = None) -> list[dict]:
         """Train until ``config.epochs`` (or ``until``) epochs are done, with a checkpoint and a metrics
@@ -299,7 +305,8 @@ class Trainer:
                 self.save()
                 _append_jsonl(self.out_dir / "metrics.jsonl", record)
                 if writer is not None:
-                    for key in ("loss", "loss_cross", "loss_self", "val_pose_transfer_mm", "arap_share"):
+                    for key in ("loss", "loss_cross", "loss_self", "val_pose_transfer_mm", "val_reconstruction_mm",
+                                "arap_share"):
                         if key in record:
                             writer.add_scalar(key, record[key], record["epoch"])
                     writer.flush()
@@ -461,6 +468,8 @@ def _summary(r: dict) -> str:
              f"self {r['loss_self']:.5f}", f"{r['seconds']:.1f}s", f"arap {100 * r['arap_share']:.1f}%"]
     if "val_pose_transfer_mm" in r:
         parts.append(f"val pose transfer {r['val_pose_transfer_mm']:.2f} mm")
+    if "val_reconstruction_mm" in r:
+        parts.append(f"reconstruction {r['val_reconstruction_mm']:.2f} mm")
     return "  ".join(parts)
 
 

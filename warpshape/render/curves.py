@@ -41,7 +41,7 @@ def training_curves(metrics_jsonl_path, path, *, title: str | None = None) -> Pa
     Args:
         metrics_jsonl_path: ``metrics.jsonl`` written by ``warpshape-train``: one JSON object per line
             with ``epoch``, ``loss``, ``loss_cross``, ``loss_self`` (L1, metres), ``seconds`` and
-            optionally ``val_pose_transfer_mm``.
+            optionally ``val_pose_transfer_mm`` and ``val_reconstruction_mm``.
         path: the PNG to write (parent folders are created; written atomically).
         title: a line above the plot (default: the run folder's name).
 
@@ -79,9 +79,16 @@ def training_curves(metrics_jsonl_path, path, *, title: str | None = None) -> Pa
     ax.legend(fontsize=8, frameon=False)
     if val:
         ve, vm = np.array(val).T
-        axes[1].plot(ve, vm, marker="o" if len(ve) < 30 else None, ms=3, lw=1.5, color="tab:green")
+        marker = "o" if len(ve) < 30 else None
+        axes[1].plot(ve, vm, marker=marker, ms=3, lw=1.5, color="tab:green", label="pose transfer")
+        rec = [(float(r["epoch"]), float(r["val_reconstruction_mm"])) for r in records
+               if r.get("val_reconstruction_mm") is not None]
+        if rec:
+            re_, rm = np.array(rec).T
+            axes[1].plot(re_, rm, marker=marker, ms=3, lw=1.5, color="tab:purple", label="reconstruction")
+            axes[1].legend(fontsize=8, frameon=False)
         axes[1].set_xlabel("epoch")
-        axes[1].set_ylabel("pose-transfer error (mm)")
+        axes[1].set_ylabel("held-out error (mm)")
         axes[1].set_title(f"held-out pose transfer (last {vm[-1]:.1f} mm)", fontsize=10)
         axes[1].grid(True, alpha=0.3)
     seconds = sum(float(r.get("seconds", 0.0) or 0.0) for r in records)
