@@ -90,6 +90,9 @@ def _invoke(kernel, dims, inputs, outputs, device, stream, slot) -> None:
         # The first launch of a signature goes through wp.launch, which checks every argument's type
         # (and picks the overload of a generic kernel) and records the packed launch for next time.
         cmd = wp.launch(kernel, dims, inputs=inputs, outputs=outputs, device=device, stream=stream, record_cmd=True)
+        # The packed ctypes arguments are all a replay needs; the argument objects the launch keeps (for
+        # graph capture, which warpshape does not use) would only keep this call's arrays alive.
+        cmd.fwd_args = cmd.adj_args = None
         if len(_recorded) >= MAX_RECORDED:
             _recorded.clear()
         _recorded[key] = cmd

@@ -101,3 +101,4 @@ def test_recorded_launches_take_the_new_arguments():
         out = wp.zeros(n, dtype=wp.float32)
         L.launch(scaled, n, [L.START, x, a], [out])
         np.testing.assert_array_equal(out.numpy(), a * np.arange(n, dtype=np.float32))
+
