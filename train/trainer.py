@@ -31,19 +31,16 @@ VARIANTS = ("full", "no-arap", "no-self-consistency", "supervised")
 
 # Schedules. "paper": the release (200 epochs, batch 64, AdamW 1e-3, cosine warm restarts every 50
 # epochs down to 1e-5, stepped every iteration). "quick": one cosine cycle sized to train the default
-# dataset on a 2-core CPU in about twelve minutes (30 epochs of 108 steps). Batch 8 rather than 16: on
-# a 20 x 12 quadruped set, six epochs reached 158 mm of held-out pose-transfer error at batch 8 and
-# 190 mm at batch 16, for about the same compute. docs/learning_curves.md has the measurements.
+# dataset on a 2-core CPU in well under fifteen minutes, at batch 8 (batch 16 learned slower for the
+# same compute). docs/learning_curves.md has the measurements behind both quick-preset choices.
 PRESETS = {
     "quick": dict(epochs=30, batch_size=8, lr=1e-3, eta_min=1e-5, restart_epochs=None),
     "paper": dict(epochs=200, batch_size=64, lr=1e-3, eta_min=1e-5, restart_epochs=50),
 }
 # ModelConfig fields a preset sets. "quick" keeps the coarsest level at 100 vertices or more: on the
-# default 2,500-vertex quadruped that is two levels (2500 -> 625 -> 157) instead of the release's four
-# (-> 10). Measured over the quick preset's 2,160 steps of batch 8 (docs/learning_curves.md): held-out
-# pose transfer 64 mm with two levels, 68 with three, 74 with four, and two levels also run 1.3x faster
-# per step; one level reconstructs well but does not disentangle (115+ mm). "paper" is the release's
-# architecture as it is.
+# default 2,500-vertex quadruped, two levels (2500 -> 625 -> 157) instead of the release's four
+# (-> 10), which learned faster and cost less per step; one level did not disentangle. "paper" is
+# the release's architecture as it is.
 PRESET_MODELS = {
     "quick": dict(min_coarse_vertices=100),
     "paper": {},
