@@ -136,7 +136,7 @@ def plot(dirs, out_png: str) -> None:
         for ax, key in zip(axes, ("pose_transfer_mm", "reconstruction_mm")):
             ax.plot(minutes, [r[key] for r in recs], marker=".", label=name)
     for ax, title in zip(axes, ("held-out pose transfer (mm)", "held-out reconstruction (mm)")):
-        ax.set_xlabel("training minutes (2-core CPU)")
+        ax.set_xlabel("training minutes (one thread each; two runs shared the 2 cores)")
         ax.set_title(title)
         ax.set_yscale("log")
         ax.grid(True, which="both", alpha=0.3)
