@@ -256,3 +256,32 @@ def test_torchrun_two_cpu_processes(tmp_path):
     assert r.returncode == 0, r.stderr[-3000:]
     assert "x 2 processes" in r.stdout
     assert read_checkpoint(tmp_path / "checkpoint.pt")["epoch"] == 1
+
+
+def test_resume_treats_settings_newer_than_the_checkpoint_as_their_defaults(tmp_path):
+    """A checkpoint written before a setting existed resumes when the setting is at its default, and is
+    refused, naming it, when it is not."""
+    import pytest
+    import torch
+
+    from warpshape.synthetic import closed_mesh, synthetic_dataset
+    from warpshape.train.trainer import TrainConfig, Trainer, build_model
+
+    v, f = closed_mesh(200)
+    data = synthetic_dataset(v, f, 3, 3)
+
+    def trainer(**config):
+        torch.manual_seed(0)
+        return Trainer(build_model(data), data, None, TrainConfig(epochs=2, batch_size=4, val_pairs=0, **config),
+                       tmp_path, quiet=True)
+
+    t = trainer()
+    t.fit(until=1)
+    path = tmp_path / "checkpoint.pt"
+    ckpt = torch.load(path, weights_only=True)
+    del ckpt["train_config"]["augment_proxy"]  # as written before the setting existed
+    del ckpt["model_export"]["config"]["min_coarse_vertices"]
+    torch.save(ckpt, path)
+    trainer().resume()
+    with pytest.raises(ValueError, match="augment_proxy"):
+        trainer(augment_proxy=False).resume()

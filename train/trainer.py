@@ -370,13 +370,15 @@ class Trainer:
         if _data_identity(ckpt["dataset"]) != _data_identity(self.dataset_info):
             raise ValueError(f"{path}: was trained on {_data_identity(ckpt['dataset'])}, not on "
                              f"{_data_identity(self.dataset_info)}")
-        saved = {k: v for k, v in ckpt["train_config"].items() if k != "epochs"}
+        # A setting added after the checkpoint was written counts as its default (what the run used).
+        saved = {**_defaults(TrainConfig), **ckpt["train_config"]}
+        saved = {k: v for k, v in saved.items() if k != "epochs"}
         now = {k: v for k, v in _jsonable(dataclasses.asdict(self.config)).items() if k != "epochs"}
         if _jsonable(saved) != now:
             diff = sorted(k for k in now if _jsonable(saved).get(k) != now[k])
             raise ValueError(f"{path}: settings differ from the checkpoint's ({', '.join(diff)}); "
                              "resume with the same settings")
-        saved_model = _jsonable(ckpt["model_export"]["config"])
+        saved_model = _jsonable({**_defaults(type(self.model.config)), **ckpt["model_export"]["config"]})
         now_model = _jsonable(self.model.config.to_dict())
         if saved_model != now_model:
             diff = [f"{k} {saved_model.get(k)} there, {now_model[k]} here" for k in sorted(now_model)
@@ -435,6 +437,11 @@ def _tensors(obj):
     if isinstance(obj, (list, tuple)):
         return type(obj)(_tensors(v) for v in obj)
     return obj
+
+
+def _defaults(cls) -> dict:
+    """``{field: default}`` of a dataclass whose fields all have defaults."""
+    return {f.name: f.default for f in dataclasses.fields(cls)}
 
 
 def _jsonable(obj):
