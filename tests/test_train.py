@@ -261,11 +261,8 @@ def test_torchrun_two_cpu_processes(tmp_path):
 def test_resume_treats_settings_newer_than_the_checkpoint_as_their_defaults(tmp_path):
     """A checkpoint written before a setting existed resumes when the setting is at its default, and is
     refused, naming it, when it is not."""
-    import pytest
-    import torch
-
     from warpshape.synthetic import closed_mesh, synthetic_dataset
-    from warpshape.train.trainer import TrainConfig, Trainer, build_model
+    from warpshape.train.trainer import build_model
 
     v, f = closed_mesh(200)
     data = synthetic_dataset(v, f, 3, 3)
