@@ -17,6 +17,7 @@ deterministic too.
 
 from __future__ import annotations
 
+import os
 import threading
 from concurrent.futures import ThreadPoolExecutor
 
@@ -51,6 +52,17 @@ _pool_lock = threading.Lock()
 # Kernels that have launched once per (kernel, device, argument types): Warp builds and loads a module
 # on its first launch, which must not happen from several threads at once.
 _warm: set = set()
+
+
+def _forget_threads() -> None:
+    """In a forked child the pool's threads do not exist (only the parent's objects were copied)."""
+    global _pool, _pool_size, _pool_lock
+    _pool, _pool_size, _pool_lock = None, 0, threading.Lock()
+    _recorded.clear()
+
+
+if hasattr(os, "register_at_fork"):
+    os.register_at_fork(after_in_child=_forget_threads)
 
 
 def _executor(workers: int) -> ThreadPoolExecutor:

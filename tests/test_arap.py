@@ -366,3 +366,42 @@ def test_non_finite_result_is_never_converged(sphere):
         from warpshape.arap import _warn_unconverged
 
         _warn_unconverged(stats)
+
+
+def test_anchors_only_on_unused_vertices_leave_the_mesh_unanchored(sphere):
+    """An anchor on a vertex no face uses holds nothing: the mesh is one unanchored component, in both
+    backends alike (held at its lowest vertex, then recentred on the guess)."""
+    v, f = sphere
+    verts = np.concatenate([v, [[5.0, 5.0, 5.0]]])  # one vertex no face uses
+    x = torch.as_tensor(verts)
+    guess = _deform(x, "bend")[None]
+    anchors = torch.tensor([[len(verts) - 1]])
+    outs = [arap(x[None], guess, f, anchors, backend=b) for b in ("warp", "numpy")]
+    for out in outs:
+        assert out.arap_stats.unanchored_components.tolist() == [1]
+        torch.testing.assert_close(out[0, :-1].mean(0), guess[0, :-1].mean(0), atol=1e-9, rtol=0)
+    assert float((outs[0] - outs[1]).abs().max()) < TOL64
+
+
+@pytest.mark.parametrize("dtype, tiny", [(torch.float32, 1e-39), (torch.float64, 1e-310)])
+def test_subnormal_coordinates_give_a_finite_answer(sphere, dtype, tiny):
+    v = torch.as_tensor(sphere[0])
+    guess = _deform(v, "bend")[None]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # the CG on such inputs may not converge
+        out = arap((v * tiny).to(dtype)[None], (guess * tiny).to(dtype), sphere[1], _anchors(len(v), 1, True))
+    assert torch.isfinite(out).all()
+
+
+def test_anchors_stay_bit_exact_when_the_mesh_is_rescaled(sphere):
+    """A far-out vertex makes the solver rescale by a power of two; an anchor tiny enough to go subnormal
+    on the way must still come back bit-exact."""
+    v = torch.as_tensor(sphere[0], dtype=torch.float32)
+    guess = _deform(v, "bend")[None].clone()
+    guess[0, 0] = 1e30
+    guess[0, 1] = 1.2345e-9
+    anchors = torch.tensor([[0, 1, 2, 3]])
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        out = arap(v[None], guess, sphere[1], anchors)
+    assert torch.equal(out[0, :4], guess[0, :4])

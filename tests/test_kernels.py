@@ -102,3 +102,56 @@ def test_recorded_launches_take_the_new_arguments():
         L.launch(scaled, n, [L.START, x, a], [out])
         np.testing.assert_array_equal(out.numpy(), a * np.arange(n, dtype=np.float32))
 
+
+
+def test_a_forked_child_can_still_launch(monkeypatch):
+    """The launch pool's threads do not survive a fork: the child makes its own instead of waiting on
+    threads that do not exist. (The child launches Warp kernels only: torch's own OpenMP pool is not
+    fork-safe either, which is why DataLoader workers run torch on one thread.)"""
+    import os
+    import time
+
+    from warpshape.kernels import launch as L
+    from warpshape.kernels import sparse as ks
+    from warpshape.ops import CSR, _feature_view
+
+    _warp.init()
+    monkeypatch.setattr(L, "MIN_CHUNK_WORK", 1)
+    a = CSR.from_coo(np.arange(64), 63 - np.arange(64), np.ones(64), (64, 64))
+    x, out = torch.randn(4, 64, 4), torch.empty(4, 64, 4)
+    args = [_warp.to_warp(a.indptr), _warp.to_warp(a.indices), _warp.to_warp(a.values),
+            _feature_view(x, 4), _feature_view(out, 4), 4, 64, 1]
+    ks.spmm(*args, threads=2)  # first launch: builds the module
+    ks.spmm(*args, threads=2)  # second: the parent's pool threads run a chunk
+    expected = out.clone()
+    pid = os.fork()
+    if pid == 0:  # the child: exit 0 if the product is right, 1 if not; a hang is caught below
+        out.zero_()
+        ks.spmm(*args, threads=2)
+        os._exit(0 if torch.equal(out, expected) else 1)
+    deadline = time.time() + 20
+    while time.time() < deadline:
+        done, status = os.waitpid(pid, os.WNOHANG)
+        if done:
+            break
+        time.sleep(0.05)
+    else:
+        os.kill(pid, 9)
+        os.waitpid(pid, 0)
+        pytest.fail("the forked child hung in a threaded launch")
+    assert os.waitstatus_to_exitcode(status) == 0
+
+
+def test_per_call_matrices_are_not_kept_as_static_views():
+    """Only module buffers get cached Warp views: a CSR made per call (a transpose built on the fly) must
+    not fill the cache with tensors it keeps alive."""
+    from warpshape import _warp as W
+    from warpshape.ops import CSR, sparse_matmul
+
+    a = CSR.from_coo(np.arange(50), (np.arange(50) * 7) % 50, np.ones(50), (50, 50))
+    x = torch.randn(2, 50, 4, requires_grad=True)
+    sparse_matmul(x, a).sum().backward()
+    before = len(W._STATIC or {})
+    for _ in range(20):
+        sparse_matmul(x, a).sum().backward()  # a_t omitted: a new transpose every call
+    assert len(W._STATIC or {}) == before

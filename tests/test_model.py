@@ -100,3 +100,12 @@ def test_one_rule_for_the_code_sizes():
 
     assert default_code_sizes(SimpleNamespace(expressions=np.zeros(3, int))) == (4, 4)  # faces, COMA folders
     assert default_code_sizes(SimpleNamespace(expressions=None)) == (16, 112)
+
+
+def test_a_model_made_under_inference_mode_runs(sphere):
+    """Inference tensors have no version counter; the cast cache of the pooling values must cope."""
+    v, f = sphere
+    with torch.inference_mode():
+        model = ShapePoseAutoencoder(v, f)
+        y = model(torch.as_tensor(v, dtype=torch.float32)[None])
+    assert y.shape == (1, len(v), 3) and torch.isfinite(y).all()

@@ -270,6 +270,8 @@ class ARAPWorkspace:
         # ARAP commutes with scaling; a power of two scales exactly, and keeps float32 squares of far
         # too large (or small) coordinates from overflowing (underflowing) in S_i and its SVD.
         self.scale = _power_of_two_scale(rest, guess)
+        self.anchors = torch.as_tensor(anchors, device=guess.device)
+        self.guess_in = guess.detach()
         if self.scale == 1.0:
             self.rest, self.guess = rest.detach().contiguous(), guess.detach()
             self.y = guess.detach().clone(memory_format=torch.contiguous_format)
@@ -286,9 +288,9 @@ class ARAPWorkspace:
         self.T = solver.threads(B)
         idx = torch.as_tensor(anchors, device=self.y.device)
         comps = solver.components
-        # K >= 1, so a connected mesh always holds an anchor; otherwise find the components that do not.
-        self.free = comps.unanchored(idx) if comps.count > 1 else None
-        if self.free is not None and not bool(self.free.any()):
+        # Anchors on vertices no face uses hold nothing, so even a connected mesh can be unanchored.
+        self.free = comps.unanchored(idx)
+        if not bool(self.free.any()):
             self.free = None
         self.pinned = None if self.free is None else comps.pins(self.free, idx)  # (B, P) pseudo-anchors
         # Dirichlet split as 1/deg on free vertices and exactly 0 on (pseudo-)anchors (see kernels/cg.py).
@@ -458,6 +460,9 @@ class ARAPWorkspace:
             self.solver.components.recentre(self.y, self.guess, self.free)
         if self.scale != 1.0:
             self.y /= self.scale
+            # Scaling by 2^-e and back is exact but for values it makes subnormal: copy the anchors.
+            idx = self.anchors[..., None].expand(-1, -1, 3)
+            self.y.scatter_(1, idx, torch.gather(self.guess_in, 1, idx))
         self.stats.cg_iterations = np.stack(its)
         self.stats.residuals = np.stack(res)
         self.stats.seconds = time.perf_counter() - start
@@ -465,11 +470,16 @@ class ARAPWorkspace:
 
 
 def _power_of_two_scale(rest: torch.Tensor, guess: torch.Tensor) -> float:
-    """``2^-e`` that brings the largest coordinate near 1 where it lies outside ``[2^-16, 2^16]``, else 1."""
+    """``2^-e`` that brings the largest coordinate near 1 where it lies outside ``[2^-16, 2^16]``, else 1.
+
+    ``e`` is clamped so that the scale itself is a normal number of the tensors' dtype.
+    """
     m = float(torch.maximum(rest.abs().max(), guess.abs().max()))
     if m == 0.0 or 2.0**-16 <= m <= 2.0**16:
         return 1.0
-    return math.ldexp(1.0, -math.frexp(m)[1])
+    limit = 120 if rest.dtype == torch.float32 else 1000
+    e = min(max(math.frexp(m)[1], -limit), limit)
+    return math.ldexp(1.0, -e)
 
 
 class Components:

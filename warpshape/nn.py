@@ -24,13 +24,16 @@ def _csr_buffer(module: nn.Module, prefix: str, shape, dtype: torch.dtype | None
     """The CSR held in ``module``'s buffers, its values in ``dtype``: a cast is made once and kept until
     the buffer changes (``load_state_dict``, ``.to``), not in every forward pass."""
     values = getattr(module, f"{prefix}_values")
-    if dtype is not None and values.dtype != dtype:
+    if dtype is not None and values.dtype != dtype and values.is_inference():
+        values = values.to(dtype)  # inference tensors have no version counter to key a cache on
+    elif dtype is not None and values.dtype != dtype:
         cache = module.__dict__.setdefault("_cast_values", {})
         hit = cache.get((prefix, dtype))
         if hit is None or hit[0] is not values or hit[1] != values._version:
             hit = cache[(prefix, dtype)] = (values, values._version, values.to(dtype))
         values = hit[2]
-    return CSR(getattr(module, f"{prefix}_indptr"), getattr(module, f"{prefix}_indices"), values, tuple(shape))
+    return CSR(getattr(module, f"{prefix}_indptr"), getattr(module, f"{prefix}_indices"), values, tuple(shape),
+               static=True)
 
 
 def _gather_sum_csr(spirals: torch.Tensor) -> CSR:
@@ -104,6 +107,7 @@ class SpiralConv(nn.Module):
             self.spirals_int32,
             _csr_buffer(self, "inverse", (v, v * length)),
             _csr_buffer(self, "gather", (v * length, v)),
+            static=True,
         )
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:

@@ -49,12 +49,15 @@ class CSR:
         indices: ``(nnz,)`` int32 column indices, ascending within a row.
         values: ``(nnz,)`` float32 or float64.
         shape: ``(rows, cols)``.
+        static: the tensors are long-lived (a module's buffers), so their Warp views are made once and
+            cached (:func:`warpshape._warp.static_view`); a CSR built per call leaves it ``False``.
     """
 
     indptr: torch.Tensor
     indices: torch.Tensor
     values: torch.Tensor
     shape: tuple[int, int]
+    static: bool = False
 
     @staticmethod
     def from_coo(rows, cols, values, shape, dtype=torch.float32, device="cpu") -> "CSR":
@@ -93,12 +96,9 @@ class CSR:
         return t.to(self.values.device)
 
     def to(self, device=None, dtype=None) -> "CSR":
-        return CSR(
-            self.indptr.to(device),
-            self.indices.to(device),
-            self.values.to(device=device, dtype=dtype),
-            self.shape,
-        )
+        t = (self.indptr.to(device), self.indices.to(device), self.values.to(device=device, dtype=dtype))
+        same = all(a is b for a, b in zip(t, (self.indptr, self.indices, self.values)))
+        return CSR(*t, self.shape, static=self.static and same)
 
     def to_torch_sparse(self) -> torch.Tensor:
         rows, cols, vals = self.to_coo()
@@ -121,10 +121,11 @@ def _spmm_warp(a: CSR, x: torch.Tensor) -> torch.Tensor:
     x = x.contiguous()
     out = torch.empty((x.shape[0], a.shape[0], x.shape[2]), dtype=x.dtype, device=x.device)
     width = ksparse.vector_width(x.shape[2])
+    view = _warp.static_view if a.static else _warp.to_warp
     ksparse.spmm(
-        _warp.static_view(a.indptr),
-        _warp.static_view(a.indices),
-        _warp.static_view(a.values),
+        view(a.indptr),
+        view(a.indices),
+        view(a.values),
         _feature_view(x, width),
         _feature_view(out, width),
         batch=x.shape[0],
@@ -189,11 +190,14 @@ class SpiralIndex:
             flattened output positions ``v*L + l`` that read vertex ``u``), used by the backward pass.
         gather: the gather itself as a ``(V*L, V)`` :class:`CSR` matrix (the backward of the
             backward, for double differentiation).
+        static: ``spirals`` is long-lived (a module's buffer): its Warp view is made once (see
+            :class:`CSR`).
     """
 
     spirals: torch.Tensor
     inverse: CSR
     gather: CSR
+    static: bool = False
 
     @property
     def num_vertices(self) -> int:
@@ -204,7 +208,9 @@ class SpiralIndex:
         return int(self.spirals.shape[1])
 
     def to(self, device=None, dtype=None) -> "SpiralIndex":
-        return SpiralIndex(self.spirals.to(device), self.inverse.to(device, dtype), self.gather.to(device, dtype))
+        spirals = self.spirals.to(device)
+        return SpiralIndex(spirals, self.inverse.to(device, dtype), self.gather.to(device, dtype),
+                           static=self.static and spirals is self.spirals)
 
 
 def check_spirals(spirals, num_vertices: int | None = None) -> torch.Tensor:
@@ -248,7 +254,7 @@ class _SpiralGather(torch.autograd.Function):
         width = vector_width(c)
         kspiral.gather(
             _feature_view(x, width),
-            _warp.static_view(index.spirals),
+            (_warp.static_view if index.static else _warp.to_warp)(index.spirals),
             _feature_view(out, width),
             batch=b,
             num_channels=c // width,
