@@ -151,7 +151,7 @@ def test_per_call_matrices_are_not_kept_as_static_views():
     a = CSR.from_coo(np.arange(50), (np.arange(50) * 7) % 50, np.ones(50), (50, 50))
     x = torch.randn(2, 50, 4, requires_grad=True)
     sparse_matmul(x, a).sum().backward()
-    before = len(W._STATIC or {})
+    before = len(W._STATIC)
     for _ in range(20):
         sparse_matmul(x, a).sum().backward()  # a_t omitted: a new transpose every call
-    assert len(W._STATIC or {}) == before
+    assert len(W._STATIC) == before

@@ -7,6 +7,7 @@ device of every launch is the device of the torch tensors it works on.
 
 from __future__ import annotations
 
+import collections
 import os
 import sys
 import tempfile
@@ -64,7 +65,7 @@ def to_warp(tensor, dtype=None):
     return wp.from_torch(tensor.detach(), dtype=dtype, requires_grad=False)
 
 
-_STATIC: "collections.OrderedDict" = None  # see static_view
+_STATIC: collections.OrderedDict = collections.OrderedDict()  # see static_view
 MAX_STATIC_VIEWS = 512
 
 
@@ -76,11 +77,6 @@ def static_view(tensor, dtype=None):
     costs about as much as a small kernel runs, so the operators' constant index and value arrays are
     viewed this way; features, which are new tensors every call, are not.
     """
-    global _STATIC
-    import collections
-
-    if _STATIC is None:
-        _STATIC = collections.OrderedDict()
     key = (tensor.data_ptr(), tuple(tensor.shape), tuple(tensor.stride()), tensor.dtype, str(tensor.device), dtype)
     hit = _STATIC.get(key)
     if hit is not None:

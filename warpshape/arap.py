@@ -223,24 +223,29 @@ class ARAPSolver:
         ``rest``, ``guess``: ``(B, V, 3)`` float32/float64 on this solver's device; ``anchors`` ``(B, K)`` or
         ``(K,)``. The iterate starts as a copy of ``guess``; see :class:`ARAPWorkspace` for its steps.
         """
-        rest, guess = _check_points(rest, guess, self.num_vertices)
-        if rest.device != self.device:
-            raise ValueError(f"rest/guess are on {rest.device}, this solver was built for {self.device}")
+        rest, guess = self._check_points(rest, guess)
         if rest.ndim != 3:
             raise ValueError(f"rest/guess: expected a batch (B, V, 3), got {tuple(rest.shape)}")
         anchors = _check_anchors(anchors, rest.shape[0], self.num_vertices, True)
         _, tol, max_iter = _check_options(1, tol, max_iter)
         return ARAPWorkspace(self, rest, guess, anchors, tol, self.default_max_iter() if max_iter is None else max_iter)
 
-    def __call__(self, rest, guess, anchors, iterations: int = 1, tol: float = 1e-6, max_iter: int | None = None):
+    def _check_points(self, rest, guess):
         rest, guess = _check_points(rest, guess, self.num_vertices)
+        if rest.device != self.device:
+            raise ValueError(f"rest/guess are on {rest.device}, this solver was built for {self.device}")
+        return rest, guess
+
+    def __call__(self, rest, guess, anchors, iterations: int = 1, tol: float = 1e-6, max_iter: int | None = None):
+        rest, guess = self._check_points(rest, guess)
         batched = rest.ndim == 3
         r3 = rest if batched else rest[None]
         g3 = guess if batched else guess[None]
         anchors = _check_anchors(anchors, r3.shape[0], self.num_vertices, batched)
         iterations, tol, max_iter = _check_options(iterations, tol, max_iter)
         with torch.no_grad():
-            work = self.workspace(r3, g3, anchors, tol, max_iter)
+            # Checked above: the workspace itself, not workspace(), which would check everything again.
+            work = ARAPWorkspace(self, r3, g3, anchors, tol, self.default_max_iter() if max_iter is None else max_iter)
             out = work.solve(iterations)
         self.last_stats = work.stats
         _warn_unconverged(self.last_stats)
@@ -286,7 +291,7 @@ class ARAPWorkspace:
         self.dev = _warp.device_of(self.y)
         self.cpu_threads = torch.get_num_threads()
         self.T = solver.threads(B)
-        idx = torch.as_tensor(anchors, device=self.y.device)
+        idx = self.anchors
         comps = solver.components
         # Anchors on vertices no face uses hold nothing, so even a connected mesh can be unanchored.
         self.free = comps.unanchored(idx)
@@ -393,11 +398,15 @@ class ARAPWorkspace:
     def _sweep(self) -> int:
         return max(1, self.solver.num_vertices // self.T)  # vertices one CG kernel thread visits
 
-    def cg_done(self, k: int) -> bool:
-        """Whether every system met the tolerance at iteration ``k`` (reads the history on the host)."""
+    def _bb_host(self) -> np.ndarray:
+        """``(B, 3)`` float64 ``||f||^2`` of every system, read from the device once per solve."""
         if self._bb is None:
             self._bb = self.w["bb"].numpy().astype(np.float64)
-        done = bool(np.all(self.w["rr"][k].numpy() <= float(self.tol2) * self._bb))
+        return self._bb
+
+    def cg_done(self, k: int) -> bool:
+        """Whether every system met the tolerance at iteration ``k`` (reads the history on the host)."""
+        done = bool(np.all(self.w["rr"][k].numpy() <= float(self.tol2) * self._bb_host()))
         self._phase("cg: convergence checks (host)")
         return done
 
@@ -425,9 +434,7 @@ class ARAPWorkspace:
         A system's count is the first iteration at which it met the tolerance (it took no steps after);
         a mesh whose iterate is not finite (float32 overflow, say) gets residual ``inf``, never converged.
         """
-        if self._bb is None:
-            self._bb = self.w["bb"].numpy().astype(np.float64)
-        bb = self._bb
+        bb = self._bb_host()
         hist = self.w["rr"].numpy()[: k + 1].astype(np.float64)  # (k + 1, B, 3)
         done = hist <= float(self.tol2) * bb[None]
         its = np.where(done.any(0), done.argmax(0), k)
@@ -449,8 +456,7 @@ class ARAPWorkspace:
                 self.assemble_rhs()
                 self.cg_begin()
                 k = 0
-                check = self.solver.check_every
-                while not ((k % check == 0 or k == self.max_iter) and (self.cg_done(k) or k == self.max_iter)):
+                while k < self.max_iter and not (k % self.solver.check_every == 0 and self.cg_done(k)):
                     self.cg_iteration(k)
                     k += 1
                 i, r = self.cg_finish(k)
