@@ -371,18 +371,16 @@ class Trainer:
             raise ValueError(f"{path}: was trained on {_data_identity(ckpt['dataset'])}, not on "
                              f"{_data_identity(self.dataset_info)}")
         # A setting added after the checkpoint was written counts as its default (what the run used).
-        saved = {**_defaults(TrainConfig), **ckpt["train_config"]}
-        saved = {k: v for k, v in saved.items() if k != "epochs"}
-        now = {k: v for k, v in _jsonable(dataclasses.asdict(self.config)).items() if k != "epochs"}
-        if _jsonable(saved) != now:
-            diff = sorted(k for k in now if _jsonable(saved).get(k) != now[k])
+        saved = _jsonable({**_defaults(TrainConfig), **ckpt["train_config"]})
+        now = _jsonable(dataclasses.asdict(self.config))
+        diff = [k for k in _differing(saved, now) if k != "epochs"]
+        if diff:
             raise ValueError(f"{path}: settings differ from the checkpoint's ({', '.join(diff)}); "
                              "resume with the same settings")
-        saved_model = _jsonable({**_defaults(type(self.model.config)), **ckpt["model_export"]["config"]})
-        now_model = _jsonable(self.model.config.to_dict())
-        if saved_model != now_model:
-            diff = [f"{k} {saved_model.get(k)} there, {now_model[k]} here" for k in sorted(now_model)
-                    if saved_model.get(k) != now_model[k]]
+        saved = _jsonable({**_defaults(type(self.model.config)), **ckpt["model_export"]["config"]})
+        now = _jsonable(self.model.config.to_dict())
+        diff = [f"{k} {saved.get(k)} there, {now.get(k)} here" for k in _differing(saved, now)]
+        if diff:
             raise ValueError(f"{path}: the model differs from the checkpoint's ({'; '.join(diff)}); "
                              "resume with the same settings")
         self.model.load_state_dict(ckpt["model"])  # validates every buffer (ValueError)
@@ -437,6 +435,11 @@ def _tensors(obj):
     if isinstance(obj, (list, tuple)):
         return type(obj)(_tensors(v) for v in obj)
     return obj
+
+
+def _differing(saved: dict, now: dict) -> list[str]:
+    """The keys, of either dict, whose values differ (a key missing on one side counts), sorted."""
+    return sorted(k for k in saved.keys() | now.keys() if saved.get(k) != now.get(k))
 
 
 def _defaults(cls) -> dict:
