@@ -8,10 +8,10 @@ the transposed matrix precomputed in CSR, never by scattering.
 
 Features are passed as flat, contiguous 1-D views (``x`` is ``(B, N, C)`` in row-major order): on
 Warp's CPU backend, flat offsets measured faster than 3-D indexing, whose per-access stride
-arithmetic the compiler cannot hoist. Where ``C`` allows, the views hold short vectors (``vec4`` or
-``vec2`` of the scalar type, see :func:`feature_dtype`) rather than scalars: on the CPU this measured
-2-3x faster for the product and the spiral gather (``benchmarks/RESULTS.md``), and a 16-byte access is
-also the efficient one on CUDA. Index arrays are int32; values
+arithmetic the compiler cannot hoist. Where ``C`` allows, the views hold short vectors (``vec4``,
+``vec3`` or ``vec2`` of the scalar type, see :func:`feature_dtype`) rather than scalars: on the CPU this
+measured 2-3x faster for the product and the spiral gather (``benchmarks/RESULTS.md``), and a 16-byte
+access is also the efficient one on CUDA. ``vec3`` serves the layers that read or write xyz (``C = 3``). Index arrays are int32; values
 float32 or float64, features the same scalar type.
 """
 
@@ -24,12 +24,12 @@ import warp as wp
 from .launch import START, launch
 
 
-VECTOR_WIDTHS = (4, 2, 1)  # preferred first
+VECTOR_WIDTHS = (4, 3, 2, 1)  # preferred first (3: the xyz layers, which would otherwise run as scalars)
 # Element types of feature views by (scalar type, vector width); every kernel on features is declared
 # for all of them, so the modules build ahead of time (for CUDA too) without a first launch.
 FEATURE_TYPES = {
-    (wp.float32, 1): wp.float32, (wp.float32, 2): wp.vec2f, (wp.float32, 4): wp.vec4f,
-    (wp.float64, 1): wp.float64, (wp.float64, 2): wp.vec2d, (wp.float64, 4): wp.vec4d,
+    (wp.float32, 1): wp.float32, (wp.float32, 2): wp.vec2f, (wp.float32, 3): wp.vec3f, (wp.float32, 4): wp.vec4f,
+    (wp.float64, 1): wp.float64, (wp.float64, 2): wp.vec2d, (wp.float64, 3): wp.vec3d, (wp.float64, 4): wp.vec4d,
 }
 
 
@@ -39,7 +39,7 @@ def vector_width(num_channels: int) -> int:
 
 
 def feature_dtype(scalar, width: int):
-    """Warp element type of a feature view: ``wp.float32``/``wp.float64`` or their vec2/vec4."""
+    """Warp element type of a feature view: ``wp.float32``/``wp.float64`` or their vec2/vec3/vec4."""
     return FEATURE_TYPES[(scalar, width)]
 
 

@@ -50,7 +50,7 @@ def gather_spiral(
         o += num_channels
 
 
-for _feature in FEATURE_TYPES.values():  # scalars and vec2/vec4 of them (see kernels/sparse.py)
+for _feature in FEATURE_TYPES.values():  # scalars and vec2/vec3/vec4 of them (see kernels/sparse.py)
     wp.overload(
         gather_spiral,
         {

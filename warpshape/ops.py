@@ -106,7 +106,7 @@ class CSR:
 
 
 def _feature_view(t: torch.Tensor, width: int):
-    """Zero-copy flat Warp view of contiguous features as scalars or vec2/vec4 (``width``)."""
+    """Zero-copy flat Warp view of contiguous features as scalars or vec2/vec3/vec4 (``width``)."""
     import warp as wp
 
     from .kernels.sparse import feature_dtype
