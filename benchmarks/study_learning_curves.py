@@ -49,7 +49,21 @@ SETTINGS = {
     "levels2-wide": {"model": {"factors": (4, 4), "shape_channels": (8, 16), "pose_channels": (24, 48),
                                "decoder_channels": (64, 32)}},
     "levels2-long": {"model": {"factors": (4, 4)}, "steps_scale": 2.0},
+    # Round 2 (the quick preset of 16dff71 as the base: two levels, 3,240 steps), scored on --eval-set new
+    "quick": {"model": {"min_coarse_vertices": 100}},
+    "quick-shapes160": {"model": {"min_coarse_vertices": 100}, "data": {"num_shapes": 160}},
+    # one-ring spirals on the finest level: on 2,500 vertices a one-ring covers about the surface share
+    # of a two-ring on SMPL's 6,890, which the release's hops were chosen for
+    "s160-hops1": {"model": {"min_coarse_vertices": 100, "hops": (1, 1, 1, 1)}, "data": {"num_shapes": 160}},
+    "s160-hops1-lr5e-4": {"model": {"min_coarse_vertices": 100, "hops": (1, 1, 1, 1)}, "data": {"num_shapes": 160},
+                          "lr": 5e-4},
+    "s160-hops1-wide": {"model": {"min_coarse_vertices": 100, "hops": (1, 1, 1, 1), "shape_channels": (8, 16, 32, 64),
+                                  "pose_channels": (24, 48, 96, 192), "decoder_channels": (256, 128, 64, 32)},
+                        "data": {"num_shapes": 160}},
 }
+
+
+EVAL_SEED = 1000  # --eval-set new: 20 subjects x 8 poses from this seed
 
 
 def lr_lambda(total: int, warmup: int, floor: float):
@@ -72,6 +86,10 @@ def run(args) -> None:
     s = SETTINGS[args.setting]
     data = dict(quiet=True, **s.get("data", {}))
     train_set, val_set = load("smal", split="train", **data), load("smal", split="test", **data)
+    if args.eval_set == "new":
+        # subjects no setting trains on (shapes drawn from another seed), four of each family, so that
+        # settings with other training subjects are scored on the same meshes
+        val_set = load("smal", split="all", num_shapes=20, num_poses=8, seed=EVAL_SEED, quiet=True)
     batch = s.get("batch", 8)
     lr = s.get("lr", 1e-3)
     steps = int(round(args.steps * s.get("steps_scale", 1.0)))
@@ -96,7 +114,7 @@ def run(args) -> None:
                "pose_transfer_mm": float(pose_transfer_errors(model, val_set, pairs).mean()),
                "reconstruction_mm": float(reconstruction_errors(model, recon).mean()),
                "lr": trainer.optimizer.param_groups[0]["lr"], "threads": args.threads,
-               "train_meshes": len(train_set), "batch": batch}
+               "train_meshes": len(train_set), "batch": batch, "eval_set": args.eval_set}
         model.train()
         with open(log, "a") as fh:
             fh.write(json.dumps(rec) + "\n")
@@ -118,7 +136,7 @@ def run(args) -> None:
                 return
 
 
-def plot(dirs, out_png: str) -> None:
+def plot(dirs, out_png: str, x_axis: str = "minutes") -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -132,11 +150,12 @@ def plot(dirs, out_png: str) -> None:
                 runs[f.stem] = recs
     fig, axes = plt.subplots(1, 2, figsize=(12, 4.5))
     for name, recs in sorted(runs.items()):
-        minutes = [r["train_seconds"] / 60 for r in recs]
+        xs = [r["train_seconds"] / 60 if x_axis == "minutes" else r["step"] for r in recs]
         for ax, key in zip(axes, ("pose_transfer_mm", "reconstruction_mm")):
-            ax.plot(minutes, [r[key] for r in recs], marker=".", label=name)
+            ax.plot(xs, [r[key] for r in recs], marker=".", label=name)
     for ax, title in zip(axes, ("held-out pose transfer (mm)", "held-out reconstruction (mm)")):
-        ax.set_xlabel("training minutes (one thread each; two runs shared the 2 cores)")
+        ax.set_xlabel("training minutes (one thread each; two runs shared the 2 cores)" if x_axis == "minutes"
+                      else "training steps (batch 8)")
         ax.set_title(title)
         ax.set_yscale("log")
         ax.grid(True, which="both", alpha=0.3)
@@ -157,12 +176,15 @@ def main() -> None:
     p.add_argument("--eval-every", type=int, default=180)
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--eval-set", choices=("test", "new"), default="test",
+                   help="test: the training data's held-out subjects; new: 20 unseen subjects shared by all settings")
     p.add_argument("--out", default=os.path.join("experiments", "study"))
     p.add_argument("--plot", nargs="+", help="draw the curves of these run folders instead of training")
     p.add_argument("-o", "--output", default="learning_curves.png")
+    p.add_argument("--x", choices=("minutes", "steps"), default="minutes", help="the plot's x axis")
     args = p.parse_args()
     if args.plot:
-        plot(args.plot, args.output)
+        plot(args.plot, args.output, args.x)
     elif args.setting:
         run(args)
     else:

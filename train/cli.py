@@ -32,7 +32,8 @@ def build_parser() -> argparse.ArgumentParser:
     add_dataset_arguments(p)
     t = p.add_argument_group("training")
     t.add_argument("--preset", choices=sorted(PRESETS), default="quick",
-                   help="training schedule. quick (default): a useful model in about 14 min on a 2-core CPU; "
+                   help="training schedule. quick (default): a useful model in under 15 min on a 2-core CPU; "
+                        "long: the same over four times the steps (under an hour); "
                         "paper: the release's (200 epochs, batch 64), with smal's paper-sized data unless "
                         "--data-preset says otherwise")
     t.add_argument("--out", default=None, help=f"output folder (default {DEFAULT_OUT}/<dataset>)")

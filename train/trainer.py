@@ -31,18 +31,28 @@ VARIANTS = ("full", "no-arap", "no-self-consistency", "supervised")
 
 # Schedules. "paper": the release (200 epochs, batch 64, AdamW 1e-3, cosine warm restarts every 50
 # epochs down to 1e-5, stepped every iteration). "quick": one cosine cycle sized to train the default
-# dataset on a 2-core CPU in well under fifteen minutes, at batch 8 (batch 16 learned slower for the
-# same compute). docs/learning_curves.md has the measurements behind both quick-preset choices.
+# dataset (3,456 training meshes, 432 steps an epoch) on a 2-core CPU in under fifteen minutes, at
+# batch 8 (batch 16 learned slower for the same compute; lr 5e-4, 2e-3 and 3e-3 did worse than 1e-3).
+# "long": the quick preset's model and recipe over four times the steps, under an hour.
+# docs/learning_curves.md has the measurements behind every quick-preset choice.
 PRESETS = {
-    "quick": dict(epochs=30, batch_size=8, lr=1e-3, eta_min=1e-5, restart_epochs=None),
+    "quick": dict(epochs=8, batch_size=8, lr=1e-3, eta_min=1e-5, restart_epochs=None),
+    "long": dict(epochs=32, batch_size=8, lr=1e-3, eta_min=1e-5, restart_epochs=None),
     "paper": dict(epochs=200, batch_size=64, lr=1e-3, eta_min=1e-5, restart_epochs=50),
 }
-# ModelConfig fields a preset sets. "quick" keeps the coarsest level at 100 vertices or more: on the
-# default 2,500-vertex quadruped, two levels (2500 -> 625 -> 157) instead of the release's four
-# (-> 10), which learned faster and cost less per step; one level did not disentangle. "paper" is
-# the release's architecture as it is.
+# ModelConfig fields a preset sets. "quick" and "long", measured on the default 2,500-vertex quadruped:
+# - levels are dropped while the coarsest would have fewer than 100 vertices: there two levels
+#   (2500 -> 625 -> 157) instead of the release's four (-> 10), which learned faster and cost less per
+#   step; one level did not disentangle;
+# - one-ring spirals on every level (the release: two rings on the two finest): on 2,500 vertices a
+#   one-ring covers about the share of the surface that a two-ring covers on SMPL's 6,890; the same
+#   error per step at about half the cost;
+# - twice the release's widths: 6 mm less pose-transfer error at the same steps, for ~1.2x per step.
+# "paper" is the release's architecture as it is.
+_WIDE = dict(shape_channels=(8, 16, 32, 64), pose_channels=(24, 48, 96, 192), decoder_channels=(256, 128, 64, 32))
 PRESET_MODELS = {
-    "quick": dict(min_coarse_vertices=100),
+    "quick": dict(min_coarse_vertices=100, hops=(1, 1, 1, 1), **_WIDE),
+    "long": dict(min_coarse_vertices=100, hops=(1, 1, 1, 1), **_WIDE),
     "paper": {},
 }
 

@@ -184,7 +184,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("experiment", choices=("table1", "table2", "extrapolation"), help="which table to reproduce")
     add_dataset_arguments(p)
     p.add_argument("--preset", choices=sorted(PRESETS), default="quick",
-                   help="training schedule per run (quick: minutes on a CPU; paper: the release's, with smal's "
+                   help="training schedule per run (quick: minutes on a CPU; long: under an hour; paper: the release's, with smal's "
                         "paper-sized data unless --data-preset says otherwise)")
     p.add_argument("--epochs", type=int_at_least(1), default=None, help="epochs per run (default: the preset's)")
     p.add_argument("--batch-size", type=int_at_least(1), default=None, help="batch size (default: the preset's)")

@@ -34,7 +34,7 @@ def add_dataset_arguments(parser: argparse.ArgumentParser) -> argparse._Argument
     g.add_argument("--dataset", default="smal",
                    help="smal (default), humans, hands, faces, a folder root/<subject>/.../*.ply|obj|off, or an .npz")
     g.add_argument("--data-preset", choices=("small", "paper"), default=None,
-                   help="smal sizes: small = 40 shapes x 24 poses at 2500 vertices (default); paper = 100 x 160")
+                   help="smal sizes: small = 160 shapes x 24 poses at 2500 vertices (default); paper = 100 x 160")
     g.add_argument("--num-shapes", type=int_at_least(1), default=None, help="number of subjects (shapes / identities)")
     g.add_argument("--num-poses", type=int_at_least(1), default=None, help="poses (or expression frames) per subject")
     g.add_argument("--vertices", type=int_at_least(4, " (the fewest a closed surface has)"), default=None,

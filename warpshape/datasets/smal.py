@@ -24,8 +24,10 @@ from .smal_model import ENV_MODEL
 
 QUADRUPED_VERSION = 1  # bump when the quadruped model changes, so old caches are not reused
 PRESETS = {
-    # trains in minutes on a laptop CPU
-    "small": dict(num_shapes=40, num_poses=24, vertices=2500),
+    # trains in minutes on a laptop CPU. 160 subjects rather than 40: on 36 training subjects the
+    # held-out error was 2-4 mm worse at the same steps, and 16 held-out subjects (not 4) make a
+    # steadier test split (docs/learning_curves.md); the meshes take seconds to make, 115 MB of cache
+    "small": dict(num_shapes=160, num_poses=24, vertices=2500),
     # the paper's SMAL set: 100 shapes x 160 poses; SMAL's own template has 3889 vertices
     "paper": dict(num_shapes=100, num_poses=160, vertices=3889),
 }
@@ -68,7 +70,7 @@ def load_smal(
 
     Args:
         split: ``"train"``, ``"test"`` or ``"all"``; by subject (see :func:`~.base.held_out_subjects`).
-        preset: ``"small"`` (default: 40 shapes x 24 poses, 2500 vertices) or ``"paper"`` (100 x 160,
+        preset: ``"small"`` (default: 160 shapes x 24 poses, 2500 vertices) or ``"paper"`` (100 x 160,
             3889 vertices); ``num_shapes``, ``num_poses``, ``vertices`` override it.
         num_shapes: number of subjects (shapes), families in turn.
         num_poses: poses per subject.
