@@ -18,7 +18,9 @@ from warpshape.evaluation import (
     pmd,
     pose_transfer_errors,
     pose_transfer_pairs,
+    pose_distance_features,
     retrieval_errors,
+    retrieval_references,
     same_subject_pairs,
 )
 from warpshape.mesh import save_mesh
@@ -111,6 +113,29 @@ def test_retrieval_on_known_codes():
     # Swapped codes swap the answers.
     r3 = retrieval_errors(pose_params, shape_params, shape_params, pose_params)
     assert r3["by_theta"]["E_beta"] == 0 and r3["by_beta"]["E_theta"] == 0
+
+
+def test_retrieval_references_against_brute_force():
+    rng = np.random.default_rng(3)
+    s_idx = np.repeat(np.arange(5), 4)
+    shape_params = rng.standard_normal((5, 3))[s_idx]
+    pose_params = 0.3 * rng.standard_normal((20, 6))
+    q = pose_distance_features(pose_params)
+    for subjects in (None, s_idx):
+        refs = retrieval_references(shape_params, pose_params, subjects)
+        allowed = ~np.eye(20, dtype=bool) if subjects is None else s_idx[:, None] != s_idx[None, :]
+        for key, x in (("E_beta", shape_params), ("E_theta", q)):
+            pairs = [np.linalg.norm(x[i] - x[j]) for i in range(20) for j in range(20) if allowed[i, j]]
+            assert refs["chance"]["by_beta"][key] == pytest.approx(np.mean(pairs), rel=1e-12)
+            assert refs["chance"]["by_theta"][key] == refs["chance"]["by_beta"][key]
+        gt = refs["ground_truth"]
+        # Retrieving by the ground truth finds the exact pose, and (unless barred) the exact shape.
+        assert gt["by_theta"]["E_theta"] < refs["chance"]["by_theta"]["E_theta"]
+        assert gt["by_beta"]["E_beta"] == (0 if subjects is None else pytest.approx(
+            np.mean([min(np.linalg.norm(shape_params[i] - shape_params[j]) for j in range(20) if allowed[i, j])
+                     for i in range(20)])))
+    with pytest.raises(ValueError, match="no pair"):
+        retrieval_references(shape_params[:4], pose_params[:4], np.zeros(4))
 
 
 def test_pca_dims_and_quaternions():

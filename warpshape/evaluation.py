@@ -258,6 +258,44 @@ def retrieval_errors(beta, theta, shape_params, pose_params, subjects=None, pca=
     return out
 
 
+def retrieval_references(shape_params, pose_params, subjects=None) -> dict:
+    """What :func:`retrieval_errors` gives on a dataset at the two ends: perfect codes and chance.
+
+    On data with many independent joints (random poses), even perfect pose codes retrieve poses only a
+    little closer than chance: the nearest of a few hundred points in a 90-dimensional space is not
+    much nearer than any other. These two rows say where a model's figures sit between the ends.
+
+    Args:
+        shape_params: ``(N, B)`` ground-truth shape parameters; pose_params: ``(N, 3J)`` axis-angle.
+        subjects: if given, neighbours are restricted to other subjects (as in :func:`retrieval_errors`).
+
+    Returns:
+        ``{"ground_truth": ..., "chance": ...}``, each shaped like :func:`retrieval_errors`' result.
+        ``ground_truth`` retrieves with the parameters themselves as codes (the shape parameters, and
+        the joint rotations as unit quaternions, which is the metric ``E_theta`` measures); ``chance``
+        is the expectation of a uniformly random neighbour: the mean distance over all allowed pairs,
+        the same whichever code retrieves.
+    """
+    shape_gt = np.asarray(shape_params, np.float64)
+    pose_gt = pose_distance_features(pose_params)
+    n = len(shape_gt)
+    allowed = ~np.eye(n, dtype=bool)
+    if subjects is not None:
+        s = np.asarray(subjects)
+        allowed &= s[:, None] != s[None, :]
+    if not allowed.any():
+        raise ValueError("retrieval_references: no pair of meshes to compare (one mesh, or one subject)")
+    chance = {}
+    for key, x in (("E_beta", shape_gt), ("E_theta", pose_gt)):
+        total, rows = 0.0, max(1, NEAREST_CHUNK_ELEMENTS // max(1, n * x.shape[1]))
+        for a in range(0, n, rows):
+            d = np.sqrt(((x[a : a + rows, None, :] - x[None, :, :]) ** 2).sum(-1))
+            total += d[allowed[a : a + rows]].sum()
+        chance[key] = float(total / allowed.sum())
+    ground_truth = retrieval_errors(shape_gt, pose_gt, shape_gt, pose_params, subjects=subjects)
+    return {"ground_truth": ground_truth, "chance": {"by_beta": dict(chance), "by_theta": dict(chance)}}
+
+
 def summary(values: np.ndarray) -> dict:
     """Mean, median and 90th percentile of a 1-D array (as floats)."""
     v = np.asarray(values, dtype=np.float64)

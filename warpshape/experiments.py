@@ -108,7 +108,7 @@ def table1(args, train_set, val_set, info, schedule, model_config, device, log) 
 
 
 def table2(args, train_set, val_set, info, schedule, model_config, device, log) -> dict:
-    from .evaluation import evaluate
+    from .evaluation import evaluate, retrieval_references
     from .train.trainer import TrainConfig
 
     config = TrainConfig(**schedule, variant="full", seed=args.seed, val_pairs=args.val_pairs)
@@ -127,6 +127,12 @@ def table2(args, train_set, val_set, info, schedule, model_config, device, log) 
             x = r[key]
             rows.append(f"| {label} | {x['by_beta']['E_beta']:.3f} | {x['by_beta']['E_theta']:.3f} | "
                         f"{x['by_theta']['E_beta']:.3f} | {x['by_theta']['E_theta']:.3f} |")
+    refs = retrieval_references(val_set.shape_params, val_set.pose_params)
+    for label, key in (("ground-truth parameters as codes (best possible)", "ground_truth"),
+                       ("a random neighbour (chance)", "chance")):
+        x = refs[key]
+        rows.append(f"| {label} | {x['by_beta']['E_beta']:.3f} | {x['by_beta']['E_theta']:.3f} | "
+                    f"{x['by_theta']['E_beta']:.3f} | {x['by_theta']['E_theta']:.3f} |")
     for label, x in PAPER_TABLE2.items():
         rows.append(f"| paper (AMASS): {label} | {x['by_beta'][0]:.2f} | {x['by_beta'][1]:.2f} | "
                     f"{x['by_theta'][0]:.2f} | {x['by_theta'][1]:.2f} |")
@@ -134,10 +140,12 @@ def table2(args, train_set, val_set, info, schedule, model_config, device, log) 
             "E_beta: L2 distance of the ground-truth shape parameters of a query and the mesh retrieved; "
             "E_theta: the same for the ground-truth joint rotations as unit quaternions. Disentangled codes "
             "give low E_beta and high E_theta by beta, and the reverse by theta. The paper's numbers are "
-            "SMPL parameters on AMASS and compare in direction only.\n\n" + "\n".join(rows) + "\n")
+            "SMPL parameters on AMASS and compare in direction only. The two reference rows bound what "
+            "any codes can reach on this split: retrieving with the ground-truth parameters themselves, and "
+            "a random neighbour.\n\n" + "\n".join(rows) + "\n")
     _write(args.out / "table2.md", text)
-    _write(args.out / "table2.json", json.dumps({"dataset": info, "retrieval": r}, indent=2))
-    return {"markdown": text, "retrieval": r}
+    _write(args.out / "table2.json", json.dumps({"dataset": info, "retrieval": r, "references": refs}, indent=2))
+    return {"markdown": text, "retrieval": r, "references": refs}
 
 
 def extrapolation(args, all_set, info, schedule, model_config, device, log) -> dict:
