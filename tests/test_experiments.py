@@ -36,7 +36,7 @@ def test_table1_then_table2_reuse_runs(tmp_path, capsys, monkeypatch):
     assert (out / "full" / "checkpoint.pt").stat().st_mtime_ns == stamp  # not trained again
     t2 = (out / "table2.md").read_text()
     assert "without PCA" in t2 and "with PCA (5, 15)" in t2 and "paper (AMASS)" in t2
-    assert "best possible" in t2 and "chance" in t2
+    assert "ground-truth parameters as codes" in t2 and "chance" in t2
     refs = json.loads((out / "table2.json").read_text())["references"]
     assert refs["ground_truth"]["by_theta"]["E_theta"] < refs["chance"]["by_theta"]["E_theta"]
 

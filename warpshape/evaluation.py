@@ -263,7 +263,7 @@ def retrieval_references(shape_params, pose_params, subjects=None) -> dict:
 
     On data with many independent joints (random poses), even perfect pose codes retrieve poses only a
     little closer than chance: the nearest of a few hundred points in a 90-dimensional space is not
-    much nearer than any other. These two rows say where a model's figures sit between the ends.
+    much nearer than any other. These two rows put a model's figures in that scale.
 
     Args:
         shape_params: ``(N, B)`` ground-truth shape parameters; pose_params: ``(N, 3J)`` axis-angle.

@@ -120,17 +120,14 @@ def table2(args, train_set, val_set, info, schedule, model_config, device, log) 
     r = report["retrieval"]
     rows = ["| method | by beta: E_beta | by beta: E_theta | by theta: E_beta | by theta: E_theta |",
             "|---|---:|---:|---:|---:|"]
-    for label, key in (("warpshape, without PCA", "raw"), (f"warpshape, with PCA {tuple(r['pca_dims'])}", "pca"),
-                       ("warpshape, without PCA, other subjects only", "raw_other_subjects"),
-                       ("warpshape, with PCA, other subjects only", "pca_other_subjects")):
-        if key in r:
-            x = r[key]
-            rows.append(f"| {label} | {x['by_beta']['E_beta']:.3f} | {x['by_beta']['E_theta']:.3f} | "
-                        f"{x['by_theta']['E_beta']:.3f} | {x['by_theta']['E_theta']:.3f} |")
     refs = retrieval_references(val_set.shape_params, val_set.pose_params)
-    for label, key in (("ground-truth parameters as codes (best possible)", "ground_truth"),
-                       ("a random neighbour (chance)", "chance")):
-        x = refs[key]
+    measured = [(label, r[key]) for label, key in (
+        ("warpshape, without PCA", "raw"), (f"warpshape, with PCA {tuple(r['pca_dims'])}", "pca"),
+        ("warpshape, without PCA, other subjects only", "raw_other_subjects"),
+        ("warpshape, with PCA, other subjects only", "pca_other_subjects")) if key in r]
+    measured += [("ground-truth parameters as codes", refs["ground_truth"]),
+                 ("a random neighbour (chance)", refs["chance"])]
+    for label, x in measured:
         rows.append(f"| {label} | {x['by_beta']['E_beta']:.3f} | {x['by_beta']['E_theta']:.3f} | "
                     f"{x['by_theta']['E_beta']:.3f} | {x['by_theta']['E_theta']:.3f} |")
     for label, x in PAPER_TABLE2.items():
@@ -140,9 +137,10 @@ def table2(args, train_set, val_set, info, schedule, model_config, device, log) 
             "E_beta: L2 distance of the ground-truth shape parameters of a query and the mesh retrieved; "
             "E_theta: the same for the ground-truth joint rotations as unit quaternions. Disentangled codes "
             "give low E_beta and high E_theta by beta, and the reverse by theta. The paper's numbers are "
-            "SMPL parameters on AMASS and compare in direction only. The two reference rows bound what "
-            "any codes can reach on this split: retrieving with the ground-truth parameters themselves, and "
-            "a random neighbour.\n\n" + "\n".join(rows) + "\n")
+            "SMPL parameters on AMASS and compare in direction only. The two reference rows set the scale "
+            "on this split (all meshes, as the rows without 'other subjects only'): retrieval with the "
+            "ground-truth parameters themselves as codes, and a random neighbour.\n\n"
+            + "\n".join(rows) + "\n")
     _write(args.out / "table2.md", text)
     _write(args.out / "table2.json", json.dumps({"dataset": info, "retrieval": r, "references": refs}, indent=2))
     return {"markdown": text, "retrieval": r, "references": refs}
