@@ -117,7 +117,7 @@ def test_retrieval_on_known_codes():
 
 def test_retrieval_references_against_brute_force():
     rng = np.random.default_rng(3)
-    s_idx = np.repeat(np.arange(5), 4)
+    s_idx = np.repeat(np.arange(5), [2, 3, 4, 5, 6])  # unequal subjects: pair and query means differ
     shape_params = rng.standard_normal((5, 3))[s_idx]
     pose_params = 0.3 * rng.standard_normal((20, 6))
     q = pose_distance_features(pose_params)
@@ -125,8 +125,8 @@ def test_retrieval_references_against_brute_force():
         refs = retrieval_references(shape_params, pose_params, subjects)
         allowed = ~np.eye(20, dtype=bool) if subjects is None else s_idx[:, None] != s_idx[None, :]
         for key, x in (("E_beta", shape_params), ("E_theta", q)):
-            pairs = [np.linalg.norm(x[i] - x[j]) for i in range(20) for j in range(20) if allowed[i, j]]
-            assert refs["chance"]["by_beta"][key] == pytest.approx(np.mean(pairs), rel=1e-12)
+            per_query = [np.mean([np.linalg.norm(x[i] - x[j]) for j in range(20) if allowed[i, j]]) for i in range(20)]
+            assert refs["chance"]["by_beta"][key] == pytest.approx(np.mean(per_query), rel=1e-12)
             assert refs["chance"]["by_theta"][key] == refs["chance"]["by_beta"][key]
         gt = refs["ground_truth"]
         # Retrieving by the ground truth finds the exact pose, and (unless barred) the exact shape.
@@ -134,7 +134,7 @@ def test_retrieval_references_against_brute_force():
         assert gt["by_beta"]["E_beta"] == (0 if subjects is None else pytest.approx(
             np.mean([min(np.linalg.norm(shape_params[i] - shape_params[j]) for j in range(20) if allowed[i, j])
                      for i in range(20)])))
-    with pytest.raises(ValueError, match="no pair"):
+    with pytest.raises(ValueError, match="no other mesh"):
         retrieval_references(shape_params[:4], pose_params[:4], np.zeros(4))
 
 

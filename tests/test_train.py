@@ -282,3 +282,39 @@ def test_resume_treats_settings_newer_than_the_checkpoint_as_their_defaults(tmp_
     trainer().resume()
     with pytest.raises(ValueError, match="augment_proxy"):
         trainer(augment_proxy=False).resume()
+
+
+def test_resume_refuses_another_preset_and_other_data(data, tmp_path):
+    make_trainer(data, tmp_path, epochs=2, preset="quick").fit(log=lambda s: None, until=1)
+    # long shares quick's model; resuming a quick run as long would keep quick's cosine period.
+    with pytest.raises(ValueError, match="preset"):
+        make_trainer(data, tmp_path, epochs=4, preset="long").resume()
+    make_trainer(data, tmp_path, epochs=4, preset="quick").resume()  # more epochs of the same preset: fine
+    # The same command line (here: no options) on other data, as after a default changed, is refused.
+    def run(train, out):
+        torch.manual_seed(0)
+        model = ShapePoseAutoencoder(train.vertices.mean(0), train.faces, SMALL_MODEL)
+        cfg = TrainConfig(epochs=2, batch_size=4, val_pairs=0)
+        return Trainer(model, train, None, cfg, out, device="cpu", quiet=True,
+                       dataset_info={"name": "smal", "options": {}})
+
+    run(data[0], tmp_path / "b").fit(log=lambda s: None, until=1)
+    other = load("smal", split="train", quiet=True, **{**TINY, "num_poses": 5})
+    with pytest.raises(ValueError, match="num_poses 4 there, 5 here"):
+        run(other, tmp_path / "b").resume()
+
+
+def test_checkpoints_of_the_old_default_smal_data_rebuild_it():
+    """Before checkpoints recorded the resolved options, smal's default size was 40 x 24: a checkpoint
+    whose options named no size trained on that, and is scored on it, not on today's default."""
+    from warpshape.checkpoint import check_data, data_options
+
+    old = {"name": "smal", "options": {}}
+    assert data_options(old) == {"num_shapes": 40, "num_poses": 24, "vertices": 2500}
+    assert data_options({"name": "smal", "options": {"num_shapes": 6}}) == {"num_shapes": 6}
+    assert data_options({"name": "smal", "options": {}, "resolved": {"num_shapes": 160}}) == {}
+    ds = load("smal", split="all", quiet=True, **TINY)
+    with pytest.raises(ValueError, match="num_shapes 40 there, 6 here"):
+        check_data(old, ds, "ck.pt")
+    check_data({"name": "smal", "options": dict(TINY)}, ds, "ck.pt")
+    check_data({"name": "smal", "options": {}, "resolved": ds.options}, ds, "ck.pt")

@@ -188,7 +188,7 @@ def _prepare(args, parser, rank: int):
             schedule[key] = getattr(args, key)
     try:
         config = TrainConfig(**schedule, variant=args.variant, arap_backend=args.arap_backend,
-                             seed=args.seed, val_pairs=args.val_pairs)
+                             seed=args.seed, val_pairs=args.val_pairs, preset=args.preset)
     except ValueError as exc:
         parser.error(str(exc))
     shape_dim, pose_dim = default_code_sizes(train_set)

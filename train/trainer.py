@@ -21,7 +21,7 @@ import torch.distributed as dist
 from tqdm.auto import tqdm
 
 from warpshape.cache import atomic_write
-from warpshape.checkpoint import CHECKPOINT_FORMAT, read_checkpoint
+from warpshape.checkpoint import CHECKPOINT_FORMAT, READING_OPTIONS, check_data, read_checkpoint
 from warpshape.datasets import TripletSampler
 from warpshape.evaluation import pose_transfer_errors, pose_transfer_pairs, reconstruction_errors
 
@@ -76,6 +76,9 @@ class TrainConfig:
         val_pairs: held-out pose-transfer pairs evaluated per epoch (parametric data only).
         augment_proxy: apply the augmentation ``T`` to the ARAP-refined proxy before the pose encoder
             (the paper's Fig. 2); the authors' release feeds it without ``T`` (``docs/method.md``).
+        preset: the name of the :data:`PRESETS` entry the schedule came from (``None``: set by hand).
+            Recorded so that a run is not resumed under another preset: ``long`` and ``quick`` share
+            a model, and a quick run continued with ``long``'s epochs would keep quick's cosine period.
     """
 
     epochs: int = 20
@@ -89,8 +92,11 @@ class TrainConfig:
     seed: int = 0
     val_pairs: int = 64
     augment_proxy: bool = True
+    preset: str | None = None
 
     def __post_init__(self):
+        if self.preset is not None and self.preset not in PRESETS:
+            raise ValueError(f"unknown preset {self.preset!r}; expected one of {', '.join(PRESETS)}")
         if self.variant not in VARIANTS:
             raise ValueError(f"unknown variant {self.variant!r}; expected one of {', '.join(VARIANTS)}")
         if self.arap_backend not in ("warp", "numpy"):
@@ -139,7 +145,10 @@ class Trainer:
             raise ValueError(f"batch size {config.batch_size} is smaller than the number of processes ({self.world})")
         self.model = model.to(self.device)
         self.train_set, self.val_set = train_set, val_set
-        self.dataset_info = dataset_info or {"name": train_set.name, "options": train_set.options}
+        # "resolved": every option of the data with its defaults, so that the data a run trained on can
+        # be checked and rebuilt even after a default changes (warpshape.checkpoint.check_data).
+        self.dataset_info = {**(dataset_info or {"name": train_set.name, "options": train_set.options}),
+                             "resolved": _jsonable(train_set.options)}
         self.sampler = TripletSampler(train_set.subjects, seed=config.seed)
         self.data = torch.as_tensor(train_set.vertices, device=self.device)
         self.loss_module = ConsistencyLoss(self.model)
@@ -380,10 +389,14 @@ class Trainer:
         if _data_identity(ckpt["dataset"]) != _data_identity(self.dataset_info):
             raise ValueError(f"{path}: was trained on {_data_identity(ckpt['dataset'])}, not on "
                              f"{_data_identity(self.dataset_info)}")
+        check_data(ckpt["dataset"], self.train_set, path)
         # A setting added after the checkpoint was written counts as its default (what the run used).
         saved = _jsonable({**_defaults(TrainConfig), **ckpt["train_config"]})
         now = _jsonable(dataclasses.asdict(self.config))
-        diff = [k for k in _differing(saved, now) if k != "epochs"]
+        # More epochs extend a run (its cosine restarts with the same period). A checkpoint written
+        # before the preset was recorded says nothing about it; the other settings still decide.
+        ignored = {"epochs"} | ({"preset"} if "preset" not in ckpt["train_config"] else set())
+        diff = [k for k in _differing(saved, now) if k not in ignored]
         if diff:
             raise ValueError(f"{path}: settings differ from the checkpoint's ({', '.join(diff)}); "
                              "resume with the same settings")
@@ -392,7 +405,9 @@ class Trainer:
         diff = [f"{k} {saved.get(k)} there, {now.get(k)} here" for k in _differing(saved, now)]
         if diff:
             raise ValueError(f"{path}: the model differs from the checkpoint's ({'; '.join(diff)}); "
-                             "resume with the same settings")
+                             "resume with the same --preset, --shape-dim, --pose-dim and --kernels; a run of an "
+                             "older warpshape whose preset built another model cannot be resumed: train a new "
+                             "one (another --out, or --overwrite)")
         self.model.load_state_dict(ckpt["model"])  # validates every buffer (ValueError)
         try:
             self.optimizer.load_state_dict(ckpt["optimizer"])
@@ -461,15 +476,14 @@ def _jsonable(obj):
     return json.loads(json.dumps(obj, default=str))
 
 
-# Dataset options that change how data is read, not which data it is.
-_READING_OPTIONS = ("cache", "quiet")
-
-
 def _data_identity(info: dict) -> dict:
-    """``dataset_info`` without the options that do not change the data (``cache``, ``quiet``)."""
+    """``dataset_info`` as given (name and command-line options), without the options that do not
+    change the data (``cache``, ``quiet``) and without ``resolved``, which :func:`check_data` compares."""
     info = _jsonable(info)
-    if isinstance(info, dict) and isinstance(info.get("options"), dict):
-        info["options"] = {k: v for k, v in info["options"].items() if k not in _READING_OPTIONS}
+    if isinstance(info, dict):
+        info.pop("resolved", None)
+        if isinstance(info.get("options"), dict):
+            info["options"] = {k: v for k, v in info["options"].items() if k not in READING_OPTIONS}
     return info
 
 

@@ -160,14 +160,16 @@ def _check_outputs(files, inputs, folder=None) -> None:
 
 def _checkpoint_dataset(args, split: str):
     """The dataset named on the command line, else the one the checkpoint was trained on."""
+    from .checkpoint import check_data, data_options, read_checkpoint
     from .datasets import load
-    from .checkpoint import read_checkpoint
 
     if getattr(args, "dataset", None):
         return load(args.dataset, split=split, quiet=True)
     ckpt = read_checkpoint(args.checkpoint)
     info = ckpt["dataset"]
-    return load(info["name"], split=split, quiet=True, **info.get("options", {}))
+    dataset = load(info["name"], split=split, quiet=True, **data_options(info))
+    check_data(info, dataset, args.checkpoint)
+    return dataset
 
 
 def _png(path: Path, draw) -> None:

@@ -1,4 +1,4 @@
-"""Reading the checkpoints that ``warpshape-train`` writes (``DIR/checkpoint.pt``).
+"""Reading the checkpoints that ``warpshape-train`` writes (``DIR/checkpoint.pt``), and the data they name.
 
 A checkpoint holds tensors and plain values only (the template and hierarchy as tensors), so it loads
 with ``torch.load(weights_only=True)``: opening one never runs code from the file.
@@ -6,6 +6,7 @@ with ``torch.load(weights_only=True)``: opening one never runs code from the fil
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import torch
@@ -31,3 +32,48 @@ def read_checkpoint(path) -> dict:
     if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
         raise ValueError(f"{path}: not a warpshape training checkpoint")
     return ckpt
+
+
+# Dataset options that change how data is read, not which data it is.
+READING_OPTIONS = ("cache", "quiet")
+# smal's "small" size before checkpoints recorded the resolved options (it became 160 x 24 since): a
+# checkpoint of that time trained on these when its options named no size.
+_LEGACY_SMAL_SIZE = {"num_shapes": 40, "num_poses": 24, "vertices": 2500}
+_SMAL_SIZE_OPTIONS = ("preset", "num_shapes", "num_poses", "vertices")
+
+
+def _plain(obj):
+    return json.loads(json.dumps(obj, default=str))
+
+
+def data_options(info: dict) -> dict:
+    """Options for ``warpshape.datasets.load(info["name"], ...)`` that rebuild a checkpoint's data.
+
+    Args:
+        info: the checkpoint's ``"dataset"`` entry (``name``, the ``options`` given on the command line
+            and, from checkpoints of this version on, ``resolved``: the dataset's options with every
+            default filled in).
+    """
+    options = {k: v for k, v in dict(info.get("options") or {}).items() if k not in READING_OPTIONS}
+    if "resolved" not in info and info.get("name") == "smal" and not set(_SMAL_SIZE_OPTIONS) & set(options):
+        options.update(_LEGACY_SMAL_SIZE)
+    return options
+
+
+def check_data(info: dict, dataset, path) -> None:
+    """Refuse ``dataset`` (a :class:`~warpshape.datasets.MeshDataset`) if it is not the data the
+    checkpoint at ``path`` was trained on: its resolved options differ from the recorded ones (or, for a
+    checkpoint that predates them, from the size its options imply).
+
+    Raises:
+        ValueError: naming the options that differ.
+    """
+    have = {k: v for k, v in _plain(dataset.options).items() if k not in READING_OPTIONS}
+    if "resolved" in info:
+        want = {k: v for k, v in _plain(info["resolved"]).items() if k not in READING_OPTIONS}
+    else:
+        want = {k: v for k, v in _plain(data_options(info)).items() if k in have}
+    diff = sorted(k for k in want if want[k] != have.get(k))
+    if diff:
+        parts = "; ".join(f"{k} {want.get(k)!r} there, {have.get(k)!r} here" for k in diff)
+        raise ValueError(f"{path}: was trained on other {info.get('name')} data ({parts})")

@@ -272,9 +272,12 @@ def retrieval_references(shape_params, pose_params, subjects=None) -> dict:
     Returns:
         ``{"ground_truth": ..., "chance": ...}``, each shaped like :func:`retrieval_errors`' result.
         ``ground_truth`` retrieves with the parameters themselves as codes (the shape parameters, and
-        the joint rotations as unit quaternions, which is the metric ``E_theta`` measures); ``chance``
-        is the expectation of a uniformly random neighbour: the mean distance over all allowed pairs,
-        the same whichever code retrieves.
+        the joint rotations as unit quaternions, which is the metric ``E_theta`` measures). ``chance``
+        is the expectation of a uniformly random allowed neighbour: over the queries, the mean of each
+        query's mean distance to its allowed neighbours; the same whichever code retrieves.
+
+    Raises:
+        ValueError: if some mesh has no allowed neighbour.
     """
     shape_gt = np.asarray(shape_params, np.float64)
     pose_gt = pose_distance_features(pose_params)
@@ -283,15 +286,16 @@ def retrieval_references(shape_params, pose_params, subjects=None) -> dict:
     if subjects is not None:
         s = np.asarray(subjects)
         allowed &= s[:, None] != s[None, :]
-    if not allowed.any():
-        raise ValueError("retrieval_references: no pair of meshes to compare (one mesh, or one subject)")
+    if not allowed.any(axis=1).all():
+        raise ValueError("retrieval_references: a mesh has no other mesh to retrieve (one subject)")
     chance = {}
     for key, x in (("E_beta", shape_gt), ("E_theta", pose_gt)):
         total, rows = 0.0, max(1, NEAREST_CHUNK_ELEMENTS // max(1, n * x.shape[1]))
         for a in range(0, n, rows):
             d = np.sqrt(((x[a : a + rows, None, :] - x[None, :, :]) ** 2).sum(-1))
-            total += d[allowed[a : a + rows]].sum()
-        chance[key] = float(total / allowed.sum())
+            ok = allowed[a : a + rows]
+            total += ((d * ok).sum(axis=1) / ok.sum(axis=1)).sum()  # each query: its mean neighbour
+        chance[key] = float(total / n)
     ground_truth = retrieval_errors(shape_gt, pose_gt, shape_gt, pose_params, subjects=subjects)
     return {"ground_truth": ground_truth, "chance": {"by_beta": dict(chance), "by_theta": dict(chance)}}
 

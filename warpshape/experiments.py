@@ -85,7 +85,8 @@ def table1(args, train_set, val_set, info, schedule, model_config, device, log) 
             log(f"supervised: skipped, {train_set.name} has no generator")
             continue
         log(f"== {variant}")
-        config = TrainConfig(**schedule, variant=variant, seed=args.seed, val_pairs=args.val_pairs)
+        config = TrainConfig(**schedule, variant=variant, seed=args.seed, val_pairs=args.val_pairs,
+                             preset=args.preset)
         model = train_or_resume(train_set, val_set, args.out / variant, config, model_config, info, device, log)
         report = evaluate(model, val_set, num_pairs=args.pairs, seed=args.seed, device=device)
         results[variant] = report
@@ -111,7 +112,7 @@ def table2(args, train_set, val_set, info, schedule, model_config, device, log) 
     from .evaluation import evaluate, retrieval_references
     from .train.trainer import TrainConfig
 
-    config = TrainConfig(**schedule, variant="full", seed=args.seed, val_pairs=args.val_pairs)
+    config = TrainConfig(**schedule, variant="full", seed=args.seed, val_pairs=args.val_pairs, preset=args.preset)
     # The full model of table1 is the same run: share its folder so neither trains twice.
     model = train_or_resume(train_set, val_set, args.out / "full", config, model_config, info, device, log)
     report = evaluate(model, val_set, num_pairs=args.pairs, seed=args.seed, device=device)
@@ -162,7 +163,7 @@ def extrapolation(args, all_set, info, schedule, model_config, device, log) -> d
         held = all_set.expressions == c
         train_set = all_set.subset(np.flatnonzero(~held), split="train")
         test_set = all_set.subset(np.flatnonzero(held), split="test")
-        config = TrainConfig(**schedule, variant=args.variant, seed=args.seed, val_pairs=0)
+        config = TrainConfig(**schedule, variant=args.variant, seed=args.seed, val_pairs=0, preset=args.preset)
         fold_info = {**info, "fold": name}
         folder = f"fold_{int(c):02d}" + ("" if args.variant == "full" else f"_{args.variant}")
         model = train_or_resume(train_set, None, args.out / folder, config, model_config, fold_info, device, log)

@@ -114,7 +114,7 @@ def _mesh_files(args) -> Path:
 
 def _checkpoint_grid(args) -> Path:
     """The pose-transfer grid of a checkpoint on the split ``--split`` of the dataset it was trained on."""
-    from ..checkpoint import read_checkpoint
+    from ..checkpoint import check_data, data_options, read_checkpoint
     from ..datasets import load
     from ..model import load_model
 
@@ -122,10 +122,11 @@ def _checkpoint_grid(args) -> Path:
     info = read_checkpoint(path).get("dataset") or {}
     if "name" not in info:
         raise ValueError(f"{path}: the checkpoint does not say which dataset it was trained on")
-    name, options = info["name"], dict(info.get("options") or {})
+    name = info["name"]
     view = _view_from(args, name if str(name).lower() in VIEWS else "smal")
     model = load_model(path)
-    ds = load(name, split=args.split, **options)
+    ds = load(name, split=args.split, **data_options(info))
+    check_data(info, ds, path)
     if ds.num_vertices != model.num_vertices:
         raise ValueError(f"{path}: the model has {model.num_vertices} vertices, the dataset {ds.num_vertices}")
     n = args.grid
@@ -135,7 +136,7 @@ def _checkpoint_grid(args) -> Path:
     rows = [(ds, i) for i in first]
     if len(rows) < n and args.split != "all":
         other_split = "train" if args.split == "test" else "test"
-        other = load(name, split=other_split, **options)
+        other = load(name, split=other_split, **data_options(info))
         extra = grid_indices(other, n - len(rows))[0]
         rows += [(other, i) for i in extra]
         print(f"warpshape-render: the {args.split} split has {len(rows) - len(extra)} subject(s); "
