@@ -1,17 +1,21 @@
 """Learning curves of the default run: held-out error against training minutes, one setting per run.
 
     python benchmarks/study_learning_curves.py --setting baseline [--steps 2160] [--threads 1] [--out DIR]
-    python benchmarks/study_learning_curves.py --plot DIR [DIR ...] -o docs/learning_curves.png
+    python benchmarks/study_learning_curves.py --setting s160-hops1-wide --steps 3240 --eval-every 324 --eval-set new
+    python benchmarks/study_learning_curves.py --plot DIR [DIR ...] -o docs/learning_curves.png [--x steps]
 
-Each run trains the paper's full method (cross- and self-consistency, one ARAP step per batch) on the
-default ``smal`` data and evaluates on the held-out subjects every ``--eval-every`` steps: pose-transfer
-error (the eval's protocol: 64 pairs of different held-out subjects, centred, no alignment) and
-reconstruction error (64 held-out meshes). ``DIR/<setting>.jsonl`` gets one line per evaluation:
-``step``, ``train_seconds`` (wall time of the training steps only, evaluations excluded),
-``pose_transfer_mm``, ``reconstruction_mm``, ``lr``. Settings differ from ``baseline`` (the quick
-preset as it was: 864 meshes, batch 8, AdamW 1e-3 in one cosine cycle, 4 levels) in one lever each;
-see :data:`SETTINGS`. Runs are independent processes; two can share the 2-core machine with
-``--threads 1`` each (their minutes then come from the same contention, so curves stay comparable).
+Each run trains the paper's full method (cross- and self-consistency, one ARAP step per batch) on
+``smal`` data and evaluates every ``--eval-every`` steps: pose-transfer error (the eval's protocol: 64
+pairs of different subjects, centred, no alignment) and reconstruction error (64 meshes), on the
+training data's held-out subjects (``--eval-set test``, round 1) or on 20 subjects no setting trains on
+(``--eval-set new``, round 2). ``DIR/<setting>.jsonl`` gets one line per evaluation: ``step``,
+``train_seconds`` (wall time of the training steps only, evaluations excluded), ``pose_transfer_mm``,
+``reconstruction_mm``, ``lr``, ``batch``. Round 1 (the first block of :data:`SETTINGS`, ``--steps
+2160``) varies one lever each of ``baseline``, the quick preset of commit 3bb3eaa: 40 x 24 meshes (864
+for training), batch 8, AdamW 1e-3 in one cosine cycle, 4 levels. Round 2 (``--steps 3240 --eval-set
+new``) starts from round 1's outcome. Every setting names its data size, so a rerun trains on what the
+recorded one did whatever the dataset's default is now. Runs are independent processes; two can share
+the 2-core machine with ``--threads 1`` each (their minutes then come from the same contention).
 """
 
 from __future__ import annotations
@@ -30,27 +34,28 @@ import torch
 
 # name -> overrides: "data" (smal options), "model" (ModelConfig fields), "train" (TrainConfig fields),
 # "batch", "lr", "warmup" (linear warm-up steps before the cosine), "steps_scale" (of --steps).
+OLD_DATA = {"num_shapes": 40}  # the default smal size of rounds 1 and 2 (now 160 subjects)
 SETTINGS = {
-    "baseline": {},
-    "fresh-poses": {"data": {"num_poses": 240}},  # ~8,600 training meshes: each seen about twice
-    "lr3e-3-warmup": {"lr": 3e-3, "warmup": 200},
-    "lr3e-3": {"lr": 3e-3},
-    "levels3": {"model": {"factors": (4, 4, 4)}},
-    "batch16": {"batch": 16, "lr": 2e-3, "steps_scale": 0.5},
-    "proxy-unaugmented": {"train": {"augment_proxy": False}},
-    "no-normalize": {"model": {"normalize": False}},
-    "levels2": {"model": {"factors": (4, 4)}},
-    "levels3-proxy-unaugmented": {"model": {"factors": (4, 4, 4)}, "train": {"augment_proxy": False}},
-    "levels3-fresh-poses": {"model": {"factors": (4, 4, 4)}, "data": {"num_poses": 240}},
-    "levels1": {"model": {"factors": (4,)}},
-    "levels2-proxy-unaugmented": {"model": {"factors": (4, 4)}, "train": {"augment_proxy": False}},
-    "levels2-lr2e-3": {"model": {"factors": (4, 4)}, "lr": 2e-3},
+    "baseline": {"data": OLD_DATA},
+    "fresh-poses": {"data": {**OLD_DATA, "num_poses": 240}},  # ~8,600 training meshes: each seen about twice
+    "lr3e-3-warmup": {"data": OLD_DATA, "lr": 3e-3, "warmup": 200},
+    "lr3e-3": {"data": OLD_DATA, "lr": 3e-3},
+    "levels3": {"data": OLD_DATA, "model": {"factors": (4, 4, 4)}},
+    "batch16": {"data": OLD_DATA, "batch": 16, "lr": 2e-3, "steps_scale": 0.5},
+    "proxy-unaugmented": {"data": OLD_DATA, "train": {"augment_proxy": False}},
+    "no-normalize": {"data": OLD_DATA, "model": {"normalize": False}},
+    "levels2": {"data": OLD_DATA, "model": {"factors": (4, 4)}},
+    "levels3-proxy-unaugmented": {"data": OLD_DATA, "model": {"factors": (4, 4, 4)}, "train": {"augment_proxy": False}},
+    "levels3-fresh-poses": {"model": {"factors": (4, 4, 4)}, "data": {**OLD_DATA, "num_poses": 240}},
+    "levels1": {"data": OLD_DATA, "model": {"factors": (4,)}},
+    "levels2-proxy-unaugmented": {"data": OLD_DATA, "model": {"factors": (4, 4)}, "train": {"augment_proxy": False}},
+    "levels2-lr2e-3": {"data": OLD_DATA, "model": {"factors": (4, 4)}, "lr": 2e-3},
     # twice the widths at the two levels kept (decoder: its last two entries, 32 and 16, doubled)
-    "levels2-wide": {"model": {"factors": (4, 4), "shape_channels": (8, 16), "pose_channels": (24, 48),
+    "levels2-wide": {"data": OLD_DATA, "model": {"factors": (4, 4), "shape_channels": (8, 16), "pose_channels": (24, 48),
                                "decoder_channels": (64, 32)}},
-    "levels2-long": {"model": {"factors": (4, 4)}, "steps_scale": 2.0},
+    "levels2-long": {"data": OLD_DATA, "model": {"factors": (4, 4)}, "steps_scale": 2.0},
     # Round 2 (the quick preset of 16dff71 as the base: two levels, 3,240 steps), scored on --eval-set new
-    "quick": {"model": {"min_coarse_vertices": 100}},
+    "quick": {"data": OLD_DATA, "model": {"min_coarse_vertices": 100}},
     "quick-shapes160": {"model": {"min_coarse_vertices": 100}, "data": {"num_shapes": 160}},
     # one-ring spirals on the finest level: on 2,500 vertices a one-ring covers about the surface share
     # of a two-ring on SMPL's 6,890, which the release's hops were chosen for
@@ -156,12 +161,12 @@ def plot(dirs, out_png: str, x_axis: str = "minutes") -> None:
                 runs[f.stem] = recs
     fig, axes = plt.subplots(1, 2, figsize=(12, 4.5))
     for name, recs in sorted(runs.items()):
-        xs = [r["train_seconds"] / 60 if x_axis == "minutes" else r["step"] for r in recs]
+        xs = [r["train_seconds"] / 60 if x_axis == "minutes" else r["step"] * r.get("batch", 8) / 8 for r in recs]
         for ax, key in zip(axes, ("pose_transfer_mm", "reconstruction_mm")):
             ax.plot(xs, [r[key] for r in recs], marker=".", label=name)
     for ax, title in zip(axes, ("held-out pose transfer (mm)", "held-out reconstruction (mm)")):
         ax.set_xlabel("training minutes (one thread each; two runs shared the 2 cores)" if x_axis == "minutes"
-                      else "training steps (batch 8)")
+                      else "meshes seen / 8 (steps of batch 8)")
         ax.set_title(title)
         ax.set_yscale("log")
         ax.grid(True, which="both", alpha=0.3)
@@ -178,7 +183,7 @@ def plot(dirs, out_png: str, x_axis: str = "minutes") -> None:
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--setting", choices=sorted(SETTINGS))
-    p.add_argument("--steps", type=int, default=2160, help="training steps of batch 8 (quick preset: 2160)")
+    p.add_argument("--steps", type=int, default=2160, help="training steps of batch 8 (round 1: 2160; round 2: 3240)")
     p.add_argument("--eval-every", type=int, default=180)
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--seed", type=int, default=0)

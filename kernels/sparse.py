@@ -11,7 +11,8 @@ Warp's CPU backend, flat offsets measured faster than 3-D indexing, whose per-ac
 arithmetic the compiler cannot hoist. Where ``C`` allows, the views hold short vectors (``vec4``,
 ``vec3`` or ``vec2`` of the scalar type, see :func:`feature_dtype`) rather than scalars: on the CPU this
 measured 2-3x faster for the product and the spiral gather (``benchmarks/RESULTS.md``), and a 16-byte
-access is also the efficient one on CUDA. ``vec3`` serves the layers that read or write xyz (``C = 3``). Index arrays are int32; values
+access is also the efficient one on CUDA. ``vec3`` serves the layers that read or write xyz (``C = 3``);
+its 12-byte accesses are not 16-byte aligned on CUDA, and still fewer than three scalar ones. Index arrays are int32; values
 float32 or float64, features the same scalar type.
 """
 

@@ -28,7 +28,7 @@ def padded_spirals():
     return s, v
 
 
-@pytest.mark.parametrize("channels", [5, 2, 3, 8])  # scalar, vec2, vec3 and vec4 views in the kernels
+@pytest.mark.parametrize("channels", [5, 2, 10, 3, 6, 8])  # scalar, vec2 (x1, x5), vec3 (x1, x2), vec4
 @pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
 def test_gather_matches_index_select(spirals, dtype, channels):
     x = torch.randn(3, spirals.shape[0], channels, dtype=dtype)
@@ -98,7 +98,7 @@ def _random_sparse(rows, cols, nnz_per_row, seed=0):
     return sp.csr_matrix((rng.standard_normal(len(r)), (r, c)), shape=(rows, cols))
 
 
-@pytest.mark.parametrize("channels", [5, 2, 3, 8])  # scalar, vec2, vec3 and vec4 views
+@pytest.mark.parametrize("channels", [5, 2, 10, 3, 6, 8])  # scalar, vec2 (x1, x5), vec3 (x1, x2), vec4
 @pytest.mark.parametrize("backend", ["warp", "torch"])
 def test_sparse_matmul_matches_scipy(backend, channels):
     m = _random_sparse(40, 30, 3)

@@ -32,7 +32,8 @@ VARIANTS = ("full", "no-arap", "no-self-consistency", "supervised")
 # Schedules. "paper": the release (200 epochs, batch 64, AdamW 1e-3, cosine warm restarts every 50
 # epochs down to 1e-5, stepped every iteration). "quick": one cosine cycle sized to train the default
 # dataset (3,456 training meshes, 432 steps an epoch) on a 2-core CPU in under fifteen minutes, at
-# batch 8 (batch 16 learned slower for the same compute; lr 5e-4, 2e-3 and 3e-3 did worse than 1e-3).
+# batch 8 (batch 16 learned less per mesh seen and was level in the same minutes; lr 5e-4, 2e-3 and
+# 3e-3 did worse than 1e-3).
 # "long": the quick preset's model and recipe over four times the steps, under an hour.
 # docs/learning_curves.md has the measurements behind every quick-preset choice.
 PRESETS = {
@@ -46,7 +47,7 @@ PRESETS = {
 #   step; one level did not disentangle;
 # - one-ring spirals on every level (the release: two rings on the two finest): on 2,500 vertices a
 #   one-ring covers about the share of the surface that a two-ring covers on SMPL's 6,890; the same
-#   error per step at about half the cost;
+#   error per step at two thirds of the cost;
 # - twice the release's widths: 6 mm less pose-transfer error at the same steps, for ~1.2x per step.
 # "paper" is the release's architecture as it is.
 _WIDE = dict(shape_channels=(8, 16, 32, 64), pose_channels=(24, 48, 96, 192), decoder_channels=(256, 128, 64, 32))
