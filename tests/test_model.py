@@ -78,6 +78,24 @@ def test_config_validation():
         ModelConfig(factors=(4, 4, 4, 4, 4))
 
 
+def test_levels_are_fitted_to_the_template():
+    from warpshape.hierarchy import level_sizes
+
+    def sizes(n, **kw):
+        return level_sizes(n, ModelConfig(**kw).fitted_to(n).factors)
+
+    assert sizes(2500) == [2500, 625, 157, 40, 10]  # the release's four levels while the coarsest has 8+
+    assert sizes(2500, min_coarse_vertices=100) == [2500, 625, 157]
+    # 1229 -> 308 -> 77: the 100-vertex rule alone would leave one level; min_levels keeps two.
+    assert sizes(1229, min_coarse_vertices=100) == [1229, 308]
+    assert sizes(1229, min_coarse_vertices=100, min_levels=2) == [1229, 308, 77]
+    assert sizes(40, min_coarse_vertices=100, min_levels=2) == [40, 10]  # 40 -> 10 -> 3: under 8, dropped
+    c = ModelConfig(min_coarse_vertices=100, min_levels=2).fitted_to(1229)
+    assert c.hops == (2, 2) and c.decoder_channels == (32, 16) and c.shape_channels == (4, 8)
+    with pytest.raises(ValueError, match="min_levels"):
+        ModelConfig(min_levels=0)
+
+
 def test_float64_input_is_cast_to_the_model_dtype(mesh):
     v, f = mesh
     model = ShapePoseAutoencoder(v, f, SMALL)

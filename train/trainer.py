@@ -42,9 +42,9 @@ PRESETS = {
     "paper": dict(epochs=200, batch_size=64, lr=1e-3, eta_min=1e-5, restart_epochs=50),
 }
 # ModelConfig fields a preset sets. "quick" and "long", measured on the default 2,500-vertex quadruped:
-# - levels are dropped while the coarsest would have fewer than 100 vertices: there two levels
-#   (2500 -> 625 -> 157) instead of the release's four (-> 10), which learned faster and cost less per
-#   step; one level did not disentangle;
+# - levels are dropped while the coarsest would have fewer than 100 vertices, but not below two: there
+#   two levels (2500 -> 625 -> 157) instead of the release's four (-> 10), which learned faster and cost
+#   less per step; one level did not disentangle (so anny's 1,229-vertex bodies keep two, 77 coarsest);
 # - one-ring spirals on every level (the release: two rings on the two finest): on 2,500 vertices a
 #   one-ring covers about the share of the surface that a two-ring covers on SMPL's 6,890; the same
 #   error per step at two thirds of the cost;
@@ -52,8 +52,8 @@ PRESETS = {
 # "paper" is the release's architecture as it is.
 _WIDE = dict(shape_channels=(8, 16, 32, 64), pose_channels=(24, 48, 96, 192), decoder_channels=(256, 128, 64, 32))
 PRESET_MODELS = {
-    "quick": dict(min_coarse_vertices=100, hops=(1, 1, 1, 1), **_WIDE),
-    "long": dict(min_coarse_vertices=100, hops=(1, 1, 1, 1), **_WIDE),
+    "quick": dict(min_coarse_vertices=100, min_levels=2, hops=(1, 1, 1, 1), **_WIDE),
+    "long": dict(min_coarse_vertices=100, min_levels=2, hops=(1, 1, 1, 1), **_WIDE),
     "paper": {},
 }
 
@@ -403,7 +403,10 @@ class Trainer:
                              "resume with the same settings")
         saved = _jsonable({**_defaults(type(self.model.config)), **ckpt["model_export"]["config"]})
         now = _jsonable(self.model.config.to_dict())
-        diff = [f"{k} {saved.get(k)} there, {now.get(k)} here" for k in _differing(saved, now)]
+        # The rules that pick the levels are not compared; the levels they picked (factors, hops,
+        # widths, all fitted to the template) are.
+        diff = [f"{k} {saved.get(k)} there, {now.get(k)} here" for k in _differing(saved, now)
+                if k not in _LEVEL_RULES]
         if diff:
             raise ValueError(f"{path}: the model differs from the checkpoint's ({'; '.join(diff)}); "
                              "resume with the same --preset, --shape-dim, --pose-dim and --kernels; a run of an "
@@ -461,6 +464,9 @@ def _tensors(obj):
     if isinstance(obj, (list, tuple)):
         return type(obj)(_tensors(v) for v in obj)
     return obj
+
+
+_LEVEL_RULES = ("min_coarse_vertices", "min_levels")
 
 
 def _differing(saved: dict, now: dict) -> list[str]:

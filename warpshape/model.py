@@ -52,6 +52,8 @@ class ModelConfig:
         min_coarse_vertices: levels are dropped (finest kept) while the coarsest would have fewer
             vertices than this. The release's SMPL model ends at 27 vertices; the default 8 keeps all
             four levels down to tiny templates (see the training presets and ``docs/learning_curves.md``).
+        min_levels: ``min_coarse_vertices`` drops levels only down to this many; below it a level goes
+            only if its coarsest would have fewer than :data:`MIN_COARSE_VERTICES` (a tiny template).
     """
 
     shape_dim: int = 16
@@ -65,6 +67,7 @@ class ModelConfig:
     kernels: str = "warp"
     normalize: bool = True
     min_coarse_vertices: int = MIN_COARSE_VERTICES
+    min_levels: int = 1
 
     def __post_init__(self):
         for name in ("shape_channels", "pose_channels", "decoder_channels", "factors", "hops", "dilation"):
@@ -77,11 +80,19 @@ class ModelConfig:
             raise ValueError(f"ModelConfig.kernels must be 'warp' or 'torch', got {self.kernels!r}")
         if self.shape_dim < 1 or self.pose_dim < 1:
             raise ValueError("code sizes must be >= 1")
+        if self.min_levels < 1 or self.min_coarse_vertices < 1:
+            raise ValueError("ModelConfig.min_levels and .min_coarse_vertices must be >= 1")
 
     def fitted_to(self, num_vertices: int) -> "ModelConfig":
         """This config with as many levels as a template of ``num_vertices`` supports."""
         n = len(self.factors)
-        while n > 1 and level_sizes(num_vertices, self.factors[:n])[-1] < self.min_coarse_vertices:
+        floor = min(max(1, self.min_levels), n)
+
+        def too_small(k: int) -> bool:
+            limit = self.min_coarse_vertices if k > floor else min(self.min_coarse_vertices, MIN_COARSE_VERTICES)
+            return level_sizes(num_vertices, self.factors[:k])[-1] < limit
+
+        while n > 1 and too_small(n):
             n -= 1
         if n == len(self.factors):
             return self
