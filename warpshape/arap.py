@@ -228,7 +228,7 @@ class ARAPSolver:
             raise ValueError(f"rest/guess: expected a batch (B, V, 3), got {tuple(rest.shape)}")
         anchors = _check_anchors(anchors, rest.shape[0], self.num_vertices, True)
         _, tol, max_iter = _check_options(1, tol, max_iter)
-        return ARAPWorkspace(self, rest, guess, anchors, tol, self.default_max_iter() if max_iter is None else max_iter)
+        return ARAPWorkspace(self, rest, guess, anchors, tol, max_iter)
 
     def _check_points(self, rest, guess):
         rest, guess = _check_points(rest, guess, self.num_vertices)
@@ -245,7 +245,7 @@ class ARAPSolver:
         iterations, tol, max_iter = _check_options(iterations, tol, max_iter)
         with torch.no_grad():
             # Checked above: the workspace itself, not workspace(), which would check everything again.
-            work = ARAPWorkspace(self, r3, g3, anchors, tol, self.default_max_iter() if max_iter is None else max_iter)
+            work = ARAPWorkspace(self, r3, g3, anchors, tol, max_iter)
             out = work.solve(iterations)
         self.last_stats = work.stats
         _warn_unconverged(self.last_stats)
@@ -266,11 +266,12 @@ class ARAPWorkspace:
     too, reported as ``stats.unanchored_components``.
     """
 
-    def __init__(self, solver: ARAPSolver, rest, guess, anchors: np.ndarray, tol: float, max_iter: int):
+    def __init__(self, solver: ARAPSolver, rest, guess, anchors: np.ndarray, tol: float, max_iter: int | None):
         import warp as wp
 
         self.solver = solver
         B, V = rest.shape[0], rest.shape[1]
+        max_iter = solver.default_max_iter() if max_iter is None else max_iter
         self.batch, self.tol, self.max_iter = B, float(tol), int(max_iter)
         # ARAP commutes with scaling; a power of two scales exactly, and keeps float32 squares of far
         # too large (or small) coordinates from overflowing (underflowing) in S_i and its SVD.
