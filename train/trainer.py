@@ -21,7 +21,7 @@ import torch.distributed as dist
 from tqdm.auto import tqdm
 
 from warpshape.cache import atomic_write
-from warpshape.checkpoint import CHECKPOINT_FORMAT, READING_OPTIONS, check_data, read_checkpoint
+from warpshape.checkpoint import CHECKPOINT_FORMAT, READING_OPTIONS, check_data, jsonable, read_checkpoint
 from warpshape.datasets import TripletSampler
 from warpshape.evaluation import pose_transfer_errors, pose_transfer_pairs, reconstruction_errors
 
@@ -149,7 +149,7 @@ class Trainer:
         # "resolved": every option of the data with its defaults, so that the data a run trained on can
         # be checked and rebuilt even after a default changes (warpshape.checkpoint.check_data).
         self.dataset_info = {**(dataset_info or {"name": train_set.name, "options": train_set.options}),
-                             "resolved": _jsonable(train_set.options)}
+                             "resolved": jsonable(train_set.options)}
         self.sampler = TripletSampler(train_set.subjects, seed=config.seed)
         self.data = torch.as_tensor(train_set.vertices, device=self.device)
         self.loss_module = ConsistencyLoss(self.model)
@@ -392,8 +392,8 @@ class Trainer:
                              f"{_data_identity(self.dataset_info)}")
         check_data(ckpt["dataset"], self.train_set, path)
         # A setting added after the checkpoint was written counts as its default (what the run used).
-        saved = _jsonable({**_defaults(TrainConfig), **ckpt["train_config"]})
-        now = _jsonable(dataclasses.asdict(self.config))
+        saved = jsonable({**_defaults(TrainConfig), **ckpt["train_config"]})
+        now = jsonable(dataclasses.asdict(self.config))
         # More epochs extend a run (its cosine restarts with the same period). A checkpoint written
         # before the preset was recorded says nothing about it; the other settings still decide.
         ignored = {"epochs"} | ({"preset"} if "preset" not in ckpt["train_config"] else set())
@@ -401,8 +401,8 @@ class Trainer:
         if diff:
             raise ValueError(f"{path}: settings differ from the checkpoint's ({', '.join(diff)}); "
                              "resume with the same settings")
-        saved = _jsonable({**_defaults(type(self.model.config)), **ckpt["model_export"]["config"]})
-        now = _jsonable(self.model.config.to_dict())
+        saved = jsonable({**_defaults(type(self.model.config)), **ckpt["model_export"]["config"]})
+        now = jsonable(self.model.config.to_dict())
         # The rules that pick the levels are not compared; the levels they picked (factors, hops,
         # widths, all fitted to the template) are.
         diff = [f"{k} {saved.get(k)} there, {now.get(k)} here" for k in _differing(saved, now)
@@ -479,14 +479,10 @@ def _defaults(cls) -> dict:
     return {f.name: f.default for f in dataclasses.fields(cls)}
 
 
-def _jsonable(obj):
-    return json.loads(json.dumps(obj, default=str))
-
-
 def _data_identity(info: dict) -> dict:
     """``dataset_info`` as given (name and command-line options), without the options that do not
     change the data (``cache``, ``quiet``) and without ``resolved``, which :func:`check_data` compares."""
-    info = _jsonable(info)
+    info = jsonable(info)
     if isinstance(info, dict):
         info.pop("resolved", None)
         if isinstance(info.get("options"), dict):

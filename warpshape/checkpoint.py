@@ -42,7 +42,9 @@ _LEGACY_SMAL_SIZE = {"num_shapes": 40, "num_poses": 24, "vertices": 2500}
 _SMAL_SIZE_OPTIONS = ("preset", "num_shapes", "num_poses", "vertices")
 
 
-def _plain(obj):
+def jsonable(obj):
+    """``obj`` as it reads back from JSON (tuples as lists, other objects as their ``str``), so that
+    settings and options compare equal to what a checkpoint stored."""
     return json.loads(json.dumps(obj, default=str))
 
 
@@ -68,11 +70,11 @@ def check_data(info: dict, dataset, path) -> None:
     Raises:
         ValueError: naming the options that differ.
     """
-    have = {k: v for k, v in _plain(dataset.options).items() if k not in READING_OPTIONS}
+    have = {k: v for k, v in jsonable(dataset.options).items() if k not in READING_OPTIONS}
     if "resolved" in info:
-        want = {k: v for k, v in _plain(info["resolved"]).items() if k not in READING_OPTIONS}
+        want = {k: v for k, v in jsonable(info["resolved"]).items() if k not in READING_OPTIONS}
     else:
-        want = {k: v for k, v in _plain(data_options(info)).items() if k in have}
+        want = {k: v for k, v in jsonable(data_options(info)).items() if k in have}
     diff = sorted(k for k in want if want[k] != have.get(k))
     if diff:
         parts = "; ".join(f"{k} {want.get(k)!r} there, {have.get(k)!r} here" for k in diff)
