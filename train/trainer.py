@@ -50,12 +50,9 @@ PRESETS = {
 #   error per step at two thirds of the cost;
 # - twice the release's widths: 6 mm less pose-transfer error at the same steps, for ~1.2x per step.
 # "paper" is the release's architecture as it is.
-_WIDE = dict(shape_channels=(8, 16, 32, 64), pose_channels=(24, 48, 96, 192), decoder_channels=(256, 128, 64, 32))
-PRESET_MODELS = {
-    "quick": dict(min_coarse_vertices=100, min_levels=2, hops=(1, 1, 1, 1), **_WIDE),
-    "long": dict(min_coarse_vertices=100, min_levels=2, hops=(1, 1, 1, 1), **_WIDE),
-    "paper": {},
-}
+_CPU_MODEL = dict(min_coarse_vertices=100, min_levels=2, hops=(1, 1, 1, 1), shape_channels=(8, 16, 32, 64),
+                  pose_channels=(24, 48, 96, 192), decoder_channels=(256, 128, 64, 32))
+PRESET_MODELS = {"quick": _CPU_MODEL, "long": _CPU_MODEL, "paper": {}}
 
 
 class TrainingDiverged(RuntimeError):

@@ -86,7 +86,7 @@ class ModelConfig:
     def fitted_to(self, num_vertices: int) -> "ModelConfig":
         """This config with as many levels as a template of ``num_vertices`` supports."""
         n = len(self.factors)
-        floor = min(max(1, self.min_levels), n)
+        floor = min(self.min_levels, n)
 
         def too_small(k: int) -> bool:
             limit = self.min_coarse_vertices if k > floor else min(self.min_coarse_vertices, MIN_COARSE_VERTICES)
