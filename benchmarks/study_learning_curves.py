@@ -72,6 +72,10 @@ SETTINGS = {
                                   "pose_channels": (24, 48, 96, 192), "decoder_channels": (256, 128, 64, 32)},
                         "data": {"num_shapes": 160}},
 }
+# Round 3 (the quick preset of de8de9e, ``s160-hops1-wide``, as the base; --steps 3240 --eval-set new):
+# the scale of T. The animals span 4x in size, the release's T only +-30 %, so the pose encoder can read
+# the size; "size" brings every mesh to its own random size within the training set's range.
+SETTINGS["s160-hops1-wide-sizeT"] = {**SETTINGS["s160-hops1-wide"], "train": {"scale_augmentation": "size"}}
 
 
 EVAL_SEED = 1000  # --eval-set new: 20 subjects x 8 poses from this seed

@@ -13,7 +13,7 @@ import torch
 
 from warpshape.datasets import load
 from warpshape.model import ModelConfig, ShapePoseAutoencoder, load_model
-from warpshape.train.losses import ConsistencyLoss, augment
+from warpshape.train.losses import ConsistencyLoss, augment, mesh_size, size_range
 from warpshape.train.trainer import TrainConfig, Trainer, TrainingDiverged, read_checkpoint
 
 TINY = dict(num_shapes=6, num_poses=4, vertices=500, test_fraction=0.34)
@@ -162,6 +162,39 @@ def test_augmentation_is_one_scale_plus_small_noise():
     assert n.min() > -1e-3 and n.max() < 0.011
 
 
+def test_size_augmentation_hides_the_size_of_the_input():
+    """With ``size_range`` each mesh is brought to its own random size: the same mesh at any scale gives
+    the same augmented mesh for the same random draws, and every size lies within the range."""
+    x = torch.randn(6, 80, 3, dtype=torch.float64)
+    x = x - x.mean(1, keepdim=True)
+    big = x * torch.tensor([0.2, 1.0, 3.0, 7.0, 0.5, 11.0], dtype=torch.float64)[:, None, None]
+    y = augment(x, torch.Generator().manual_seed(3), (0.4, 2.5))
+    torch.testing.assert_close(augment(big, torch.Generator().manual_seed(3), (0.4, 2.5)), y)
+    sizes = mesh_size(y)  # the noise adds well under 1 % here
+    assert bool(((sizes > 0.39) & (sizes < 2.56)).all())
+    assert len(set(np.round(sizes.numpy(), 3))) == 6  # one draw per mesh, not per batch
+
+
+def test_size_range_is_the_training_sizes_with_the_release_margin():
+    rng = np.random.default_rng(0)
+    v = rng.normal(size=(5, 40, 3)) * rng.uniform(0.1, 2.0, size=(5, 1, 1))
+    rms = np.sqrt((np.linalg.norm(v - v.mean(1, keepdims=True), axis=2) ** 2).mean(1))
+    lo, hi = size_range(torch.as_tensor(v))
+    assert lo == pytest.approx(0.7 * rms.min()) and hi == pytest.approx(1.3 * rms.max())
+    with pytest.raises(ValueError, match="scale augmentation"):
+        TrainConfig(scale_augmentation="per-mesh")
+
+
+def test_trainer_draws_the_pose_encoder_sizes_from_its_training_set(data, tmp_path):
+    t = make_trainer(data, tmp_path, scale_augmentation="size")
+    lo, hi = size_range(torch.as_tensor(data[0].vertices))
+    assert t._sizes == (lo, hi)
+    x = torch.as_tensor(data[0].vertices[:4]) * 10  # far larger than anything in training
+    sizes = mesh_size(t._augment(x, torch.Generator().manual_seed(0)))
+    assert bool(((sizes > 0.99 * lo) & (sizes < 1.01 * hi)).all())
+    assert make_trainer(data, tmp_path / "release")._sizes is None
+
+
 def _ddp_worker(rank, world, port, x1, x2, a1, a2, state, out):
     import torch.distributed as dist
 
@@ -277,11 +310,14 @@ def test_resume_treats_settings_newer_than_the_checkpoint_as_their_defaults(tmp_
     path = tmp_path / "checkpoint.pt"
     ckpt = torch.load(path, weights_only=True)
     del ckpt["train_config"]["augment_proxy"]  # as written before the setting existed
+    del ckpt["train_config"]["scale_augmentation"]
     del ckpt["model_export"]["config"]["min_coarse_vertices"]
     torch.save(ckpt, path)
     trainer().resume()
     with pytest.raises(ValueError, match="augment_proxy"):
         trainer(augment_proxy=False).resume()
+    with pytest.raises(ValueError, match="scale_augmentation"):
+        trainer(scale_augmentation="size").resume()
 
 
 def test_resume_refuses_another_preset_and_other_data(data, tmp_path):

@@ -25,9 +25,10 @@ from warpshape.checkpoint import CHECKPOINT_FORMAT, READING_OPTIONS, check_data,
 from warpshape.datasets import TripletSampler
 from warpshape.evaluation import pose_transfer_errors, pose_transfer_pairs, reconstruction_errors
 
-from .losses import ConsistencyLoss, augment
+from .losses import ConsistencyLoss, augment, size_range
 
 VARIANTS = ("full", "no-arap", "no-self-consistency", "supervised")
+SCALE_AUGMENTATIONS = ("batch", "size")
 
 # Schedules. "paper": the release (200 epochs, batch 64, AdamW 1e-3, cosine warm restarts every 50
 # epochs down to 1e-5, stepped every iteration). "quick": one cosine cycle sized to train the default
@@ -74,6 +75,9 @@ class TrainConfig:
         val_pairs: held-out pose-transfer pairs evaluated per epoch (parametric data only).
         augment_proxy: apply the augmentation ``T`` to the ARAP-refined proxy before the pose encoder
             (the paper's Fig. 2); the authors' release feeds it without ``T`` (``docs/method.md``).
+        scale_augmentation: the scale of ``T``: ``"batch"`` (the release: one factor in [0.7, 1.3] per
+            batch) or ``"size"`` (every mesh brought to its own random size within the training set's
+            range of sizes, +-30 %; see ``docs/learning_curves.md``).
         preset: the name of the :data:`PRESETS` entry the schedule came from (``None``: set by hand).
             Recorded so that a run is not resumed under another preset: ``long`` and ``quick`` share
             a model, and a quick run continued with ``long``'s epochs would keep quick's cosine period.
@@ -90,6 +94,7 @@ class TrainConfig:
     seed: int = 0
     val_pairs: int = 64
     augment_proxy: bool = True
+    scale_augmentation: str = "batch"
     preset: str | None = None
 
     def __post_init__(self):
@@ -97,6 +102,9 @@ class TrainConfig:
             raise ValueError(f"unknown preset {self.preset!r}; expected one of {', '.join(PRESETS)}")
         if self.variant not in VARIANTS:
             raise ValueError(f"unknown variant {self.variant!r}; expected one of {', '.join(VARIANTS)}")
+        if self.scale_augmentation not in SCALE_AUGMENTATIONS:
+            raise ValueError(f"unknown scale augmentation {self.scale_augmentation!r}; expected "
+                             f"{' or '.join(SCALE_AUGMENTATIONS)}")
         if self.arap_backend not in ("warp", "numpy"):
             raise ValueError(f"unknown ARAP backend {self.arap_backend!r}; expected warp or numpy")
         if self.epochs < 1 or self.batch_size < 1 or not self.lr > 0:
@@ -149,6 +157,7 @@ class Trainer:
                              "resolved": jsonable(train_set.options)}
         self.sampler = TripletSampler(train_set.subjects, seed=config.seed)
         self.data = torch.as_tensor(train_set.vertices, device=self.device)
+        self._sizes = size_range(self.data) if config.scale_augmentation == "size" else None
         self.loss_module = ConsistencyLoss(self.model)
         if self.world > 1:
             ids = [self.device.index] if self.device.type == "cuda" else None
@@ -192,6 +201,9 @@ class Trainer:
         k = max(1, int(round(frac * v)))
         return torch.rand((batch, v), generator=generator, device=self.device).argsort(dim=1)[:, :k]
 
+    def _augment(self, x: torch.Tensor, generator) -> torch.Tensor:
+        return augment(x, generator, self._sizes)
+
     def _proxy(self, idx: np.ndarray, x2, x3, generator, timings: dict) -> torch.Tensor | None:
         """``proxy'``: x3's shape in x2's pose (decoded, then ARAP-refined), or the ground truth."""
         variant = self.config.variant
@@ -203,7 +215,7 @@ class Trainer:
             return torch.as_tensor(mesh, device=self.device)
         m = self.model
         with torch.no_grad():
-            proxy = m.decode(m.encode_shape(x3), m.encode_pose(augment(x2, generator)))
+            proxy = m.decode(m.encode_shape(x3), m.encode_pose(self._augment(x2, generator)))
             if not bool(torch.isfinite(proxy).all()):
                 # Parameters are the same on every rank, so every rank stops here together.
                 raise TrainingDiverged(f"the decoded proxy is not finite at epoch {self.epoch + 1}; stopping, "
@@ -229,11 +241,11 @@ class Trainer:
         timings["data"] += t1 - t0
         arap_before = timings["arap"]
         proxy = self._proxy(idx, x2, x3, generator, timings)
-        x1_aug = augment(x1, generator)
+        x1_aug = self._augment(x1, generator)
         if proxy is None or not self.config.augment_proxy:
             proxy_aug = proxy
         else:
-            proxy_aug = augment(proxy, generator)
+            proxy_aug = self._augment(proxy, generator)
         loss_cross, loss_self = self.loss_module(x1, x2, x1_aug, proxy_aug)
         loss = 0.5 * loss_cross + 0.5 * loss_self
         _sync(self.device)
