@@ -209,6 +209,10 @@ def _ddp_worker(rank, world, port, x1, x2, a1, a2, state, out):
     (0.5 * lc + 0.5 * ls).backward()
     if rank == 0:
         torch.save({k: p.grad for k, p in model.named_parameters()}, out)
+    # Rank 0 hosts the TCP store and writes the file above: without this, rank 1 could reach teardown
+    # while rank 0 is still busy, or rank 0 exit under rank 1's feet (a SIGABRT seen twice, never
+    # reproduced since; this is the usual guard, not a proven fix).
+    dist.barrier()
     dist.destroy_process_group()
 
 
