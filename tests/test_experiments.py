@@ -64,3 +64,43 @@ def test_bad_arguments(tmp_path):
     with pytest.raises(SystemExit) as e:
         main(["extrapolation", "--dataset", "smal", *TINY, "--out", str(tmp_path)])
     assert e.value.code == 2
+
+
+def _checkpoint_tensors(path):
+    import torch
+
+    return torch.load(path, weights_only=True)["model"]
+
+
+def test_table1_jobs_trains_variants_side_by_side_with_the_same_result(tmp_path):
+    """``--jobs 2`` runs the variants in two processes; at one thread each the runs are the ones that
+    ``--jobs 1`` trains at one thread, bit for bit."""
+    import torch
+
+    saved = torch.get_num_threads()
+    torch.set_num_threads(1)  # so --jobs 2 gives each process 1 // 2 -> 1 thread, like this process
+    try:
+        assert main(["table1", "--dataset", "smal", *TINY, "--out", str(tmp_path / "one")]) == 0
+        assert main(["table1", "--dataset", "smal", *TINY, "--jobs", "2", "--out", str(tmp_path / "two")]) == 0
+    finally:
+        torch.set_num_threads(saved)
+    one = json.loads((tmp_path / "one" / "table1.json").read_text())["results"]
+    two = json.loads((tmp_path / "two" / "table1.json").read_text())["results"]
+    assert set(two) == {"full", "no-arap", "no-self-consistency", "supervised"}
+    for variant in one:
+        assert one[variant]["pose_transfer_mm"] == two[variant]["pose_transfer_mm"], variant
+        a = _checkpoint_tensors(tmp_path / "one" / variant / "checkpoint.pt")
+        b = _checkpoint_tensors(tmp_path / "two" / variant / "checkpoint.pt")
+        assert all(torch.equal(a[k], b[k]) for k in a), variant
+
+
+def test_table1_jobs_finishes_the_others_when_one_fails(tmp_path, capsys):
+    from warpshape.train.rundir import RunLock
+
+    out = tmp_path / "x"
+    with RunLock(out / "no-arap"), pytest.raises(SystemExit):  # "another process" trains no-arap
+        main(["table1", "--dataset", "smal", *TINY, "--jobs", "2", "--out", str(out)])
+    assert "no-arap" in capsys.readouterr().err
+    for variant in ("full", "no-self-consistency", "supervised"):
+        assert (out / variant / "checkpoint.pt").is_file(), variant
+    assert not (out / "no-arap" / "checkpoint.pt").exists()

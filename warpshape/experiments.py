@@ -70,6 +70,44 @@ def train_or_resume(train_set, val_set, out_dir: Path, config, model_config, dat
     return trainer.model.eval()
 
 
+def _train_job(job: dict) -> None:
+    """One run of :func:`train_in_parallel`, in its own process."""
+    import torch
+
+    from .datasets import load
+
+    torch.set_num_threads(job["threads"])
+    train_set = load(job["dataset"], split="train", quiet=True, **job["options"])
+    val_set = load(job["dataset"], split="test", quiet=True, **job["options"])
+    tag = f"[{job['tag']}] "
+    train_or_resume(train_set, val_set, job["out"], job["config"], job["model_config"], job["info"], job["device"],
+                    log=lambda line: print(tag + line, flush=True))
+
+
+def train_in_parallel(jobs: list[dict], workers: int) -> None:
+    """Train (or finish) several runs at once, each in its own process with ``1/workers`` of torch's threads.
+
+    On a CPU the model's small per-layer ops do not keep two cores busy from one process (measured in
+    ``docs/learning_curves.md``), so independent runs side by side finish sooner than one after the
+    other. Each job is a dict of :func:`train_or_resume`'s arguments, with ``dataset`` and ``options``
+    (reloaded in the worker, from the dataset cache) in place of the data sets, and ``tag`` for its log
+    lines. Every job runs to its end even when another fails; then the first failure is raised.
+    """
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+
+    import torch
+
+    threads = max(1, torch.get_num_threads() // workers)
+    # spawn, not fork: the parent has torch's and the launch helper's threads running.
+    with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as pool:
+        futures = [pool.submit(_train_job, {**job, "threads": threads}) for job in jobs]
+        errors = [f.exception() for f in futures]
+    for exc in errors:
+        if exc is not None:
+            raise exc
+
+
 def _write(path: Path, text: str) -> None:
     with atomic_write(path, "w") as fh:
         fh.write(text)
@@ -79,15 +117,23 @@ def table1(args, train_set, val_set, info, schedule, model_config, device, log) 
     from .evaluation import evaluate
     from .train.trainer import TrainConfig
 
+    variants = [v for v in ("full", "no-arap", "no-self-consistency", "supervised")
+                if v != "supervised" or train_set.parametric]
+    if "supervised" not in variants:
+        log(f"supervised: skipped, {train_set.name} has no generator")
+    configs = {v: TrainConfig(**schedule, variant=v, seed=args.seed, val_pairs=args.val_pairs, preset=args.preset)
+               for v in variants}
+    jobs = getattr(args, "jobs", 1)
+    if jobs > 1:
+        log(f"== training {', '.join(variants)}: {jobs} at a time")
+        train_in_parallel([dict(tag=v, dataset=str(args.dataset), options=args.data_options, out=args.out / v,
+                                config=configs[v], model_config=model_config, info=info, device=device)
+                           for v in variants], jobs)
     results = {}
-    for variant in ("full", "no-arap", "no-self-consistency", "supervised"):
-        if variant == "supervised" and not train_set.parametric:
-            log(f"supervised: skipped, {train_set.name} has no generator")
-            continue
+    for variant in variants:
         log(f"== {variant}")
-        config = TrainConfig(**schedule, variant=variant, seed=args.seed, val_pairs=args.val_pairs,
-                             preset=args.preset)
-        model = train_or_resume(train_set, val_set, args.out / variant, config, model_config, info, device, log)
+        model = train_or_resume(train_set, val_set, args.out / variant, configs[variant], model_config, info,
+                                device, log)
         report = evaluate(model, val_set, num_pairs=args.pairs, seed=args.seed, device=device)
         results[variant] = report
         _write(args.out / variant / "eval.json", json.dumps(report, indent=2))
@@ -202,6 +248,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--pairs", type=int_at_least(2), default=256, help="pose-transfer pairs for evaluation (default 256)")
     p.add_argument("--val-pairs", type=int_at_least(0), default=64,
                    help="pairs for the per-epoch validation (default 64)")
+    p.add_argument("--jobs", type=int_at_least(1), default=1,
+                   help="table1: train this many variants at once, each in its own process with its share of "
+                        "the CPU threads (default 1; on a 2-core CPU 2 finishes the table about twice as fast)")
     p.add_argument("--variant", choices=VARIANTS, default="full",
                    help="extrapolation: the variant to train per fold (default full)")
     return p
@@ -228,6 +277,7 @@ def main(argv=None) -> int:
     except ValueError as exc:
         parser.error(str(exc))
     info = {"name": str(args.dataset), "options": {k: v for k, v in options.items() if k != "cache"}}
+    args.data_options = options
     try:
         if args.experiment == "extrapolation":
             all_set = load(args.dataset, split="all", quiet=True, **options)
