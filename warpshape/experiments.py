@@ -126,9 +126,12 @@ def table1(args, train_set, val_set, info, schedule, model_config, device, log) 
     jobs = getattr(args, "jobs", 1)
     if jobs > 1:
         log(f"== training {', '.join(variants)}: {jobs} at a time")
+        # The dearest first (ARAP, then the generator's ground truth), so that no process is left
+        # with a long run after the others have finished.
+        order = sorted(variants, key=("full", "supervised", "no-arap", "no-self-consistency").index)
         train_in_parallel([dict(tag=v, dataset=str(args.dataset), options=args.data_options, out=args.out / v,
                                 config=configs[v], model_config=model_config, info=info, device=device)
-                           for v in variants], jobs)
+                           for v in order], jobs)
     results = {}
     for variant in variants:
         log(f"== {variant}")
