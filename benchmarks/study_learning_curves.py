@@ -73,10 +73,11 @@ SETTINGS = {
                         "data": {"num_shapes": 160}},
 }
 # Round 3 (the quick preset of de8de9e, ``s160-hops1-wide``, as the base; --steps 3240 --eval-set new):
-# the scale of T. The animals span 4x in size, the release's T only +-30 %, so the pose encoder can read
-# the size; "size" brings every mesh to its own random size within the training set's range.
-SETTINGS["s160-hops1-wide-sizeT"] = {**SETTINGS["s160-hops1-wide"], "train": {"scale_augmentation": "size"}}
-
+# the scale of T. The animals span 10x in size, the release's T only +-30 %, so the pose encoder can
+# read the size; "size" gives every mesh the size of a random training mesh (+-30 %). Two more settings
+# ran at commit f2e252c and are gone with the option they used: sizes log-uniform over the training
+# range (+-30 %), alone and with a four-times-wider shape encoder (docs/learning_curves.md).
+SETTINGS["sizeT"] = {**SETTINGS["s160-hops1-wide"], "train": {"scale_augmentation": "size"}}
 
 EVAL_SEED = 1000  # --eval-set new: 20 subjects x 8 poses from this seed
 
@@ -129,7 +130,8 @@ def run(args) -> None:
                "pose_transfer_mm": float(pose_transfer_errors(model, val_set, pairs).mean()),
                "reconstruction_mm": float(reconstruction_errors(model, recon).mean()),
                "lr": trainer.optimizer.param_groups[0]["lr"], "threads": args.threads,
-               "train_meshes": len(train_set), "batch": batch, "eval_set": args.eval_set}
+               "train_meshes": len(train_set), "batch": batch, "eval_set": args.eval_set,
+               "seed": args.seed}
         model.train()
         with open(log, "a") as fh:
             fh.write(json.dumps(rec) + "\n")

@@ -13,7 +13,7 @@ import torch
 
 from warpshape.datasets import load
 from warpshape.model import ModelConfig, ShapePoseAutoencoder, load_model
-from warpshape.train.losses import ConsistencyLoss, augment, mesh_size, size_range
+from warpshape.train.losses import ConsistencyLoss, augment, mesh_size
 from warpshape.train.trainer import TrainConfig, Trainer, TrainingDiverged, read_checkpoint
 
 TINY = dict(num_shapes=6, num_poses=4, vertices=500, test_fraction=0.34)
@@ -163,35 +163,39 @@ def test_augmentation_is_one_scale_plus_small_noise():
 
 
 def test_size_augmentation_hides_the_size_of_the_input():
-    """With ``size_range`` each mesh is brought to its own random size: the same mesh at any scale gives
-    the same augmented mesh for the same random draws, and every size lies within the range."""
+    """With ``sizes`` each mesh gets the size of a random one of them, +-30 %: the same mesh at any scale
+    gives the same augmented mesh for the same random draws."""
     x = torch.randn(6, 80, 3, dtype=torch.float64)
     x = x - x.mean(1, keepdim=True)
     big = x * torch.tensor([0.2, 1.0, 3.0, 7.0, 0.5, 11.0], dtype=torch.float64)[:, None, None]
-    y = augment(x, torch.Generator().manual_seed(3), (0.4, 2.5))
-    torch.testing.assert_close(augment(big, torch.Generator().manual_seed(3), (0.4, 2.5)), y)
-    sizes = mesh_size(y)  # the noise adds well under 1 % here
-    assert bool(((sizes > 0.39) & (sizes < 2.56)).all())
-    assert len(set(np.round(sizes.numpy(), 3))) == 6  # one draw per mesh, not per batch
+    sizes = torch.tensor([0.5, 2.0])
+    y = augment(x, torch.Generator().manual_seed(3), sizes)
+    torch.testing.assert_close(augment(big, torch.Generator().manual_seed(3), sizes), y)
+    assert len(set(np.round(mesh_size(y).numpy(), 4))) == 6  # one draw per mesh, not per batch
 
 
-def test_size_range_is_the_training_sizes_with_the_release_margin():
-    rng = np.random.default_rng(0)
-    v = rng.normal(size=(5, 40, 3)) * rng.uniform(0.1, 2.0, size=(5, 1, 1))
-    rms = np.sqrt((np.linalg.norm(v - v.mean(1, keepdims=True), axis=2) ** 2).mean(1))
-    lo, hi = size_range(torch.as_tensor(v))
-    assert lo == pytest.approx(0.7 * rms.min()) and hi == pytest.approx(1.3 * rms.max())
+def test_size_augmentation_draws_the_sizes_it_is_given():
+    # Sizes 0.1 and 10 m: every output lies within +-30 % of one of them (2 % more for the 1 cm noise,
+    # which is large beside 0.1 m), and both occur.
+    x = torch.randn(400, 30, 3)
+    out = mesh_size(augment(x, torch.Generator().manual_seed(0), torch.tensor([0.1, 10.0])))
+    near_small = (out > 0.7 * 0.1 * 0.98) & (out < 1.3 * 0.1 * 1.02)
+    near_large = (out > 0.7 * 10 * 0.98) & (out < 1.3 * 10 * 1.02)
+    assert bool((near_small | near_large).all())
+    assert 0.35 < float(near_small.float().mean()) < 0.65
+    rms = np.sqrt((np.linalg.norm(x.numpy() - x.numpy().mean(1, keepdims=True), axis=2) ** 2).mean(1))
+    np.testing.assert_allclose(mesh_size(x).numpy(), rms, rtol=1e-5)
     with pytest.raises(ValueError, match="scale augmentation"):
         TrainConfig(scale_augmentation="per-mesh")
 
 
 def test_trainer_draws_the_pose_encoder_sizes_from_its_training_set(data, tmp_path):
     t = make_trainer(data, tmp_path, scale_augmentation="size")
-    lo, hi = size_range(torch.as_tensor(data[0].vertices))
-    assert t._sizes == (lo, hi)
+    sizes = mesh_size(torch.as_tensor(data[0].vertices))
+    torch.testing.assert_close(t._sizes, sizes)
     x = torch.as_tensor(data[0].vertices[:4]) * 10  # far larger than anything in training
-    sizes = mesh_size(t._augment(x, torch.Generator().manual_seed(0)))
-    assert bool(((sizes > 0.99 * lo) & (sizes < 1.01 * hi)).all())
+    out = mesh_size(t._augment(x, torch.Generator().manual_seed(0)))
+    assert bool(((out > 0.69 * sizes.min()) & (out < 1.31 * sizes.max())).all())
     assert make_trainer(data, tmp_path / "release")._sizes is None
 
 

@@ -11,8 +11,6 @@ L1 is the mean absolute difference over all coordinates.
 
 from __future__ import annotations
 
-import math
-
 import torch
 from torch import nn
 
@@ -21,27 +19,29 @@ NOISE_AMPLITUDE = 0.01  # release: uniform noise in [0, 0.01) per coordinate (me
 
 
 def augment(x: torch.Tensor, generator: torch.Generator | None = None,
-            size_range: tuple[float, float] | None = None) -> torch.Tensor:
+            sizes: torch.Tensor | None = None) -> torch.Tensor:
     """The pose encoder's augmentation ``T(x) = s x + 0.01 U[0, 1)``.
 
     Args:
         x: ``(B, V, 3)`` meshes in metres, centred.
         generator: torch generator on ``x``'s device (reproducible training), or ``None``.
-        size_range: ``None``: the release's ``T``, one scale ``s ~ U(0.7, 1.3)`` for the whole batch.
-            ``(lo, hi)`` in metres: every mesh gets its own ``s``, which brings its size (:func:`mesh_size`)
-            to one drawn log-uniformly from ``[lo, hi]``, so the pose encoder cannot read a subject's
-            size from its input (``TrainConfig.scale_augmentation = "size"``).
+        sizes: ``None``: the release's ``T``, one scale ``s ~ U(0.7, 1.3)`` for the whole batch.
+            ``(N,)`` sizes (:func:`mesh_size`, metres) of the training meshes: every mesh gets its own
+            ``s``, which gives it the size of a random one of them times ``U(0.7, 1.3)``, so the pose
+            encoder sees sizes distributed as the data's but independent of the subject
+            (``TrainConfig.scale_augmentation = "size"``).
 
     Returns:
         ``(B, V, 3)``: the scaled meshes plus uniform noise per coordinate.
     """
-    if size_range is None:
-        lo, hi = SCALE_RANGE
+    lo, hi = SCALE_RANGE
+    if sizes is None:
         s = lo + (hi - lo) * torch.rand((), generator=generator, device=x.device, dtype=x.dtype)
     else:
-        lo, hi = (math.log(float(v)) for v in size_range)
-        u = torch.rand((x.shape[0], 1, 1), generator=generator, device=x.device, dtype=x.dtype)
-        s = torch.exp(lo + (hi - lo) * u) / mesh_size(x).clamp_min(1e-12)[:, None, None]
+        pick = torch.randint(len(sizes), (x.shape[0],), generator=generator, device=x.device)
+        u = torch.rand((x.shape[0],), generator=generator, device=x.device, dtype=x.dtype)
+        target = sizes.to(device=x.device, dtype=x.dtype)[pick] * (lo + (hi - lo) * u)
+        s = (target / mesh_size(x).clamp_min(1e-12))[:, None, None]
     noise = torch.rand(x.shape, generator=generator, device=x.device, dtype=x.dtype)
     return x * s + NOISE_AMPLITUDE * noise
 
@@ -49,14 +49,6 @@ def augment(x: torch.Tensor, generator: torch.Generator | None = None,
 def mesh_size(x: torch.Tensor) -> torch.Tensor:
     """``(B, V, 3)`` meshes (metres) -> ``(B,)`` RMS distance of the vertices from their centroid (metres)."""
     return (x - x.mean(dim=1, keepdim=True)).square().sum(-1).mean(-1).sqrt()
-
-
-def size_range(vertices: torch.Tensor) -> tuple[float, float]:
-    """The sizes ``T`` draws from for ``(N, V, 3)`` training meshes: the smallest mesh's size times 0.7 to
-    the largest's times 1.3 (metres), the release's +-30 % margin around the training set's range."""
-    sizes = mesh_size(torch.as_tensor(vertices))
-    lo, hi = SCALE_RANGE
-    return float(sizes.min()) * lo, float(sizes.max()) * hi
 
 
 def l1(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:

@@ -25,7 +25,7 @@ from warpshape.checkpoint import CHECKPOINT_FORMAT, READING_OPTIONS, check_data,
 from warpshape.datasets import TripletSampler
 from warpshape.evaluation import pose_transfer_errors, pose_transfer_pairs, reconstruction_errors
 
-from .losses import ConsistencyLoss, augment, size_range
+from .losses import ConsistencyLoss, augment, mesh_size
 
 VARIANTS = ("full", "no-arap", "no-self-consistency", "supervised")
 SCALE_AUGMENTATIONS = ("batch", "size")
@@ -37,9 +37,12 @@ SCALE_AUGMENTATIONS = ("batch", "size")
 # 3e-3 did worse than 1e-3).
 # "long": the quick preset's model and recipe over four times the steps, under an hour.
 # docs/learning_curves.md has the measurements behind every quick-preset choice.
+# Both CPU presets give T's scale per mesh, to the size of a random training mesh ("size"): the
+# quadrupeds span 10x in size and the release's +-30 % per batch let the pose code carry it; hiding it
+# took 6.6 mm off the pose-transfer error at equal steps (two seeds), for 3.9 mm of reconstruction.
 PRESETS = {
-    "quick": dict(epochs=8, batch_size=8, lr=1e-3, eta_min=1e-5, restart_epochs=None),
-    "long": dict(epochs=32, batch_size=8, lr=1e-3, eta_min=1e-5, restart_epochs=None),
+    "quick": dict(epochs=8, batch_size=8, lr=1e-3, eta_min=1e-5, restart_epochs=None, scale_augmentation="size"),
+    "long": dict(epochs=32, batch_size=8, lr=1e-3, eta_min=1e-5, restart_epochs=None, scale_augmentation="size"),
     "paper": dict(epochs=200, batch_size=64, lr=1e-3, eta_min=1e-5, restart_epochs=50),
 }
 # ModelConfig fields a preset sets. "quick" and "long", measured on the default 2,500-vertex quadruped:
@@ -76,8 +79,8 @@ class TrainConfig:
         augment_proxy: apply the augmentation ``T`` to the ARAP-refined proxy before the pose encoder
             (the paper's Fig. 2); the authors' release feeds it without ``T`` (``docs/method.md``).
         scale_augmentation: the scale of ``T``: ``"batch"`` (the release: one factor in [0.7, 1.3] per
-            batch) or ``"size"`` (every mesh brought to its own random size within the training set's
-            range of sizes, +-30 %; see ``docs/learning_curves.md``).
+            batch) or ``"size"`` (every mesh given the size of a random training mesh, +-30 %, so the
+            pose code cannot carry the subject's size; ``docs/learning_curves.md``, round 3).
         preset: the name of the :data:`PRESETS` entry the schedule came from (``None``: set by hand).
             Recorded so that a run is not resumed under another preset: ``long`` and ``quick`` share
             a model, and a quick run continued with ``long``'s epochs would keep quick's cosine period.
@@ -157,7 +160,7 @@ class Trainer:
                              "resolved": jsonable(train_set.options)}
         self.sampler = TripletSampler(train_set.subjects, seed=config.seed)
         self.data = torch.as_tensor(train_set.vertices, device=self.device)
-        self._sizes = size_range(self.data) if config.scale_augmentation == "size" else None
+        self._sizes = mesh_size(self.data) if config.scale_augmentation == "size" else None
         self.loss_module = ConsistencyLoss(self.model)
         if self.world > 1:
             ids = [self.device.index] if self.device.type == "cuda" else None
