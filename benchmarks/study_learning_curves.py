@@ -163,8 +163,9 @@ def plot(dirs, out_png: str, x_axis: str = "minutes") -> None:
     for d in dirs:
         for f in sorted(Path(d).glob("*.jsonl")):
             recs = [json.loads(line) for line in f.read_text().splitlines() if line.strip()]
-            if recs:
-                runs[f.stem] = recs
+            if recs:  # the same setting with another seed is another curve
+                seed = recs[0].get("seed", 0)
+                runs[f.stem + (f" (seed {seed})" if seed else "")] = recs
     fig, axes = plt.subplots(1, 2, figsize=(12, 4.5))
     for name, recs in sorted(runs.items()):
         xs = [r["train_seconds"] / 60 if x_axis == "minutes" else r["step"] * r.get("batch", 8) / 8 for r in recs]
