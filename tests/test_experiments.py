@@ -72,7 +72,7 @@ def _checkpoint_tensors(path):
     return torch.load(path, weights_only=True)["model"]
 
 
-def test_table1_jobs_trains_variants_side_by_side_with_the_same_result(tmp_path):
+def test_table1_jobs_trains_variants_side_by_side_with_the_same_result(tmp_path, capsys):
     """``--jobs 2`` runs the variants in two processes; at one thread each the runs are the ones that
     ``--jobs 1`` trains at one thread, bit for bit."""
     import torch
@@ -81,9 +81,13 @@ def test_table1_jobs_trains_variants_side_by_side_with_the_same_result(tmp_path)
     torch.set_num_threads(1)  # so --jobs 2 gives each process 1 // 2 -> 1 thread, like this process
     try:
         assert main(["table1", "--dataset", "smal", *TINY, "--out", str(tmp_path / "one")]) == 0
+        capsys.readouterr()
         assert main(["table1", "--dataset", "smal", *TINY, "--jobs", "2", "--out", str(tmp_path / "two")]) == 0
+        log = capsys.readouterr().out  # this process's lines only: the workers write to the file descriptor
     finally:
         torch.set_num_threads(saved)
+    for variant in ("full", "no-arap", "no-self-consistency", "supervised"):
+        assert f"{variant}: already trained" in log, variant  # trained by the workers, not again here
     one = json.loads((tmp_path / "one" / "table1.json").read_text())["results"]
     two = json.loads((tmp_path / "two" / "table1.json").read_text())["results"]
     assert set(two) == {"full", "no-arap", "no-self-consistency", "supervised"}
@@ -104,3 +108,39 @@ def test_table1_jobs_finishes_the_others_when_one_fails(tmp_path, capsys):
     for variant in ("full", "no-self-consistency", "supervised"):
         assert (out / variant / "checkpoint.pt").is_file(), variant
     assert not (out / "no-arap" / "checkpoint.pt").exists()
+
+
+def test_table1_jobs_stops_every_process_on_ctrl_c(tmp_path):
+    """Ctrl-C (SIGINT to the terminal's process group) ends the command and all its training processes
+    within seconds, and leaves no lock behind."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    args = [a for a in TINY if a not in ("--epochs", "1")]
+    cmd = [sys.executable, "-m", "warpshape.experiments", "table1", "--dataset", "smal", *args,
+           "--epochs", "200", "--jobs", "2", "--out", str(tmp_path / "x")]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True)
+    try:
+        deadline = time.monotonic() + 300
+        for line in proc.stdout:  # wait until both workers are training
+            if line.startswith("[") and " epoch " in line or time.monotonic() > deadline:
+                break
+        os.killpg(proc.pid, signal.SIGINT)
+        out, _ = proc.communicate(timeout=30)
+        deadline = time.monotonic() + 15  # an exited child can stay a zombie for a moment
+        while time.monotonic() < deadline:
+            try:
+                os.killpg(proc.pid, 0)
+            except ProcessLookupError:
+                break  # nobody of the group is left
+            time.sleep(0.2)
+        else:
+            pytest.fail("a process of the command outlived it by 15 s")
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+    assert proc.returncode == 130 and "interrupted" in out
+    assert not list((tmp_path / "x").glob("*/train.lock"))

@@ -412,7 +412,9 @@ class Trainer:
         diff = [k for k in _differing(saved, now) if k not in ignored]
         if diff:
             raise ValueError(f"{path}: settings differ from the checkpoint's ({', '.join(diff)}); "
-                             "resume with the same settings")
+                             "resume with the same settings (a run of an older warpshape whose preset had "
+                             "other settings cannot be resumed with that preset: train a new one, with "
+                             "another --out or --overwrite)")
         saved = jsonable({**_defaults(type(self.model.config)), **ckpt["model_export"]["config"]})
         now = jsonable(self.model.config.to_dict())
         # The rules that pick the levels are not compared; the levels they picked (factors, hops,

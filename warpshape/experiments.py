@@ -20,6 +20,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -84,28 +85,79 @@ def _train_job(job: dict) -> None:
                     log=lambda line: print(tag + line, flush=True))
 
 
+class JobFailed(RuntimeError):
+    """A run of :func:`train_in_parallel` died or failed with an error that could not be sent back."""
+
+
+def _job_main(job: dict, conn) -> None:
+    """A process of :func:`train_in_parallel`: one job, then its error (or ``None``) sent back."""
+    try:
+        _train_job(job)
+        conn.send(None)
+    except BaseException as exc:  # noqa: BLE001 - every failure goes to the parent, which raises it
+        try:
+            conn.send(exc)
+        except Exception:  # an exception that does not pickle
+            conn.send(JobFailed(f"{job['tag']}: {type(exc).__name__}: {exc}"))
+    finally:
+        conn.close()
+
+
 def train_in_parallel(jobs: list[dict], workers: int) -> None:
-    """Train (or finish) several runs at once, each in its own process with ``1/workers`` of torch's threads.
+    """Train (or finish) several runs at once, each in its own process with its share of torch's threads.
 
     On a CPU the model's small per-layer ops do not keep two cores busy from one process (measured in
     ``docs/learning_curves.md``), so independent runs side by side finish sooner than one after the
     other. Each job is a dict of :func:`train_or_resume`'s arguments, with ``dataset`` and ``options``
     (reloaded in the worker, from the dataset cache) in place of the data sets, and ``tag`` for its log
-    lines. Every job runs to its end even when another fails; then the first failure is raised.
+    lines. Jobs start in the order given, at most ``workers`` at a time. Every job runs to its end even
+    when another fails; then the first failure is raised. An interrupt (Ctrl-C) or any error here stops
+    every process at once: their checkpoints are written atomically and their locks die with them.
     """
     import multiprocessing as mp
-    from concurrent.futures import ProcessPoolExecutor
+    from multiprocessing.connection import wait
 
     import torch
 
+    workers = max(1, min(workers, len(jobs)))
     threads = max(1, torch.get_num_threads() // workers)
-    # spawn, not fork: the parent has torch's and the launch helper's threads running.
-    with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as pool:
-        futures = [pool.submit(_train_job, {**job, "threads": threads}) for job in jobs]
-        errors = [f.exception() for f in futures]
-    for exc in errors:
-        if exc is not None:
-            raise exc
+    # spawn, not fork: this process has torch's and the launch helper's threads running.
+    ctx = mp.get_context("spawn")
+    pending, running, errors = list(jobs), {}, []
+    try:
+        while pending or running:
+            while pending and len(running) < workers:
+                job = pending.pop(0)
+                recv, send = ctx.Pipe(duplex=False)
+                proc = ctx.Process(target=_job_main, args=({**job, "threads": threads}, send),
+                                   name=f"warpshape-{job['tag']}")
+                proc.start()
+                send.close()
+                running[recv] = (proc, job["tag"])
+            for recv in wait(list(running)):  # a job's answer, or the end of a process that died
+                proc, tag = running.pop(recv)
+                try:
+                    exc = recv.recv()
+                except EOFError:
+                    exc = None
+                proc.join()
+                if exc is None and proc.exitcode != 0:
+                    exc = JobFailed(f"the process training {tag} ended with exit code {proc.exitcode}")
+                if exc is not None:
+                    errors.append(exc)
+    except BaseException as exc:
+        if isinstance(exc, KeyboardInterrupt):
+            # Ctrl-C reached the workers too: let them release their locks before they are made to stop.
+            end = time.monotonic() + 10
+            for proc, _ in running.values():
+                proc.join(max(0.0, end - time.monotonic()))
+        for proc, _ in running.values():
+            proc.terminate()
+        for proc, _ in running.values():
+            proc.join()
+        raise
+    if errors:
+        raise errors[0]
 
 
 def _write(path: Path, text: str) -> None:
@@ -123,7 +175,7 @@ def table1(args, train_set, val_set, info, schedule, model_config, device, log) 
         log(f"supervised: skipped, {train_set.name} has no generator")
     configs = {v: TrainConfig(**schedule, variant=v, seed=args.seed, val_pairs=args.val_pairs, preset=args.preset)
                for v in variants}
-    jobs = getattr(args, "jobs", 1)
+    jobs = args.jobs
     if jobs > 1:
         log(f"== training {', '.join(variants)}: {jobs} at a time")
         # The dearest first (ARAP, then the generator's ground truth), so that no process is left
@@ -296,9 +348,13 @@ def main(argv=None) -> int:
             out = run(args, train_set, val_set, info, schedule, model_config, device, print)
     except (ValueError, ImportError) as exc:
         parser.error(str(exc))
-    except TrainingDiverged as exc:
+    except (TrainingDiverged, JobFailed) as exc:
         print(f"{parser.prog}: {exc}", file=sys.stderr)
         return 1
+    except KeyboardInterrupt:
+        print(f"{parser.prog}: interrupted; every run keeps its last finished epoch, and the same command "
+              "continues from there", file=sys.stderr)
+        return 130
     print(out["markdown"])
     print(f"wrote {args.out}")
     return 0
