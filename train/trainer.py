@@ -160,7 +160,9 @@ class Trainer:
                              "resolved": jsonable(train_set.options)}
         self.sampler = TripletSampler(train_set.subjects, seed=config.seed)
         self.data = torch.as_tensor(train_set.vertices, device=self.device)
-        self._sizes = mesh_size(self.data) if config.scale_augmentation == "size" else None
+        # In slices: the whole set at once would take two more copies of it (paper-sized data on a GPU).
+        self._sizes = (torch.cat([mesh_size(x) for x in self.data.split(1024)])
+                       if config.scale_augmentation == "size" else None)
         self.loss_module = ConsistencyLoss(self.model)
         if self.world > 1:
             ids = [self.device.index] if self.device.type == "cuda" else None

@@ -175,7 +175,7 @@ def table1(args, train_set, val_set, info, schedule, model_config, device, log) 
         log(f"supervised: skipped, {train_set.name} has no generator")
     configs = {v: TrainConfig(**schedule, variant=v, seed=args.seed, val_pairs=args.val_pairs, preset=args.preset)
                for v in variants}
-    jobs = args.jobs
+    jobs = min(args.jobs, len(variants))
     if jobs > 1:
         log(f"== training {', '.join(variants)}: {jobs} at a time")
         # The dearest first (ARAP, then the generator's ground truth), so that no process is left
