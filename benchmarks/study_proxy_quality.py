@@ -1,0 +1,60 @@
+"""How close is the self-consistency proxy to the truth, before and after ARAP?
+
+    python benchmarks/study_proxy_quality.py CHECKPOINT [CHECKPOINT ...] [--pairs 64] [--split test]
+
+For pairs (x2, x3) of meshes of different subjects of the checkpoint's data, the proxy is
+``decode(f_beta(x3), f_theta(x2))`` (without ``T``), the truth is the generator's mesh of x3's shape in
+x2's pose, and ARAP refines the proxy with x3 as the rest mesh and random per-sample anchors (1, 5 and
+10 % of the vertices, one and five iterations). Prints the mean per-vertex distance to the truth in mm,
+both meshes centred: what the self-consistency loss's proxy is worth, and what ARAP adds to it.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+import numpy as np
+import torch
+
+
+def main() -> None:
+    from warpshape import load_model
+    from warpshape.arap import arap
+    from warpshape.checkpoint import data_options, read_checkpoint
+    from warpshape.datasets import load
+
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("checkpoints", nargs="+")
+    p.add_argument("--pairs", type=int, default=64)
+    p.add_argument("--split", default="test")
+    p.add_argument("--threads", type=int, default=1)
+    args = p.parse_args()
+    torch.set_num_threads(args.threads)
+    for path in args.checkpoints:
+        info = read_checkpoint(path)["dataset"]
+        ds = load(info["name"], split=args.split, quiet=True, **data_options(info))
+        model = load_model(path).eval()
+        rng = np.random.default_rng(0)
+        i2, i3 = rng.integers(len(ds), size=(2, args.pairs))
+        keep = ds.subjects[i2] != ds.subjects[i3]
+        i2, i3 = i2[keep], i3[keep]
+        x2, x3 = torch.as_tensor(ds.vertices[i2]), torch.as_tensor(ds.vertices[i3])
+        truth = torch.as_tensor(ds.generate(ds.shape_params[i3], ds.pose_params[i2]), dtype=torch.float32)
+
+        def mm(a: torch.Tensor) -> float:
+            a, b = a - a.mean(1, keepdim=True), truth - truth.mean(1, keepdim=True)
+            return float((a - b).norm(dim=-1).mean() * 1000)
+
+        with torch.no_grad():
+            proxy = model.decode(model.encode_shape(x3), model.encode_pose(x2))
+        print(f"{path}: {len(i2)} pairs of the {args.split} split; proxy {mm(proxy):.1f} mm from the truth")
+        v = ds.num_vertices
+        for share in (0.01, 0.05, 0.10):
+            anchors = torch.rand((len(i2), v), generator=torch.Generator().manual_seed(1)).argsort(1)[:, :round(share * v)]
+            one = mm(arap(x3, proxy, ds.faces, anchors, iterations=1))
+            five = mm(arap(x3, proxy, ds.faces, anchors, iterations=5))
+            print(f"  anchors {share:4.0%}: after one ARAP iteration {one:.1f} mm, after five {five:.1f} mm")
+
+
+if __name__ == "__main__":
+    main()
