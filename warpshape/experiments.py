@@ -121,16 +121,18 @@ def train_in_parallel(jobs: list[dict], workers: int) -> None:
 
     workers = max(1, min(workers, len(jobs)))
     threads = max(1, torch.get_num_threads() // workers)
-    # spawn, not fork: this process has torch's and the launch helper's threads running.
+    # spawn, not fork: this process has torch's and the launch helper's threads running. Daemonic, so
+    # that no run outlives this process, however it ends.
     ctx = mp.get_context("spawn")
-    pending, running, errors = list(jobs), {}, []
+    pending, running, errors, started = list(jobs), {}, [], []
     try:
         while pending or running:
             while pending and len(running) < workers:
                 job = pending.pop(0)
                 recv, send = ctx.Pipe(duplex=False)
                 proc = ctx.Process(target=_job_main, args=({**job, "threads": threads}, send),
-                                   name=f"warpshape-{job['tag']}")
+                                   name=f"warpshape-{job['tag']}", daemon=True)
+                started.append(proc)
                 proc.start()
                 send.close()
                 running[recv] = (proc, job["tag"])
@@ -141,19 +143,22 @@ def train_in_parallel(jobs: list[dict], workers: int) -> None:
                 except EOFError:
                     exc = None
                 proc.join()
+                if isinstance(exc, KeyboardInterrupt):
+                    raise exc  # Ctrl-C reached this run before this process: stop, start nothing more
                 if exc is None and proc.exitcode != 0:
                     exc = JobFailed(f"the process training {tag} ended with exit code {proc.exitcode}")
                 if exc is not None:
                     errors.append(exc)
     except BaseException as exc:
+        alive = [proc for proc in started if proc.pid is not None and proc.is_alive()]
         if isinstance(exc, KeyboardInterrupt):
             # Ctrl-C reached the workers too: let them release their locks before they are made to stop.
             end = time.monotonic() + 10
-            for proc, _ in running.values():
+            for proc in alive:
                 proc.join(max(0.0, end - time.monotonic()))
-        for proc, _ in running.values():
+        for proc in alive:
             proc.terminate()
-        for proc, _ in running.values():
+        for proc in alive:
             proc.join()
         raise
     if errors:
