@@ -110,9 +110,9 @@ def test_table1_jobs_finishes_the_others_when_one_fails(tmp_path, capsys):
     assert not (out / "no-arap" / "checkpoint.pt").exists()
 
 
-def test_table1_jobs_stops_every_process_on_ctrl_c(tmp_path):
-    """Ctrl-C (SIGINT to the terminal's process group) ends the command and all its training processes
-    within seconds, and leaves no lock behind."""
+def _interrupt_table1_jobs(tmp_path, stop) -> tuple[int, str]:
+    """Start ``table1 --jobs 2`` in a session of its own, call ``stop(pid)`` once a run trains, and wait
+    until no process of the session is left; returns the exit code and the output."""
     import os
     import signal
     import subprocess
@@ -122,13 +122,14 @@ def test_table1_jobs_stops_every_process_on_ctrl_c(tmp_path):
     args = [a for a in TINY if a not in ("--epochs", "1")]
     cmd = [sys.executable, "-m", "warpshape.experiments", "table1", "--dataset", "smal", *args,
            "--epochs", "200", "--jobs", "2", "--out", str(tmp_path / "x")]
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True)
+    # A shell starts background jobs with SIGINT ignored, and Python keeps it so; a terminal does not.
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     try:
-        deadline = time.monotonic() + 300
-        for line in proc.stdout:  # wait until both workers are training
-            if line.startswith("[") and " epoch " in line or time.monotonic() > deadline:
+        for line in proc.stdout:  # until a run is training
+            if line.startswith("[") and " epoch " in line:
                 break
-        os.killpg(proc.pid, signal.SIGINT)
+        stop(proc.pid)
         out, _ = proc.communicate(timeout=30)
         deadline = time.monotonic() + 15  # an exited child can stay a zombie for a moment
         while time.monotonic() < deadline:
@@ -142,5 +143,33 @@ def test_table1_jobs_stops_every_process_on_ctrl_c(tmp_path):
     finally:
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGKILL)
-    assert proc.returncode == 130 and "interrupted" in out
+    return proc.returncode, out
+
+
+def test_table1_jobs_stops_every_process_on_ctrl_c(tmp_path):
+    """Ctrl-C (SIGINT to the terminal's process group) ends the command and all its training processes
+    within seconds, with one line, and leaves no lock behind."""
+    import os
+    import signal
+
+    code, out = _interrupt_table1_jobs(tmp_path, lambda pid: os.killpg(pid, signal.SIGINT))
+    assert code == 130 and "interrupted" in out
     assert not list((tmp_path / "x").glob("*/train.lock"))
+
+
+def test_table1_jobs_stops_every_process_on_kill(tmp_path):
+    """``kill`` (SIGTERM) of the command alone stops its training processes too."""
+    import os
+    import signal
+
+    code, _ = _interrupt_table1_jobs(tmp_path, lambda pid: os.kill(pid, signal.SIGTERM))
+    assert code == 128 + signal.SIGTERM
+
+
+def test_table1_jobs_runs_end_when_the_command_is_killed_outright(tmp_path):
+    """SIGKILL leaves the command no chance to clean up: its runs notice within a second and end."""
+    import os
+    import signal
+
+    code, _ = _interrupt_table1_jobs(tmp_path, lambda pid: os.kill(pid, signal.SIGKILL))
+    assert code == -signal.SIGKILL

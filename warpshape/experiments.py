@@ -19,6 +19,8 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
+import signal
 import sys
 import time
 from pathlib import Path
@@ -89,8 +91,18 @@ class JobFailed(RuntimeError):
     """A run of :func:`train_in_parallel` died or failed with an error that could not be sent back."""
 
 
+def _watch_parent(parent: int) -> None:
+    """End this process if the one that started it is gone (killed with no chance to stop its runs)."""
+    while os.getppid() == parent:
+        time.sleep(1.0)
+    os._exit(1)  # the checkpoint on disk is whole (written atomically); the lock dies with the process
+
+
 def _job_main(job: dict, conn) -> None:
     """A process of :func:`train_in_parallel`: one job, then its error (or ``None``) sent back."""
+    import threading
+
+    threading.Thread(target=_watch_parent, args=(job["parent"],), daemon=True).start()
     try:
         _train_job(job)
         conn.send(None)
@@ -103,6 +115,20 @@ def _job_main(job: dict, conn) -> None:
         conn.close()
 
 
+def _stop_on_sigterm():
+    """While the runs train, SIGTERM (``kill``) raises here, so the clean-up stops them as well; returns the
+    handler to restore (``None`` off the main thread, where Python cannot set one)."""
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        return None
+
+    def stop(signum, frame):
+        raise SystemExit(128 + signum)
+
+    return signal.signal(signal.SIGTERM, stop)
+
+
 def train_in_parallel(jobs: list[dict], workers: int) -> None:
     """Train (or finish) several runs at once, each in its own process with its share of torch's threads.
 
@@ -111,8 +137,9 @@ def train_in_parallel(jobs: list[dict], workers: int) -> None:
     other. Each job is a dict of :func:`train_or_resume`'s arguments, with ``dataset`` and ``options``
     (reloaded in the worker, from the dataset cache) in place of the data sets, and ``tag`` for its log
     lines. Jobs start in the order given, at most ``workers`` at a time. Every job runs to its end even
-    when another fails; then the first failure is raised. An interrupt (Ctrl-C) or any error here stops
-    every process at once: their checkpoints are written atomically and their locks die with them.
+    when another fails; then the first failure is raised. An interrupt (Ctrl-C), SIGTERM or any error
+    here stops every process at once, and a run whose parent was killed outright stops within a second:
+    checkpoints are written atomically and the locks die with their processes.
     """
     import multiprocessing as mp
     from multiprocessing.connection import wait
@@ -125,12 +152,13 @@ def train_in_parallel(jobs: list[dict], workers: int) -> None:
     # that no run outlives this process, however it ends.
     ctx = mp.get_context("spawn")
     pending, running, errors, started = list(jobs), {}, [], []
+    previous = _stop_on_sigterm()
     try:
         while pending or running:
             while pending and len(running) < workers:
                 job = pending.pop(0)
                 recv, send = ctx.Pipe(duplex=False)
-                proc = ctx.Process(target=_job_main, args=({**job, "threads": threads}, send),
+                proc = ctx.Process(target=_job_main, args=({**job, "threads": threads, "parent": os.getpid()}, send),
                                    name=f"warpshape-{job['tag']}", daemon=True)
                 started.append(proc)
                 proc.start()
@@ -161,6 +189,9 @@ def train_in_parallel(jobs: list[dict], workers: int) -> None:
         for proc in alive:
             proc.join()
         raise
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
     if errors:
         raise errors[0]
 
