@@ -20,8 +20,7 @@ import torch
 def main() -> None:
     from warpshape import load_model
     from warpshape.arap import arap
-    from warpshape.checkpoint import data_options, read_checkpoint
-    from warpshape.datasets import load
+    from warpshape.checkpoint import load_data, read_checkpoint
 
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("checkpoints", nargs="+")
@@ -31,8 +30,7 @@ def main() -> None:
     args = p.parse_args()
     torch.set_num_threads(args.threads)
     for path in args.checkpoints:
-        info = read_checkpoint(path)["dataset"]
-        ds = load(info["name"], split=args.split, quiet=True, **data_options(info))
+        ds = load_data(read_checkpoint(path)["dataset"], args.split, path, quiet=True)
         model = load_model(path).eval()
         rng = np.random.default_rng(0)
         i2, i3 = rng.integers(len(ds), size=(2, args.pairs))

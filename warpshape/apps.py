@@ -160,16 +160,12 @@ def _check_outputs(files, inputs, folder=None) -> None:
 
 def _checkpoint_dataset(args, split: str):
     """The dataset named on the command line, else the one the checkpoint was trained on."""
-    from .checkpoint import check_data, data_options, read_checkpoint
+    from .checkpoint import load_data, read_checkpoint
     from .datasets import load
 
     if getattr(args, "dataset", None):
         return load(args.dataset, split=split, quiet=True)
-    ckpt = read_checkpoint(args.checkpoint)
-    info = ckpt["dataset"]
-    dataset = load(info["name"], split=split, quiet=True, **data_options(info))
-    check_data(info, dataset, args.checkpoint)
-    return dataset
+    return load_data(read_checkpoint(args.checkpoint)["dataset"], split, args.checkpoint, quiet=True)
 
 
 def _png(path: Path, draw) -> None:

@@ -79,3 +79,21 @@ def check_data(info: dict, dataset, path) -> None:
     if diff:
         parts = "; ".join(f"{k} {want.get(k)!r} there, {have.get(k)!r} here" for k in diff)
         raise ValueError(f"{path}: was trained on other {info.get('name')} data ({parts})")
+
+
+def load_data(info: dict, split: str, path, **reading):
+    """The data a checkpoint was trained on, split ``split``: loaded with :func:`data_options` and refused
+    by :func:`check_data` if it is not that data.
+
+    Args:
+        info: the checkpoint's ``"dataset"`` entry; path: the checkpoint (for messages).
+        reading: options that only change how the data is read (``quiet``, ``cache``).
+
+    Returns:
+        A :class:`~warpshape.datasets.MeshDataset`.
+    """
+    from .datasets import load
+
+    dataset = load(info["name"], split=split, **reading, **data_options(info))
+    check_data(info, dataset, path)
+    return dataset

@@ -114,8 +114,7 @@ def _mesh_files(args) -> Path:
 
 def _checkpoint_grid(args) -> Path:
     """The pose-transfer grid of a checkpoint on the split ``--split`` of the dataset it was trained on."""
-    from ..checkpoint import check_data, data_options, read_checkpoint
-    from ..datasets import load
+    from ..checkpoint import load_data, read_checkpoint
     from ..model import load_model
 
     path = Path(args.checkpoint)
@@ -125,8 +124,7 @@ def _checkpoint_grid(args) -> Path:
     name = info["name"]
     view = _view_from(args, name if str(name).lower() in VIEWS else "smal")
     model = load_model(path)
-    ds = load(name, split=args.split, **data_options(info))
-    check_data(info, ds, path)
+    ds = load_data(info, args.split, path)
     if ds.num_vertices != model.num_vertices:
         raise ValueError(f"{path}: the model has {model.num_vertices} vertices, the dataset {ds.num_vertices}")
     n = args.grid
@@ -136,7 +134,7 @@ def _checkpoint_grid(args) -> Path:
     rows = [(ds, i) for i in first]
     if len(rows) < n and args.split != "all":
         other_split = "train" if args.split == "test" else "test"
-        other = load(name, split=other_split, **data_options(info))
+        other = load_data(info, other_split, path)
         extra = grid_indices(other, n - len(rows))[0]
         rows += [(other, i) for i in extra]
         print(f"warpshape-render: the {args.split} split has {len(rows) - len(extra)} subject(s); "
