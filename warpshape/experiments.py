@@ -341,7 +341,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="pairs for the per-epoch validation (default 64)")
     p.add_argument("--jobs", type=int_at_least(1), default=1,
                    help="table1: train this many variants at once, each in its own process with its share of "
-                        "the CPU threads (default 1; on a 2-core CPU 2 finishes the table about twice as fast)")
+                        "the CPU threads (default 1; on a 2-core CPU, 2 took the long preset's table from about 110 "
+                        "to 64 minutes)")
     p.add_argument("--variant", choices=VARIANTS, default="full",
                    help="extrapolation: the variant to train per fold (default full)")
     return p
