@@ -155,3 +155,25 @@ def test_per_call_matrices_are_not_kept_as_static_views():
     for _ in range(20):
         sparse_matmul(x, a).sum().backward()  # a_t omitted: a new transpose every call
     assert len(W._STATIC) == before
+
+
+@pytest.mark.parametrize("given, expected", [(None, "GOMP_SPINCOUNT = '0'"), ("ACTIVE", "OMP_WAIT_POLICY = 'ACTIVE'")])
+def test_importing_warpshape_first_makes_torchs_openmp_threads_passive(given, expected):
+    """Spinning OpenMP threads hold the cores the threaded Warp launches need (warpshape/__init__.py):
+    imported before torch, warpshape makes them passive (they spin 0 times, where GNU OpenMP's default
+    is 300,000), unless the user chose a policy. Read back from the OpenMP runtime (``OMP_DISPLAY_ENV``)."""
+    import os
+    import subprocess
+    import sys
+
+    env = {k: v for k, v in os.environ.items() if k not in ("OMP_WAIT_POLICY", "GOMP_SPINCOUNT")}
+    if given is not None:
+        env["OMP_WAIT_POLICY"] = given
+    env["OMP_DISPLAY_ENV"] = "VERBOSE"
+    code = "import warpshape, torch; torch.ones(4).sum()"
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    shown = out.stderr + out.stdout
+    if "GOMP_SPINCOUNT" not in shown:
+        pytest.skip("this torch build does not use GNU OpenMP, or it does not display its settings")
+    assert expected in shown

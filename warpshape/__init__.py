@@ -4,6 +4,16 @@ An implementation of Zhou, Bhatnagar and Pons-Moll, "Unsupervised Shape and Pose
 3D Meshes" (ECCV 2020), with its hot loops (spiral gather, ARAP local/global steps) as NVIDIA Warp kernels.
 """
 
+import os as _os
+
+# Before torch is imported: GNU OpenMP (torch's CPU thread pool) reads this once, when torch loads it.
+# By default its idle threads spin for a while after every parallel op, holding the cores that
+# warpshape's Warp launches run on (kernels/launch.py); the two then take turns instead of running
+# side by side. Passive threads sleep at once. Measured on the 2-core development machine: a training
+# step at the default data 160 -> 120 ms, the pure-torch path unchanged (benchmarks/RESULTS.md). A
+# value set by the user is kept; importing torch before warpshape leaves torch's default in place.
+_os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
 __version__ = "0.1.0"
 
 
