@@ -39,6 +39,17 @@ def test_table1_then_table2_reuse_runs(tmp_path, capsys, monkeypatch):
     assert "ground-truth parameters as codes" in t2 and "chance" in t2
     refs = json.loads((out / "table2.json").read_text())["references"]
     assert refs["ground_truth"]["by_theta"]["E_theta"] < refs["chance"]["by_theta"]["E_theta"]
+    # Without --epochs the preset's schedule is asked for: a run of another length does not stand for it
+    # (nor is it extended with a restarted cosine); it is refused in one line, and left as it is.
+    from warpshape.train.trainer import PRESETS
+
+    no_epochs = [a for k, a in enumerate(TINY) if "--epochs" not in TINY[max(k - 1, 0) : k + 1]]
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as e:
+        main(["table2", "--dataset", "smal", *no_epochs])
+    assert e.value.code == 2
+    assert f"epochs: 1 there, {PRESETS['quick']['epochs']} here" in capsys.readouterr().err
+    assert (out / "full" / "checkpoint.pt").stat().st_mtime_ns == stamp
 
 
 def test_extrapolation_on_a_coma_layout_folder(tmp_path):

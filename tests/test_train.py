@@ -280,6 +280,10 @@ def test_cli_trains_and_resumes(tmp_path):
     lines = (tmp_path / "metrics.jsonl").read_text().splitlines()
     assert [json.loads(x)["epoch"] for x in lines] == [1, 2]
     assert "epoch 1 " not in r.stdout and "epoch 2" in r.stdout
+    # Without --epochs, --resume finishes the run as it was started, not to the preset's epochs.
+    r = _cli(*args, "--resume")
+    assert r.returncode == 0, r.stderr
+    assert "nothing to train" in r.stdout and "already holds 2 epochs" in r.stdout
     # The end of training draws the validation pose-transfer grid and the curves.
     import matplotlib.image
 
@@ -334,6 +338,15 @@ def test_resume_refuses_another_preset_and_other_data(data, tmp_path):
     with pytest.raises(ValueError, match="preset"):
         make_trainer(data, tmp_path, epochs=4, preset="long").resume()
     make_trainer(data, tmp_path, epochs=4, preset="quick").resume()  # more epochs of the same preset: fine
+    # A plain --resume finishes the run as it started; a preset's schedule must match the run's exactly.
+    finish = make_trainer(data, tmp_path, epochs=4, preset="quick")
+    finish.resume(epochs="saved")
+    assert finish.config.epochs == 2 and finish.epoch == 1
+    with pytest.raises(ValueError, match="epochs: 2 there, 4 here"):
+        make_trainer(data, tmp_path, epochs=4, preset="quick").resume(epochs="exact")
+    make_trainer(data, tmp_path, epochs=2, preset="quick").resume(epochs="exact")
+    with pytest.raises(ValueError, match="'given', 'saved' or 'exact'"):
+        make_trainer(data, tmp_path, epochs=2, preset="quick").resume(epochs="more")
     # The same command line (here: no options) on other data, as after a default changed, is refused.
     def run(train, out):
         torch.manual_seed(0)

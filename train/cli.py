@@ -154,7 +154,8 @@ def _run(args, parser) -> int:
                 trainer = Trainer(model, train_set, val_set, config, out, device=device, dataset_info=info,
                                   quiet=args.quiet)
                 if args.resume:
-                    trainer.resume()
+                    # Without --epochs a run is finished as it was started, whatever its preset says now.
+                    trainer.resume(epochs="given" if args.epochs is not None else "saved")
             except ValueError as exc:
                 parser.error(str(exc))
             return _fit(trainer, parser, rank, world)

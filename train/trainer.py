@@ -35,14 +35,15 @@ SCALE_AUGMENTATIONS = ("batch", "size")
 # dataset (3,456 training meshes, 432 steps an epoch) on a 2-core CPU in under fifteen minutes, at
 # batch 8 (batch 16 learned less per mesh seen and was level in the same minutes; lr 5e-4, 2e-3 and
 # 3e-3 did worse than 1e-3).
-# "long": the quick preset's model and recipe over four times the steps, under an hour.
+# 11 epochs take ~10 minutes here (0.12 s a step), which leaves room for this shared machine's slower
+# hours. "long": the quick preset's model and recipe over 48 epochs, ~45 minutes here.
 # docs/learning_curves.md has the measurements behind every quick-preset choice.
 # Both CPU presets give T's scale per mesh, to the size of a random training mesh ("size"): the
 # quadrupeds span 10x in size and the release's +-30 % per batch let the pose code carry it; hiding it
 # took 6.6 mm off the pose-transfer error at equal steps (two seeds), for 3.9 mm of reconstruction.
 PRESETS = {
-    "quick": dict(epochs=8, batch_size=8, lr=1e-3, eta_min=1e-5, restart_epochs=None, scale_augmentation="size"),
-    "long": dict(epochs=32, batch_size=8, lr=1e-3, eta_min=1e-5, restart_epochs=None, scale_augmentation="size"),
+    "quick": dict(epochs=11, batch_size=8, lr=1e-3, eta_min=1e-5, restart_epochs=None, scale_augmentation="size"),
+    "long": dict(epochs=48, batch_size=8, lr=1e-3, eta_min=1e-5, restart_epochs=None, scale_augmentation="size"),
     "paper": dict(epochs=200, batch_size=64, lr=1e-3, eta_min=1e-5, restart_epochs=50),
 }
 # ModelConfig fields a preset sets. "quick" and "long", measured on the default 2,500-vertex quadruped:
@@ -397,8 +398,17 @@ class Trainer:
             return "no checkpoint was written"
         return f"the checkpoint of epoch {self.saved_epoch} is kept ({self.out_dir / 'checkpoint.pt'})"
 
-    def resume(self, path=None) -> None:
-        """Continue from ``checkpoint.pt`` in ``out_dir`` (or ``path``)."""
+    def resume(self, path=None, epochs: str = "given") -> None:
+        """Continue from ``checkpoint.pt`` in ``out_dir`` (or ``path``).
+
+        ``epochs`` says what ``config.epochs`` means against the checkpoint's own: ``"given"``, train to
+        ``config.epochs`` (more extend the run, whose cosine keeps its period); ``"saved"``, train to the
+        checkpoint's epochs (``config.epochs`` is set to them: a plain ``--resume`` finishes the run as it
+        was started, even if its preset trains longer now); ``"exact"``, the two must be equal (a run of
+        a preset's schedule: a run made when the preset had other epochs is another schedule).
+        """
+        if epochs not in ("given", "saved", "exact"):
+            raise ValueError(f"epochs must be 'given', 'saved' or 'exact', got {epochs!r}")
         path = Path(path) if path else self.out_dir / "checkpoint.pt"
         ckpt = read_checkpoint(path)
         if _data_identity(ckpt["dataset"]) != _data_identity(self.dataset_info):
@@ -408,10 +418,14 @@ class Trainer:
         # A setting added after the checkpoint was written counts as its default (what the run used).
         saved = jsonable({**_defaults(TrainConfig), **ckpt["train_config"]})
         now = jsonable(dataclasses.asdict(self.config))
-        # More epochs extend a run (its cosine restarts with the same period). A checkpoint written
-        # before the preset was recorded says nothing about it; the other settings still decide.
-        ignored = {"epochs"} | ({"preset"} if "preset" not in ckpt["train_config"] else set())
+        # More epochs extend a run (its cosine restarts with the same period), unless they must match.
+        # A checkpoint written before the preset was recorded says nothing about it; the rest decides.
+        ignored = {"epochs"} if epochs != "exact" else set()
+        if "preset" not in ckpt["train_config"]:
+            ignored.add("preset")
         diff = [k for k in _differing(saved, now) if k not in ignored]
+        if "epochs" in diff:
+            diff[diff.index("epochs")] = f"epochs: {saved['epochs']} there, {now['epochs']} here"
         if diff:
             raise ValueError(f"{path}: settings differ from the checkpoint's ({', '.join(diff)}); "
                              "resume with the same settings (a run of an older warpshape whose preset had "
@@ -435,6 +449,8 @@ class Trainer:
             torch.set_rng_state(ckpt["rng"]["torch"])
         except (KeyError, RuntimeError, TypeError, ValueError) as exc:
             raise ValueError(f"{path}: unusable optimiser or RNG state ({type(exc).__name__}: {exc})") from None
+        if epochs == "saved":
+            self.config.epochs = int(ckpt["train_config"]["epochs"])
         self.epoch = int(ckpt["epoch"])
         self.saved_epoch = self.epoch
         self.history = list(ckpt["history"])

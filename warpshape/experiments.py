@@ -43,8 +43,11 @@ PAPER_TABLE3_MM = {"ours": 1.28, "Jiang et al.": 1.64, "FLAME": 2.00}
 
 
 def train_or_resume(train_set, val_set, out_dir: Path, config, model_config, dataset_info: dict, device,
-                    log=print, quiet: bool = True):
+                    log=print, quiet: bool = True, epochs: str = "exact"):
     """Train one run in ``out_dir``, continuing from its checkpoint if there is one; return the model.
+
+    ``epochs``: how ``config.epochs`` must relate to the checkpoint's (:meth:`Trainer.resume`): ``"exact"``
+    (the default: a run of the preset's schedule) or ``"given"`` (``--epochs`` given: more extend it).
 
     The folder is locked meanwhile. Without a checkpoint, what an earlier start left there (metrics,
     pictures) is removed first, so a fresh run never appends to another run's metrics.
@@ -61,7 +64,7 @@ def train_or_resume(train_set, val_set, out_dir: Path, config, model_config, dat
                           quiet=quiet)
         if (out_dir / "checkpoint.pt").is_file():
             try:
-                trainer.resume()
+                trainer.resume(epochs=epochs)
             except ValueError as exc:
                 raise ValueError(f"{exc}; or pass another --out") from None
             if trainer.epoch >= config.epochs:
@@ -84,7 +87,7 @@ def _train_job(job: dict) -> None:
     val_set = load(job["dataset"], split="test", quiet=True, **job["options"])
     tag = f"[{job['tag']}] "
     train_or_resume(train_set, val_set, job["out"], job["config"], job["model_config"], job["info"], job["device"],
-                    log=lambda line: print(tag + line, flush=True))
+                    log=lambda line: print(tag + line, flush=True), epochs=job.get("epochs", "exact"))
 
 
 class JobFailed(RuntimeError):
@@ -218,13 +221,14 @@ def table1(args, train_set, val_set, info, schedule, model_config, device, log) 
         # with a long run after the others have finished.
         order = sorted(variants, key=("full", "supervised", "no-arap", "no-self-consistency").index)
         train_in_parallel([dict(tag=v, dataset=str(args.dataset), options=args.data_options, out=args.out / v,
-                                config=configs[v], model_config=model_config, info=info, device=device)
+                                config=configs[v], model_config=model_config, info=info, device=device,
+                                epochs=args.epochs_rule)
                            for v in order], jobs)
     results = {}
     for variant in variants:
         log(f"== {variant}")
         model = train_or_resume(train_set, val_set, args.out / variant, configs[variant], model_config, info,
-                                device, log)
+                                device, log, epochs=args.epochs_rule)
         report = evaluate(model, val_set, num_pairs=args.pairs, seed=args.seed, device=device)
         results[variant] = report
         _write(args.out / variant / "eval.json", json.dumps(report, indent=2))
@@ -251,7 +255,8 @@ def table2(args, train_set, val_set, info, schedule, model_config, device, log) 
 
     config = TrainConfig(**schedule, variant="full", seed=args.seed, val_pairs=args.val_pairs, preset=args.preset)
     # The full model of table1 is the same run: share its folder so neither trains twice.
-    model = train_or_resume(train_set, val_set, args.out / "full", config, model_config, info, device, log)
+    model = train_or_resume(train_set, val_set, args.out / "full", config, model_config, info, device, log,
+                            epochs=args.epochs_rule)
     report = evaluate(model, val_set, num_pairs=args.pairs, seed=args.seed, device=device)
     if "retrieval" not in report:
         raise ValueError(f"{train_set.name}: no retrieval errors for table2: {report['skipped']['retrieval']}")
@@ -303,7 +308,8 @@ def extrapolation(args, all_set, info, schedule, model_config, device, log) -> d
         config = TrainConfig(**schedule, variant=args.variant, seed=args.seed, val_pairs=0, preset=args.preset)
         fold_info = {**info, "fold": name}
         folder = f"fold_{int(c):02d}" + ("" if args.variant == "full" else f"_{args.variant}")
-        model = train_or_resume(train_set, None, args.out / folder, config, model_config, fold_info, device, log)
+        model = train_or_resume(train_set, None, args.out / folder, config, model_config, fold_info, device, log,
+                                epochs=args.epochs_rule)
         err = reconstruction_errors(model, test_set.vertices, device=device)
         results[name] = {"mean_mm": float(err.mean()), "median_mm": float(np.median(err)), "meshes": int(held.sum())}
     mean = float(np.mean([r["mean_mm"] for r in results.values()]))
@@ -370,6 +376,8 @@ def main(argv=None) -> int:
         parser.error(str(exc))
     info = {"name": str(args.dataset), "options": {k: v for k, v in options.items() if k != "cache"}}
     args.data_options = options
+    # A run made when the preset had other epochs is another schedule; an explicit --epochs extends runs.
+    args.epochs_rule = "given" if args.epochs is not None else "exact"
     try:
         if args.experiment == "extrapolation":
             all_set = load(args.dataset, split="all", quiet=True, **options)
