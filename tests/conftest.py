@@ -7,6 +7,8 @@ import os
 import numpy as np
 import pytest
 
+import warpshape  # noqa: F401  (before torch, as every warpshape command: see warpshape/__init__.py)
+
 
 def pytest_configure(config):
     # Tests never write into the user's cache; a session-wide folder keeps rebuilds cheap within a run.

@@ -177,3 +177,26 @@ def test_importing_warpshape_first_makes_torchs_openmp_threads_passive(given, ex
     if "GOMP_SPINCOUNT" not in shown:
         pytest.skip("this torch build does not use GNU OpenMP, or it does not display its settings")
     assert expected in shown
+
+
+@pytest.mark.parametrize("first", ["torch", "warpshape"])
+def test_the_trainer_says_when_torch_came_first_and_its_threads_spin(first):
+    import os
+    import subprocess
+    import sys
+
+    env = {k: v for k, v in os.environ.items() if k not in ("OMP_WAIT_POLICY", "GOMP_SPINCOUNT")}
+    other = "warpshape" if first == "torch" else "torch"
+    code = (f"import warnings, {first}, {other}, torch\n"
+            "torch.set_num_threads(2)\n"
+            "from warpshape.train.trainer import _warn_if_torch_threads_spin\n"
+            "with warnings.catch_warnings(record=True) as w:\n"
+            "    warnings.simplefilter('always')\n"
+            "    _warn_if_torch_threads_spin(); _warn_if_torch_threads_spin()\n"
+            "print(len(w), *[str(x.message) for x in w])\n")
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    if first == "torch":
+        assert out.stdout.startswith("1 ") and "import warpshape first" in out.stdout  # once, not twice
+    else:
+        assert out.stdout.strip() == "0"

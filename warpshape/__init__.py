@@ -11,7 +11,12 @@ import os as _os
 # warpshape's Warp launches run on (kernels/launch.py); the two then take turns instead of running
 # side by side. Passive threads sleep at once. Measured on the 2-core development machine: a training
 # step at the default data 160 -> 120 ms, the pure-torch path unchanged (benchmarks/RESULTS.md). A
-# value set by the user is kept; importing torch before warpshape leaves torch's default in place.
+# value set by the user is kept; importing torch before warpshape leaves torch's default in place
+# (and the trainer warns about it once).
+import sys as _sys
+
+# True where torch came first and nobody chose a policy: its threads spin (the trainer says so, once).
+_TORCH_THREADS_SPIN = "torch" in _sys.modules and not {"OMP_WAIT_POLICY", "GOMP_SPINCOUNT"} & set(_os.environ)
 _os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 __version__ = "0.1.0"
