@@ -53,19 +53,34 @@ def test_table1_then_table2_reuse_runs(tmp_path, capsys, monkeypatch):
 
 
 def test_extrapolation_on_a_coma_layout_folder(tmp_path):
+    """Leave-one-expression-out on a COMA-style folder; with ``--jobs 2`` the folds train side by side,
+    each process taking its fold of the data, to the same models bit for bit (one thread everywhere)."""
+    import torch
+
     # A COMA-style folder root/<subject>/<expression>/*.ply with two expression classes.
     ds = load("smal", split="all", quiet=True, num_shapes=4, num_poses=4, vertices=500)
     root = tmp_path / "coma"
     for i, (v, s) in enumerate(zip(ds.vertices, ds.subjects)):
         expression = "open" if i % 4 < 2 else "closed"
         save_mesh(root / f"s{s}" / expression / f"{i:03d}.ply", v, ds.faces)
-    out = tmp_path / "x"
-    assert main(["extrapolation", "--dataset", str(root), "--epochs", "1", "--batch-size", "4", "--out", str(out)]) == 0
+    out, both = tmp_path / "x", tmp_path / "both"
+    args = ["extrapolation", "--dataset", str(root), "--epochs", "1", "--batch-size", "4"]
+    saved = torch.get_num_threads()
+    torch.set_num_threads(1)  # so --jobs 2 gives each process 1 // 2 -> 1 thread, like this process
+    try:
+        assert main([*args, "--out", str(out)]) == 0
+        assert main([*args, "--out", str(both), "--jobs", "2"]) == 0
+    finally:
+        torch.set_num_threads(saved)
     report = json.loads((out / "extrapolation.json").read_text())
     assert set(report["folds"]) == {"open", "closed"}
     assert all(f["meshes"] == 8 and f["mean_mm"] > 0 for f in report["folds"].values())
     assert np.isclose(report["average_mm"], np.mean([f["mean_mm"] for f in report["folds"].values()]))
     assert "| **average** |" in (out / "extrapolation.md").read_text()
+    for fold in ("fold_00", "fold_01"):
+        one, two = _checkpoint_tensors(out / fold / "checkpoint.pt"), _checkpoint_tensors(both / fold / "checkpoint.pt")
+        assert one.keys() == two.keys() and all(torch.equal(one[k], two[k]) for k in one), fold
+    assert json.loads((both / "extrapolation.json").read_text())["folds"] == report["folds"]
 
 
 def test_bad_arguments(tmp_path):

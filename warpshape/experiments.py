@@ -83,8 +83,12 @@ def _train_job(job: dict) -> None:
     from .datasets import load
 
     torch.set_num_threads(job["threads"])
-    train_set = load(job["dataset"], split="train", quiet=True, **job["options"])
-    val_set = load(job["dataset"], split="test", quiet=True, **job["options"])
+    if "hold_out" in job:  # an extrapolation fold: every mesh but those of one expression class
+        all_set = load(job["dataset"], split="all", quiet=True, **job["options"])
+        train_set, val_set = _fold(all_set, job["hold_out"])[0], None
+    else:
+        train_set = load(job["dataset"], split="train", quiet=True, **job["options"])
+        val_set = load(job["dataset"], split="test", quiet=True, **job["options"])
     tag = f"[{job['tag']}] "
     train_or_resume(train_set, val_set, job["out"], job["config"], job["model_config"], job["info"], job["device"],
                     log=lambda line: print(tag + line, flush=True), epochs=job.get("epochs", "exact"))
@@ -289,6 +293,13 @@ def table2(args, train_set, val_set, info, schedule, model_config, device, log) 
     return {"markdown": text, "retrieval": r, "references": refs}
 
 
+def _fold(all_set, held_out: int):
+    """``(train, test)`` subsets of ``all_set``: all meshes but those of expression class ``held_out``, and those."""
+    held = all_set.expressions == held_out
+    return (all_set.subset(np.flatnonzero(~held), split="train"),
+            all_set.subset(np.flatnonzero(held), split="test"))
+
+
 def extrapolation(args, all_set, info, schedule, model_config, device, log) -> dict:
     from .evaluation import reconstruction_errors
     from .train.trainer import TrainConfig
@@ -296,22 +307,28 @@ def extrapolation(args, all_set, info, schedule, model_config, device, log) -> d
     if all_set.expressions is None:
         raise ValueError(f"{all_set.name}: no expression classes; the extrapolation protocol needs a dataset "
                          "with them (faces, or a COMA-layout folder)")
-    classes = np.unique(all_set.expressions)
+    classes = [int(c) for c in np.unique(all_set.expressions)]
     names = list(all_set.expression_names) or [str(c) for c in classes]
+    name = {c: names[c] if c < len(names) else str(c) for c in classes}
+    config = TrainConfig(**schedule, variant=args.variant, seed=args.seed, val_pairs=0, preset=args.preset)
+    folder = {c: f"fold_{c:02d}" + ("" if args.variant == "full" else f"_{args.variant}") for c in classes}
+    fold_info = {c: {**info, "fold": name[c]} for c in classes}
+    jobs = min(args.jobs, len(classes))
+    if jobs > 1:
+        log(f"== training {len(classes)} folds: {jobs} at a time")
+        train_in_parallel([dict(tag=folder[c], dataset=str(args.dataset), options=args.data_options, hold_out=c,
+                                out=args.out / folder[c], config=config, model_config=model_config,
+                                info=fold_info[c], device=device, epochs=args.epochs_rule)
+                           for c in classes], jobs)
     results = {}
-    for c in classes:
-        name = names[int(c)] if int(c) < len(names) else str(c)
-        log(f"== fold {int(c) + 1}/{len(classes)}: {name} held out")
-        held = all_set.expressions == c
-        train_set = all_set.subset(np.flatnonzero(~held), split="train")
-        test_set = all_set.subset(np.flatnonzero(held), split="test")
-        config = TrainConfig(**schedule, variant=args.variant, seed=args.seed, val_pairs=0, preset=args.preset)
-        fold_info = {**info, "fold": name}
-        folder = f"fold_{int(c):02d}" + ("" if args.variant == "full" else f"_{args.variant}")
-        model = train_or_resume(train_set, None, args.out / folder, config, model_config, fold_info, device, log,
-                                epochs=args.epochs_rule)
+    for k, c in enumerate(classes):
+        log(f"== fold {k + 1}/{len(classes)}: {name[c]} held out")
+        train_set, test_set = _fold(all_set, c)
+        model = train_or_resume(train_set, None, args.out / folder[c], config, model_config, fold_info[c], device,
+                                log, epochs=args.epochs_rule)
         err = reconstruction_errors(model, test_set.vertices, device=device)
-        results[name] = {"mean_mm": float(err.mean()), "median_mm": float(np.median(err)), "meshes": int(held.sum())}
+        results[name[c]] = {"mean_mm": float(err.mean()), "median_mm": float(np.median(err)),
+                            "meshes": len(test_set)}
     mean = float(np.mean([r["mean_mm"] for r in results.values()]))
     rows = ["| held-out expression | reconstruction (mm), mean | median | meshes |", "|---|---:|---:|---:|"]
     rows += [f"| {k} | {r['mean_mm']:.2f} | {r['median_mm']:.2f} | {r['meshes']} |" for k, r in results.items()]
@@ -346,9 +363,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--val-pairs", type=int_at_least(0), default=64,
                    help="pairs for the per-epoch validation (default 64)")
     p.add_argument("--jobs", type=int_at_least(1), default=1,
-                   help="table1: train this many variants at once, each in its own process with its share of "
-                        "the CPU threads (default 1; on a 2-core CPU, 2 took the long preset's table from about 110 "
-                        "to 64 minutes)")
+                   help="table1 and extrapolation: train this many variants (folds) at once, each in its own "
+                        "process with its share of the CPU threads (default 1; on a 2-core CPU, 2 took the long "
+                        "preset's table from about 110 to 64 minutes)")
     p.add_argument("--variant", choices=VARIANTS, default="full",
                    help="extrapolation: the variant to train per fold (default full)")
     return p
