@@ -15,6 +15,11 @@ cuts the Laplacian products (the cost of an iteration on every device), not just
   ``P`` (``V / 4`` coarse unknowns, Galerkin operator ``P_f^T A_ff P_f`` per anchor set), additive, or
   multiplicative with one damped-Jacobi smoothing before and after. The exact coarse solve is not
   counted: this is the best such a method could do.
+* ``smoothed aggregation, k rings``: a coarse space from the topology alone (what ``ARAPSolver`` has):
+  aggregates of k-ring neighbourhoods, the piecewise-constant prolongation smoothed by one damped
+  Jacobi step, and a coarse operator that needs no Galerkin product per anchor set: ``P^T (L + D_a) P``
+  with the anchors as springs of their vertex's degree (``D_a``), a fixed ``P^T L P`` plus a low-rank
+  update per sample. Its coarse solve is dense, so it costs ``N_c^2`` per coordinate per iteration.
 """
 
 from __future__ import annotations
@@ -54,6 +59,27 @@ def pcg(a, rhs, x0, precondition, tol=1e-6, max_iter=1000) -> int:
     return max_iter
 
 
+def aggregates(adj: sp.csr_matrix, rings: int) -> tuple[np.ndarray, int]:
+    """``(V,)`` aggregate of every vertex and their number: greedy disjoint k-ring neighbourhoods, then
+    each leftover vertex joins a neighbour's aggregate."""
+    V = adj.shape[0]
+    reach = sp.identity(V, format="csr")
+    for _ in range(rings):
+        reach = (reach + reach @ adj).tocsr()
+    agg, n = -np.ones(V, dtype=np.int64), 0
+    for i in range(V):
+        ring = reach.indices[reach.indptr[i] : reach.indptr[i + 1]]
+        if agg[i] < 0 and np.all(agg[ring] < 0):
+            agg[ring] = n
+            n += 1
+    while np.any(agg < 0):
+        for i in np.flatnonzero(agg < 0):
+            nb = adj.indices[adj.indptr[i] : adj.indptr[i + 1]]
+            if np.any(agg[nb] >= 0):
+                agg[i] = agg[nb[agg[nb] >= 0][0]]
+    return agg, n
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--vertices", type=int, default=6890)
@@ -67,6 +93,11 @@ def main() -> None:
     deg = np.asarray(adj.sum(1)).ravel()
     lap = (sp.diags(deg) - adj).tocsr()
     prolong = build_hierarchy(v, f, (4,))[1].up.tocsr()  # (V, V/4) barycentric up-sampling
+    smoothed = {}
+    for rings in (1, 2, 3):
+        agg, n = aggregates(adj.tocsr(), rings)
+        p0 = sp.csr_matrix((np.ones(V), (np.arange(V), agg)), shape=(V, n))
+        smoothed[rings] = ((sp.identity(V) - (2 / 3) * sp.diags(1 / deg) @ lap) @ p0).tocsr()
     rhs_all = reference_rhs(x, reference_rotations(x, y, src, dst, scatter), src, dst, scatter)
     print(f"V = {V}, one mesh, 3 coordinates, tol 1e-6, warm start at the guess")
     print(f"{'anchors':>8s} {'preconditioner':36s} {'iterations':>10s} {'products':>9s}")
@@ -110,6 +141,12 @@ def main() -> None:
             t = sla.spsolve_triangular(lower, r, lower=True)
             return sla.spsolve_triangular(upper, diag @ t, lower=False)
 
+        def aggregation(rings):
+            p = smoothed[rings]
+            chol = np.linalg.cholesky((p.T @ (lap + sp.diags(deg * fixed)) @ p).toarray())
+            p_free = p[free].tocsr()
+            return lambda r: jacobi(r) + p_free @ np.linalg.solve(chol.T, np.linalg.solve(chol, p_free.T @ r))
+
         for name, m, products in (
             ("jacobi (warpshape)", jacobi, 1),
             ("chebyshev 3", lambda r: chebyshev(r, 3), 3),
@@ -117,6 +154,8 @@ def main() -> None:
             ("symmetric gauss-seidel", sgs, 3),
             ("two-level additive (exact coarse)", lambda r: jacobi(r) + correction(r), 1),
             ("two-level V(1,1) (exact coarse)", multiplicative, 3),
+            *((f"smoothed aggregation, {k} ring{'s' * (k > 1)} (N_c {smoothed[k].shape[1]})", aggregation(k), 1)
+              for k in (1, 2, 3)),
         ):
             k = pcg(a, rhs, y[free], m)
             print(f"{frac:8.0%} {name:36s} {k:10d} {k * products:9d}", flush=True)
