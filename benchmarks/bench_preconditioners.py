@@ -1,6 +1,6 @@
 """Preconditioners for the ARAP global step, counted in CG iterations and in Laplacian products (run by hand).
 
-    python benchmarks/bench_preconditioners.py [--vertices 6890] [--anchors 0.01 0.05 0.10]
+    python benchmarks/bench_preconditioners.py [--vertices 6890 | --mesh smal] [--anchors 0.01 0.05 0.10]
 
 The system is the one ``ARAPSolver`` solves: the uniform Laplacian restricted to the free vertices of
 one mesh with random anchors, the right-hand side of one ARAP step on a bent, twisted guess, the CG warm
@@ -27,6 +27,7 @@ from __future__ import annotations
 import argparse
 
 import numpy as np
+import scipy.linalg as la
 import scipy.sparse as sp
 import scipy.sparse.linalg as sla
 import warpshape  # noqa: F401  (before torch: it sets torch's OpenMP wait policy, warpshape/__init__.py)
@@ -83,9 +84,18 @@ def aggregates(adj: sp.csr_matrix, rings: int) -> tuple[np.ndarray, int]:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--vertices", type=int, default=6890)
+    ap.add_argument("--mesh", choices=("sphere", "smal"), default="sphere",
+                    help="sphere: closed_mesh(--vertices); smal: the default smal data's quadruped template "
+                         "(2,500 vertices), its first training mesh as the rest pose")
     ap.add_argument("--anchors", type=float, nargs="+", default=[0.01, 0.05, 0.10])
     args = ap.parse_args()
-    v, f = closed_mesh(args.vertices)
+    if args.mesh == "smal":
+        from warpshape.datasets import load
+
+        data = load("smal", split="train", quiet=True)
+        v, f = data.vertices[0].astype(np.float64), data.faces
+    else:
+        v, f = closed_mesh(args.vertices)
     V = len(v)
     rest, guess = deformed_batch(v, 1, dtype=torch.float64)
     x, y = rest[0].numpy(), guess[0].numpy()
@@ -99,8 +109,8 @@ def main() -> None:
         p0 = sp.csr_matrix((np.ones(V), (np.arange(V), agg)), shape=(V, n))
         smoothed[rings] = ((sp.identity(V) - (2 / 3) * sp.diags(1 / deg) @ lap) @ p0).tocsr()
     rhs_all = reference_rhs(x, reference_rotations(x, y, src, dst, scatter), src, dst, scatter)
-    print(f"V = {V}, one mesh, 3 coordinates, tol 1e-6, warm start at the guess")
-    print(f"{'anchors':>8s} {'preconditioner':36s} {'iterations':>10s} {'products':>9s}")
+    print(f"V = {V} ({args.mesh}), one mesh, 3 coordinates, tol 1e-6, warm start at the guess")
+    print(f"{'anchors':>8s} {'preconditioner':44s} {'iterations':>10s} {'products':>9s}")
     for frac in args.anchors:
         fixed = np.zeros(V, bool)
         fixed[random_anchors(1, V, frac)[0].numpy()] = True
@@ -143,9 +153,9 @@ def main() -> None:
 
         def aggregation(rings):
             p = smoothed[rings]
-            chol = np.linalg.cholesky((p.T @ (lap + sp.diags(deg * fixed)) @ p).toarray())
+            chol = la.cho_factor((p.T @ (lap + sp.diags(deg * fixed)) @ p).toarray())
             p_free = p[free].tocsr()
-            return lambda r: jacobi(r) + p_free @ np.linalg.solve(chol.T, np.linalg.solve(chol, p_free.T @ r))
+            return lambda r: jacobi(r) + p_free @ la.cho_solve(chol, p_free.T @ r)
 
         for name, m, products in (
             ("jacobi (warpshape)", jacobi, 1),
@@ -158,7 +168,7 @@ def main() -> None:
               for k in (1, 2, 3)),
         ):
             k = pcg(a, rhs, y[free], m)
-            print(f"{frac:8.0%} {name:36s} {k:10d} {k * products:9d}", flush=True)
+            print(f"{frac:8.0%} {name:44s} {k:10d} {k * products:9d}", flush=True)
 
 
 if __name__ == "__main__":

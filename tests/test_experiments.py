@@ -13,6 +13,7 @@ from warpshape.mesh import save_mesh
 
 TINY = ["--num-shapes", "6", "--num-poses", "4", "--vertices", "500", "--test-fraction", "0.34",
         "--epochs", "1", "--batch-size", "8", "--pairs", "8", "--val-pairs", "4"]
+NO_EPOCHS = [a for k, a in enumerate(TINY) if "--epochs" not in TINY[max(k - 1, 0) : k + 1]]  # the preset's
 
 
 def test_table1_then_table2_reuse_runs(tmp_path, capsys, monkeypatch):
@@ -43,16 +44,15 @@ def test_table1_then_table2_reuse_runs(tmp_path, capsys, monkeypatch):
     # (nor is it extended with a restarted cosine); it is refused in one line, and left as it is.
     from warpshape.train.trainer import PRESETS
 
-    no_epochs = [a for k, a in enumerate(TINY) if "--epochs" not in TINY[max(k - 1, 0) : k + 1]]
     capsys.readouterr()
     with pytest.raises(SystemExit) as e:
-        main(["table2", "--dataset", "smal", *no_epochs])
+        main(["table2", "--dataset", "smal", *NO_EPOCHS])
     assert e.value.code == 2
     assert f"epochs: 1 there, {PRESETS['quick']['epochs']} here" in capsys.readouterr().err
     assert (out / "full" / "checkpoint.pt").stat().st_mtime_ns == stamp
 
 
-def test_extrapolation_on_a_coma_layout_folder(tmp_path):
+def test_extrapolation_on_a_coma_layout_folder(tmp_path, capsys):
     """Leave-one-expression-out on a COMA-style folder; with ``--jobs 2`` the folds train side by side,
     each process taking its fold of the data, to the same models bit for bit (one thread everywhere)."""
     import torch
@@ -69,7 +69,9 @@ def test_extrapolation_on_a_coma_layout_folder(tmp_path):
     torch.set_num_threads(1)  # so --jobs 2 gives each process 1 // 2 -> 1 thread, like this process
     try:
         assert main([*args, "--out", str(out)]) == 0
+        capsys.readouterr()
         assert main([*args, "--out", str(both), "--jobs", "2"]) == 0
+        assert "== training 2 folds: 2 at a time" in capsys.readouterr().out
     finally:
         torch.set_num_threads(saved)
     report = json.loads((out / "extrapolation.json").read_text())
@@ -122,6 +124,15 @@ def test_table1_jobs_trains_variants_side_by_side_with_the_same_result(tmp_path,
         a = _checkpoint_tensors(tmp_path / "one" / variant / "checkpoint.pt")
         b = _checkpoint_tensors(tmp_path / "two" / variant / "checkpoint.pt")
         assert all(torch.equal(a[k], b[k]) for k in a), variant
+    # The preset's schedule on runs of another length: refused before any process starts, in one line.
+    stamps = {v: (tmp_path / "two" / v / "checkpoint.pt").stat().st_mtime_ns for v in one}
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as e:
+        main(["table1", "--dataset", "smal", *NO_EPOCHS, "--jobs", "2", "--out", str(tmp_path / "two")])
+    assert e.value.code == 2
+    err = capsys.readouterr().err
+    assert "epochs: 1 there" in err and "--epochs 1 takes that run as it is" in err and len(err.splitlines()) == 1
+    assert stamps == {v: (tmp_path / "two" / v / "checkpoint.pt").stat().st_mtime_ns for v in one}
 
 
 def test_table1_jobs_finishes_the_others_when_one_fails(tmp_path, capsys):

@@ -166,7 +166,7 @@ def test_importing_warpshape_first_makes_torchs_openmp_threads_passive(given, ex
     import subprocess
     import sys
 
-    env = {k: v for k, v in os.environ.items() if k not in ("OMP_WAIT_POLICY", "GOMP_SPINCOUNT")}
+    env = {k: v for k, v in os.environ.items() if k not in ("OMP_WAIT_POLICY", "GOMP_SPINCOUNT", "KMP_BLOCKTIME")}
     if given is not None:
         env["OMP_WAIT_POLICY"] = given
     env["OMP_DISPLAY_ENV"] = "VERBOSE"
@@ -181,11 +181,13 @@ def test_importing_warpshape_first_makes_torchs_openmp_threads_passive(given, ex
 
 @pytest.mark.parametrize("first", ["torch", "warpshape"])
 def test_the_trainer_says_when_torch_came_first_and_its_threads_spin(first):
+    """Imported after torch, warpshape cannot make torch's threads passive: the trainer's check says so
+    once per process; imported first, it says nothing."""
     import os
     import subprocess
     import sys
 
-    env = {k: v for k, v in os.environ.items() if k not in ("OMP_WAIT_POLICY", "GOMP_SPINCOUNT")}
+    env = {k: v for k, v in os.environ.items() if k not in ("OMP_WAIT_POLICY", "GOMP_SPINCOUNT", "KMP_BLOCKTIME")}
     other = "warpshape" if first == "torch" else "torch"
     code = (f"import warnings, {first}, {other}, torch\n"
             "torch.set_num_threads(2)\n"

@@ -345,6 +345,8 @@ def test_resume_refuses_another_preset_and_other_data(data, tmp_path):
     with pytest.raises(ValueError, match="epochs: 2 there, 4 here"):
         make_trainer(data, tmp_path, epochs=4, preset="quick").resume(epochs="exact")
     make_trainer(data, tmp_path, epochs=2, preset="quick").resume(epochs="exact")
+    with pytest.raises(ValueError, match="epochs: 2 there, 1 here; fewer would end it"):
+        make_trainer(data, tmp_path, epochs=1, preset="quick").resume()
     with pytest.raises(ValueError, match="'given', 'saved' or 'exact'"):
         make_trainer(data, tmp_path, epochs=2, preset="quick").resume(epochs="more")
     # The same command line (here: no options) on other data, as after a default changed, is refused.

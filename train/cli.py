@@ -33,11 +33,11 @@ def build_parser() -> argparse.ArgumentParser:
     t = p.add_argument_group("training")
     t.add_argument("--preset", choices=sorted(PRESETS), default="quick",
                    help="training schedule. quick (default): a useful model in under 15 min on a 2-core CPU; "
-                        "long: the same over four times the steps (under an hour); "
+                        "long: the same over 48 epochs instead of 11 (under an hour); "
                         "paper: the release's (200 epochs, batch 64), with smal's paper-sized data unless "
                         "--data-preset says otherwise")
     t.add_argument("--out", default=None, help=f"output folder (default {DEFAULT_OUT}/<dataset>)")
-    t.add_argument("--epochs", type=int_at_least(1), default=None, help="epochs (default: the preset's)")
+    t.add_argument("--epochs", type=int_at_least(1), default=None, help="epochs (default: the preset's; with --resume, the run's own)")
     t.add_argument("--batch-size", type=int_at_least(1), default=None,
                    help="global batch size (default: the preset's)")
     t.add_argument("--lr", type=positive_float, default=None, help="AdamW learning rate (default 1e-3)")
@@ -45,7 +45,8 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--seed", type=int, default=0, help="seed of triplets, augmentation, anchors, weights")
     run = t.add_mutually_exclusive_group()
     run.add_argument("--resume", action="store_true",
-                     help="continue the run in OUT from its checkpoint (same settings; a larger --epochs trains on)")
+                     help="continue the run in OUT from its checkpoint to the epochs it was started with (same "
+                          "settings; a larger --epochs trains on)")
     run.add_argument("--overwrite", action="store_true",
                      help="replace the run in OUT: its checkpoint, metrics, pictures and TensorBoard logs are "
                           "removed first (without this or --resume, a folder holding a run is refused)")
@@ -154,7 +155,8 @@ def _run(args, parser) -> int:
                 trainer = Trainer(model, train_set, val_set, config, out, device=device, dataset_info=info,
                                   quiet=args.quiet)
                 if args.resume:
-                    # Without --epochs a run is finished as it was started, whatever its preset says now.
+                    # Without --epochs a run ends as it was started: a preset that trains longer now
+                    # would extend it with a restarted cosine, which no fresh run of the preset has.
                     trainer.resume(epochs="given" if args.epochs is not None else "saved")
             except ValueError as exc:
                 parser.error(str(exc))
@@ -207,7 +209,7 @@ def _fit(trainer: Trainer, parser, rank: int, world: int) -> int:
     out, config, ds = trainer.out_dir, trainer.config, trainer.train_set
     if trainer.epoch >= config.epochs:
         done = f"{trainer.epoch} epoch{'s' if trainer.epoch != 1 else ''}"
-        say(f"warpshape-train: nothing to train: {out} already holds {done} and --epochs is {config.epochs}; "
+        say(f"warpshape-train: nothing to train: {out} already holds {done}, all the run asks for; "
             "pass a larger --epochs to train on")
         return 0
     say(f"warpshape-train: {ds.description}; {len(ds)} training meshes of {ds.num_vertices} vertices, "

@@ -401,7 +401,7 @@ class Trainer:
             return "no checkpoint was written"
         return f"the checkpoint of epoch {self.saved_epoch} is kept ({self.out_dir / 'checkpoint.pt'})"
 
-    def resume(self, path=None, epochs: str = "given") -> None:
+    def resume(self, path=None, epochs: str = "given", new_run: str = "another --out or --overwrite") -> None:
         """Continue from ``checkpoint.pt`` in ``out_dir`` (or ``path``).
 
         ``epochs`` says what ``config.epochs`` means against the checkpoint's own: ``"given"``, train to
@@ -409,31 +409,15 @@ class Trainer:
         checkpoint's epochs (``config.epochs`` is set to them: a plain ``--resume`` finishes the run as it
         was started, even if its preset trains longer now); ``"exact"``, the two must be equal (a run of
         a preset's schedule: a run made when the preset had other epochs is another schedule).
+        ``new_run`` ends a refusal: how the caller's user trains a new run instead.
         """
-        if epochs not in ("given", "saved", "exact"):
-            raise ValueError(f"epochs must be 'given', 'saved' or 'exact', got {epochs!r}")
         path = Path(path) if path else self.out_dir / "checkpoint.pt"
         ckpt = read_checkpoint(path)
         if _data_identity(ckpt["dataset"]) != _data_identity(self.dataset_info):
             raise ValueError(f"{path}: was trained on {_data_identity(ckpt['dataset'])}, not on "
                              f"{_data_identity(self.dataset_info)}")
         check_data(ckpt["dataset"], self.train_set, path)
-        # A setting added after the checkpoint was written counts as its default (what the run used).
-        saved = jsonable({**_defaults(TrainConfig), **ckpt["train_config"]})
-        now = jsonable(dataclasses.asdict(self.config))
-        # More epochs extend a run (its cosine restarts with the same period), unless they must match.
-        # A checkpoint written before the preset was recorded says nothing about it; the rest decides.
-        ignored = {"epochs"} if epochs != "exact" else set()
-        if "preset" not in ckpt["train_config"]:
-            ignored.add("preset")
-        diff = [k for k in _differing(saved, now) if k not in ignored]
-        if "epochs" in diff:
-            diff[diff.index("epochs")] = f"epochs: {saved['epochs']} there, {now['epochs']} here"
-        if diff:
-            raise ValueError(f"{path}: settings differ from the checkpoint's ({', '.join(diff)}); "
-                             "resume with the same settings (a run of an older warpshape whose preset had "
-                             "other settings cannot be resumed with that preset: train a new one, with "
-                             "another --out or --overwrite)")
+        check_resumable(path, ckpt["train_config"], self.config, epochs, new_run)
         saved = jsonable({**_defaults(type(self.model.config)), **ckpt["model_export"]["config"]})
         now = jsonable(self.model.config.to_dict())
         # The rules that pick the levels are not compared; the levels they picked (factors, hops,
@@ -443,8 +427,8 @@ class Trainer:
         if diff:
             raise ValueError(f"{path}: the model differs from the checkpoint's ({'; '.join(diff)}); "
                              "resume with the same --preset, --shape-dim, --pose-dim and --kernels; a run of an "
-                             "older warpshape whose preset built another model cannot be resumed: train a new "
-                             "one (another --out, or --overwrite)")
+                             f"older warpshape whose preset built another model cannot be resumed: train a new "
+                             f"one ({new_run})")
         self.model.load_state_dict(ckpt["model"])  # validates every buffer (ValueError)
         try:
             self.optimizer.load_state_dict(ckpt["optimizer"])
@@ -464,6 +448,31 @@ class Trainer:
             if not metrics.is_file() or metrics.read_text() != text:
                 with atomic_write(metrics, "w") as fh:
                     fh.write(text)
+
+
+def check_resumable(path, saved_config: dict, config: TrainConfig, epochs: str = "given",
+                    new_run: str = "another --out or --overwrite") -> None:
+    """Raise ``ValueError`` (naming every setting) if a run whose checkpoint ``path`` holds
+    ``saved_config`` (its ``train_config``) cannot go on under ``config``; ``epochs`` and ``new_run`` as
+    in :meth:`Trainer.resume`. Nothing is read but the two configurations."""
+    if epochs not in ("given", "saved", "exact"):
+        raise ValueError(f"epochs must be 'given', 'saved' or 'exact', got {epochs!r}")
+    # A setting added after the checkpoint was written counts as its default (what the run used).
+    saved = jsonable({**_defaults(TrainConfig), **saved_config})
+    now = jsonable(dataclasses.asdict(config))
+    # A checkpoint written before the preset was recorded says nothing about it; the rest decides.
+    diff = [k for k in _differing(saved, now) if k != "epochs" and (k != "preset" or "preset" in saved_config)]
+    # More epochs extend a run (its cosine restarts with the same period); fewer would stop it before
+    # its cosine reaches the floor, and a later plain resume would take them for the run's length.
+    fewer = epochs == "given" and now["epochs"] < saved["epochs"]
+    if saved["epochs"] != now["epochs"] and (epochs == "exact" or fewer):
+        why = (f"; --epochs {saved['epochs']} takes that run as it is" if epochs == "exact"
+               else "; fewer would end it before its cosine schedule does")
+        diff.append(f"epochs: {saved['epochs']} there, {now['epochs']} here{why}")
+    if diff:
+        raise ValueError(f"{path}: settings differ from the checkpoint's ({', '.join(diff)}); "
+                         "resume with the same settings (a run of an older warpshape whose preset had "
+                         f"other settings cannot be resumed with that preset: train a new one, with {new_run})")
 
 
 def build_model(train_set, model_config=None, seed: int = 0):
@@ -568,4 +577,5 @@ def _tensorboard(out_dir: Path):
     return SummaryWriter(str(out_dir / "tensorboard"))
 
 
-__all__ = ["PRESETS", "PRESET_MODELS", "VARIANTS", "TrainConfig", "Trainer", "TrainingDiverged", "build_model", "read_checkpoint"]
+__all__ = ["PRESETS", "PRESET_MODELS", "VARIANTS", "TrainConfig", "Trainer", "TrainingDiverged", "build_model",
+           "check_resumable", "read_checkpoint"]

@@ -5,19 +5,19 @@ An implementation of Zhou, Bhatnagar and Pons-Moll, "Unsupervised Shape and Pose
 """
 
 import os as _os
-
-# Before torch is imported: GNU OpenMP (torch's CPU thread pool) reads this once, when torch loads it.
-# By default its idle threads spin for a while after every parallel op, holding the cores that
-# warpshape's Warp launches run on (kernels/launch.py); the two then take turns instead of running
-# side by side. Passive threads sleep at once. Measured on the 2-core development machine: a training
-# step at the default data 160 -> 120 ms, the pure-torch path unchanged (benchmarks/RESULTS.md). A
-# value set by the user is kept; importing torch before warpshape leaves torch's default in place
-# (and the trainer warns about it once).
 import sys as _sys
 
-# True where torch came first and nobody chose a policy: its threads spin (the trainer says so, once).
-_TORCH_THREADS_SPIN = "torch" in _sys.modules and not {"OMP_WAIT_POLICY", "GOMP_SPINCOUNT"} & set(_os.environ)
-_os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+# Before torch is imported: the OpenMP runtime of torch's CPU threads reads this once, when torch loads
+# it. By default GNU OpenMP's idle threads spin for a while after every parallel op, holding the cores
+# that warpshape's Warp launches run on (kernels/launch.py); the two then take turns instead of running
+# side by side. Passive threads sleep at once. Measured on the 2-core development machine: a training
+# step at the default data 160 -> 120 ms, the pure-torch path unchanged (benchmarks/RESULTS.md). A
+# policy the user chose (any of these variables) is kept. Imported after torch, warpshape comes too
+# late for this process (the trainer says so, once); processes it starts still get the setting.
+_USER_POLICY = {"OMP_WAIT_POLICY", "GOMP_SPINCOUNT", "KMP_BLOCKTIME"} & set(_os.environ)
+_TORCH_THREADS_SPIN = "torch" in _sys.modules and not _USER_POLICY
+if not _USER_POLICY:
+    _os.environ["OMP_WAIT_POLICY"] = "PASSIVE"
 
 __version__ = "0.1.0"
 

@@ -10,7 +10,9 @@
 All three write into one folder (default ``experiments/<dataset>``), each run in its own sub-folder
 (``full``, ``no-arap``, ..., ``fold_00``, ...), so ``table2`` evaluates the ``full`` run ``table1`` trained.
 Runs resume: a variant or fold whose checkpoint has all its epochs is evaluated, not trained again; one
-that stopped midway continues from its last epoch. A run folder is locked while it trains (a second
+that stopped midway continues from its last epoch. Without ``--epochs`` a run must have the preset's
+epochs (one made when the preset had others is another schedule, and is refused); with it, more epochs
+extend a run. A run folder is locked while it trains (a second
 ``warpshape-experiment`` on the same folder is refused), and a run with other data or settings than the
 checkpoint in its folder is refused rather than mixed with it: pass another ``--out``.
 """
@@ -42,6 +44,11 @@ PAPER_TABLE2 = {  # AMASS, (E_beta, E_theta) retrieving by beta / by theta
 PAPER_TABLE3_MM = {"ours": 1.28, "Jiang et al.": 1.64, "FLAME": 2.00}
 
 
+def _with_out_hint(exc: ValueError) -> str:
+    """A refusal to resume, with the way out this command has (it has no --overwrite)."""
+    return str(exc) if "another --out" in str(exc) else f"{exc}; or pass another --out"
+
+
 def train_or_resume(train_set, val_set, out_dir: Path, config, model_config, dataset_info: dict, device,
                     log=print, quiet: bool = True, epochs: str = "exact"):
     """Train one run in ``out_dir``, continuing from its checkpoint if there is one; return the model.
@@ -64,9 +71,9 @@ def train_or_resume(train_set, val_set, out_dir: Path, config, model_config, dat
                           quiet=quiet)
         if (out_dir / "checkpoint.pt").is_file():
             try:
-                trainer.resume(epochs=epochs)
+                trainer.resume(epochs=epochs, new_run="another --out")
             except ValueError as exc:
-                raise ValueError(f"{exc}; or pass another --out") from None
+                raise ValueError(_with_out_hint(exc)) from None
             if trainer.epoch >= config.epochs:
                 log(f"{out_dir}: already trained ({trainer.epoch} epochs), not trained again")
         else:
@@ -142,9 +149,11 @@ def train_in_parallel(jobs: list[dict], workers: int) -> None:
     On a CPU the model's small per-layer ops do not keep two cores busy from one process (measured in
     ``docs/learning_curves.md``), so independent runs side by side finish sooner than one after the
     other. Each job is a dict of :func:`train_or_resume`'s arguments, with ``dataset`` and ``options``
-    (reloaded in the worker, from the dataset cache) in place of the data sets, and ``tag`` for its log
-    lines. Jobs start in the order given, at most ``workers`` at a time. Every job runs to its end even
-    when another fails; then the first failure is raised. An interrupt (Ctrl-C), SIGTERM or any error
+    (reloaded in the worker, from the dataset cache) in place of the data sets, ``hold_out`` for an
+    extrapolation fold (the expression class its run leaves out of ``split="all"``), and ``tag`` for its
+    log lines. A run folder whose checkpoint cannot go on under its job's settings is refused before
+    any process starts. Jobs start in the order given, at most ``workers`` at a time. Every job runs to
+    its end even when another fails; then the first failure is raised. An interrupt (Ctrl-C), SIGTERM or any error
     here stops every process at once, and a run whose parent was killed outright stops within a second:
     checkpoints are written atomically and the locks die with their processes.
     """
@@ -153,6 +162,17 @@ def train_in_parallel(jobs: list[dict], workers: int) -> None:
 
     import torch
 
+    from .train.trainer import check_resumable, read_checkpoint
+
+    # Here, not in the workers: a run refused there is found only after the others have trained.
+    for job in jobs:
+        path = Path(job["out"]) / "checkpoint.pt"
+        if path.is_file():
+            try:
+                check_resumable(path, read_checkpoint(path)["train_config"], job["config"], job.get("epochs", "exact"),
+                                "another --out")
+            except ValueError as exc:
+                raise ValueError(_with_out_hint(exc)) from None
     workers = max(1, min(workers, len(jobs)))
     threads = max(1, torch.get_num_threads() // workers)
     # spawn, not fork: this process has torch's and the launch helper's threads running. Daemonic, so
