@@ -384,8 +384,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="pairs for the per-epoch validation (default 64)")
     p.add_argument("--jobs", type=int_at_least(1), default=1,
                    help="table1 and extrapolation: train this many variants (folds) at once, each in its own "
-                        "process with its share of the CPU threads (default 1; on a 2-core CPU, 2 took the long "
-                        "preset's table from about 110 to 64 minutes)")
+                        "process with its share of the CPU threads (default 1; on a 2-core CPU two one-thread "
+                        "runs side by side do about 1.5x the work of one two-thread run)")
     p.add_argument("--variant", choices=VARIANTS, default="full",
                    help="extrapolation: the variant to train per fold (default full)")
     return p
