@@ -37,7 +37,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "paper: the release's (200 epochs, batch 64), with smal's paper-sized data unless "
                         "--data-preset says otherwise")
     t.add_argument("--out", default=None, help=f"output folder (default {DEFAULT_OUT}/<dataset>)")
-    t.add_argument("--epochs", type=int_at_least(1), default=None, help="epochs (default: the preset's; with --resume, the run's own)")
+    t.add_argument("--epochs", type=int_at_least(1), default=None,
+                   help="epochs (default: the preset's; with --resume, the run's own)")
     t.add_argument("--batch-size", type=int_at_least(1), default=None,
                    help="global batch size (default: the preset's)")
     t.add_argument("--lr", type=positive_float, default=None, help="AdamW learning rate (default 1e-3)")
