@@ -22,6 +22,7 @@ def main() -> None:
     from warpshape import load_model
     from warpshape.arap import arap
     from warpshape.checkpoint import load_data, read_checkpoint
+    from warpshape.synthetic import random_anchors
 
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("checkpoints", nargs="+")
@@ -49,7 +50,7 @@ def main() -> None:
         print(f"{path}: {len(i2)} pairs of the {args.split} split; proxy {mm(proxy):.1f} mm from the truth")
         v = ds.num_vertices
         for share in (0.01, 0.05, 0.10):
-            anchors = torch.rand((len(i2), v), generator=torch.Generator().manual_seed(1)).argsort(1)[:, :round(share * v)]
+            anchors = random_anchors(len(i2), v, share, seed=1)
             one = mm(arap(x3, proxy, ds.faces, anchors, iterations=1))
             five = mm(arap(x3, proxy, ds.faces, anchors, iterations=5))
             print(f"  anchors {share:4.0%}: after one ARAP iteration {one:.1f} mm, after five {five:.1f} mm")

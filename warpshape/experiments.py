@@ -12,9 +12,9 @@ All three write into one folder (default ``experiments/<dataset>``), each run in
 Runs resume: a variant or fold whose checkpoint has all its epochs is evaluated, not trained again; one
 that stopped midway continues from its last epoch. Without ``--epochs`` a run must have the preset's
 epochs (one made when the preset had others is another schedule, and is refused); with it, more epochs
-extend a run. A run folder is locked while it trains (a second
-``warpshape-experiment`` on the same folder is refused), and a run with other data or settings than the
-checkpoint in its folder is refused rather than mixed with it: pass another ``--out``.
+extend a run. A run folder is locked while it trains (a second ``warpshape-experiment`` on the same
+folder is refused), and a run with other data or settings than the checkpoint in its folder is refused
+rather than mixed with it: pass another ``--out``.
 """
 
 from __future__ import annotations
@@ -153,9 +153,9 @@ def train_in_parallel(jobs: list[dict], workers: int) -> None:
     extrapolation fold (the expression class its run leaves out of ``split="all"``), and ``tag`` for its
     log lines. A run folder whose checkpoint cannot go on under its job's settings is refused before
     any process starts. Jobs start in the order given, at most ``workers`` at a time. Every job runs to
-    its end even when another fails; then the first failure is raised. An interrupt (Ctrl-C), SIGTERM or any error
-    here stops every process at once, and a run whose parent was killed outright stops within a second:
-    checkpoints are written atomically and the locks die with their processes.
+    its end even when another fails; then the first failure is raised. An interrupt (Ctrl-C), SIGTERM
+    or any error here stops every process at once, and a run whose parent was killed outright stops
+    within a second: checkpoints are written atomically and the locks die with their processes.
     """
     import multiprocessing as mp
     from multiprocessing.connection import wait
@@ -328,7 +328,7 @@ def extrapolation(args, all_set, info, schedule, model_config, device, log) -> d
         raise ValueError(f"{all_set.name}: no expression classes; the extrapolation protocol needs a dataset "
                          "with them (faces, or a COMA-layout folder)")
     classes = [int(c) for c in np.unique(all_set.expressions)]
-    names = list(all_set.expression_names) or [str(c) for c in classes]
+    names = list(all_set.expression_names)  # indexed by class; a class without a name goes by its number
     name = {c: names[c] if c < len(names) else str(c) for c in classes}
     config = TrainConfig(**schedule, variant=args.variant, seed=args.seed, val_pairs=0, preset=args.preset)
     folder = {c: f"fold_{c:02d}" + ("" if args.variant == "full" else f"_{args.variant}") for c in classes}
