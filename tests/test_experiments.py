@@ -52,6 +52,25 @@ def test_table1_then_table2_reuse_runs(tmp_path, capsys, monkeypatch):
     assert (out / "full" / "checkpoint.pt").stat().st_mtime_ns == stamp
 
 
+def test_table1_variant_picks_the_variants_it_trains(tmp_path, capsys):
+    # Another seed of the two closest variants: only those are trained and tabulated.
+    out = tmp_path / "t1"
+    args = ["table1", "--dataset", "smal", *TINY, "--seed", "1", "--out", str(out)]
+    assert main([*args, "--variant", "no-arap", "--variant", "full", "--variant", "full"]) == 0
+    results = json.loads((out / "table1.json").read_text())["results"]
+    assert list(results) == ["full", "no-arap"]  # Table 1's order, each once
+    assert sorted(p.name for p in out.iterdir() if p.is_dir()) == ["full", "no-arap"]
+    table = (out / "table1.md").read_text()
+    assert "seed 1" in table and "| no-self-consistency |" not in table and "| supervised |" not in table
+    capsys.readouterr()
+    for bad, says in ((["table2", "--variant", "no-arap"], "--variant applies to table1 and extrapolation"),
+                      (["extrapolation", "--variant", "full", "--variant", "no-arap"], "give --variant once")):
+        with pytest.raises(SystemExit) as e:
+            main([*bad, "--dataset", "smal", *TINY, "--out", str(tmp_path / "bad")])
+        assert e.value.code == 2 and says in capsys.readouterr().err
+    assert not (tmp_path / "bad").exists()
+
+
 def test_extrapolation_on_a_coma_layout_folder(tmp_path, capsys):
     """Leave-one-expression-out on a COMA-style folder; with ``--jobs 2`` the folds train side by side,
     each process taking its fold of the data, to the same models bit for bit (one thread everywhere)."""

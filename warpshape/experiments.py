@@ -2,7 +2,8 @@
 
 - ``table1``: trains the four variants of Table 1 (full, no-arap, no-self-consistency, supervised) with
   one seed and schedule, evaluates pose transfer for each, and writes ``table1.md`` / ``table1.json``
-  beside the paper's AMASS numbers.
+  beside the paper's AMASS numbers; ``--variant`` (repeated) picks some of them, as for another seed of
+  the two closest.
 - ``table2``: retrieval by shape code and by pose code (with and without PCA) from the full model.
 - ``extrapolation``: COMA's leave-one-expression-class-out protocol (12 folds, 4 + 4 latent dimensions)
   on a dataset with expression classes (``faces``), reconstruction error on each held-out class.
@@ -230,11 +231,13 @@ def _write(path: Path, text: str) -> None:
 
 def table1(args, train_set, val_set, info, schedule, model_config, device, log) -> dict:
     from .evaluation import evaluate
-    from .train.trainer import TrainConfig
+    from .train.trainer import VARIANTS, TrainConfig
 
-    variants = [v for v in ("full", "no-arap", "no-self-consistency", "supervised")
-                if v != "supervised" or train_set.parametric]
-    if "supervised" not in variants:
+    asked = args.variant or VARIANTS
+    if args.variant and "supervised" in asked and not train_set.parametric:
+        raise ValueError(f"--variant supervised needs a generator's ground truth, and {train_set.name} has none")
+    variants = [v for v in VARIANTS if v in asked and (v != "supervised" or train_set.parametric)]
+    if "supervised" in asked and "supervised" not in variants:
         log(f"supervised: skipped, {train_set.name} has no generator")
     configs = {v: TrainConfig(**schedule, variant=v, seed=args.seed, val_pairs=args.val_pairs, preset=args.preset)
                for v in variants}
@@ -386,8 +389,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="table1 and extrapolation: train this many variants (folds) at once, each in its own "
                         "process with its share of the CPU threads (default 1; on a 2-core CPU two one-thread "
                         "runs side by side do about 1.5x the work of one two-thread run)")
-    p.add_argument("--variant", choices=VARIANTS, default="full",
-                   help="extrapolation: the variant to train per fold (default full)")
+    p.add_argument("--variant", choices=VARIANTS, action="append", default=None,
+                   help="table1: a variant to train and tabulate, repeat for several (default all four); "
+                        "extrapolation: the one variant to train per fold (default full)")
     return p
 
 
@@ -398,6 +402,14 @@ def main(argv=None) -> int:
 
     parser = build_parser()
     args = parser.parse_args(argv)
+    if args.variant and args.experiment == "table2":
+        parser.error("--variant applies to table1 and extrapolation; table2 always evaluates the full run")
+    if args.experiment == "extrapolation":
+        if args.variant and len(set(args.variant)) > 1:
+            parser.error("extrapolation trains one variant per fold; give --variant once")
+        args.variant = (args.variant or ["full"])[0]
+    elif args.variant:
+        args.variant = list(dict.fromkeys(args.variant))
     schedule = dict(PRESETS[args.preset])
     for key in ("epochs", "batch_size"):
         if getattr(args, key) is not None:
