@@ -1,6 +1,7 @@
 """A full training step, Warp kernels vs the pure-torch path: meshes per second, step split, peak memory.
 
     python benchmarks/bench_train_step.py [--batch 64] [--vertices 6890] [--steps 3] [--device cpu] [--threads N]
+    python benchmarks/bench_train_step.py --model quick --batch 8 --steps 40     # the default run's step
 
 Each configuration (``ModelConfig(kernels="warp")`` and ``ModelConfig(kernels="torch")``) runs in a fresh
 subprocess, so its peak resident memory (``getrusage(RUSAGE_SELF).ru_maxrss``) is its own: read once after
@@ -11,9 +12,13 @@ Inputs: the release's architecture (``ModelConfig()``: 4 levels, 16 + 112 codes)
 ``--vertices`` vertices (default 6,890, the SMPL template of the paper's AMASS model; the ``smal``
 dataset's default template has 2,500), and a synthetic training set of 4 subjects x ``ceil(B / 4)``
 poses (:func:`warpshape.synthetic.synthetic_dataset`); the step is the paper's full variant with one ARAP
-iteration (Warp ARAP in both configurations: only the network's kernels differ). One untimed step first
-(kernel compile / load), then ``--steps`` timed steps; figures are medians, split as
-:meth:`Trainer.step` splits them.
+iteration (Warp ARAP in both configurations: only the network's kernels differ).
+
+``--model quick`` times the step of ``warpshape-train --dataset smal`` instead: the quick preset's model
+(``PRESET_MODELS["quick"]``) and schedule on the default ``smal`` training set (2,500 vertices, made or
+read from the dataset cache), its first training batches of ``--batch`` triplets (``--vertices`` is
+ignored). Five untimed steps first (kernel compile / load, allocator warm-up), then ``--steps`` timed
+steps; figures are medians, split as :meth:`Trainer.step` splits them.
 """
 
 from __future__ import annotations
@@ -49,31 +54,52 @@ def child(args) -> None:
     if args.threads:
         torch.set_num_threads(args.threads)
     device = torch.device(args.device)
-    v, f = closed_mesh(args.vertices)
-    data = synthetic_dataset(v, f, 4, max(2, -(-args.batch // 4)))
-    torch.manual_seed(0)
-    model = ShapePoseAutoencoder(data.vertices.mean(0), data.faces, ModelConfig(kernels=args.kernels))
+    if args.model == "quick":
+        from warpshape.datasets import load
+        from warpshape.model import default_code_sizes
+        from warpshape.train.trainer import PRESET_MODELS, PRESETS, build_model
+
+        data = load("smal", split="train", quiet=True)
+        shape_dim, pose_dim = default_code_sizes(data)
+        config = ModelConfig(**PRESET_MODELS["quick"], shape_dim=shape_dim, pose_dim=pose_dim, kernels=args.kernels)
+        model = build_model(data, config, 0)
+        train_config = TrainConfig(**{**PRESETS["quick"], "batch_size": args.batch}, preset="quick")
+        warm = 5
+    else:
+        v, f = closed_mesh(args.vertices)
+        data = synthetic_dataset(v, f, 4, max(2, -(-args.batch // 4)))
+        torch.manual_seed(0)
+        model = ShapePoseAutoencoder(data.vertices.mean(0), data.faces, ModelConfig(kernels=args.kernels))
+        train_config = TrainConfig(epochs=1, batch_size=args.batch)
+        warm = 1
     with tempfile.TemporaryDirectory() as out:
-        trainer = Trainer(model, data, None, TrainConfig(epochs=1, batch_size=args.batch), out, device=device, quiet=True)
-        idx = trainer.sampler.triplets(0)[: args.batch]
+        trainer = Trainer(model, data, None, train_config, out, device=device, quiet=True)
+        if args.model == "quick":  # the epoch's own batches, as training draws them
+            batches = list(trainer._batches(1))
+            batches = [batches[k % len(batches)] for k in range(warm + args.steps)]
+        else:
+            batches = [trainer.sampler.triplets(0)[: args.batch]] * (warm + args.steps)
         gen = torch.Generator(device=device).manual_seed(0)
         rss_setup = _rss_mib()
         runs = []
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)
             t = time.perf_counter()
-            trainer.step(idx, gen, dict.fromkeys(KEYS, 0.0))
+            trainer.step(batches[0], gen, dict.fromkeys(KEYS, 0.0))
             first = time.perf_counter() - t
+            for idx in batches[1:warm]:
+                trainer.step(idx, gen, dict.fromkeys(KEYS, 0.0))
             if device.type == "cuda":
                 torch.cuda.reset_peak_memory_stats(device)
-            for _ in range(args.steps):
+            for idx in batches[warm:]:
                 timings = dict.fromkeys(KEYS, 0.0)
                 trainer.step(idx, gen, timings)
                 runs.append(timings)
     med = {k: float(np.median([r[k] for r in runs])) for k in KEYS}
     total = float(np.median([sum(r.values()) for r in runs]))
     result = {
-        "kernels": args.kernels, "batch": args.batch, "vertices": len(v), "device": str(device),
+        "kernels": args.kernels, "model": args.model, "batch": args.batch, "vertices": data.num_vertices,
+        "device": str(device),
         "first_step_s": first, "median_s": med, "total_s": total,
         "min_total_s": float(min(sum(r.values()) for r in runs)), "max_total_s": float(max(sum(r.values()) for r in runs)),
         "meshes_per_s": args.batch / total, "arap_share": med["arap"] / total,
@@ -88,7 +114,10 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--batch", type=int, default=64)
     p.add_argument("--vertices", type=int, default=6890)
-    p.add_argument("--steps", type=int, default=3, help="timed steps per configuration (after one untimed)")
+    p.add_argument("--steps", type=int, default=3, help="timed steps per configuration (after the untimed ones)")
+    p.add_argument("--model", choices=["release", "quick"], default="release",
+                   help="release: the release's architecture on a closed mesh of --vertices; quick: the quick "
+                        "preset's model on the default smal data (the step of warpshape-train --dataset smal)")
     p.add_argument("--device", default="cpu")
     p.add_argument("--kernels", nargs="+", default=["warp", "torch"], choices=["warp", "torch"])
     p.add_argument("--threads", type=int, default=0,
@@ -101,11 +130,12 @@ def main() -> None:
         child(args)
         return
     results = []
-    print(f"# load {' '.join(f'{x:.2f}' for x in os.getloadavg())}, B={args.batch}, V={args.vertices}, "
+    where = "the quick preset's model, smal data" if args.model == "quick" else f"release model, V={args.vertices}"
+    print(f"# load {' '.join(f'{x:.2f}' for x in os.getloadavg())}, B={args.batch}, {where}, "
           f"device {args.device}, torch threads {args.threads or 'default'}, {args.steps} timed steps per "
           "configuration", flush=True)
     for kernels in args.kernels:
-        cmd = [sys.executable, __file__, "--child", "--kernels", kernels, "--batch", str(args.batch),
+        cmd = [sys.executable, __file__, "--child", "--kernels", kernels, "--model", args.model, "--batch", str(args.batch),
                "--vertices", str(args.vertices), "--steps", str(args.steps), "--device", args.device,
                "--threads", str(args.threads)]
         proc = subprocess.run(cmd, capture_output=True, text=True)

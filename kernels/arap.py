@@ -36,9 +36,11 @@ def edge_covariance(
     xi = rest[b, i]
     yi = guess[b, i]
     s = wp.outer(xi - xi, yi - yi)  # a zero matrix of the arrays' own dtype
-    for k in range(indptr[i], indptr[i + 1]):
+    k = indptr[i]
+    while k < indptr[i + 1]:  # ``while``, not ``range`` (whose any-sign step costs on the CPU; kernels/sparse.py)
         j = indices[k]
         s += wp.outer(rest[b, j] - xi, guess[b, j] - yi)
+        k += 1
     return s
 
 
@@ -197,9 +199,11 @@ def assemble_rhs(
     xi = rest[b, i]
     ri = rotations[b, i]
     acc = xi - xi
-    for k in range(indptr[i], indptr[i + 1]):
+    k = indptr[i]
+    while k < indptr[i + 1]:  # ``while``, not ``range``: see edge_covariance
         j = indices[k]
         acc += (ri + rotations[b, j]) * (xi - rest[b, j])
+        k += 1
     rhs[b, i] = acc * xi.dtype(0.5)
 
 

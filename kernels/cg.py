@@ -125,7 +125,9 @@ def cg_initial_residual(
     acc_rz = zero
     acc_rr = zero
     acc_bb = zero
-    for i in range(t, x.shape[1], threads):
+    # ``while`` loops, not ``range`` (whose any-sign step costs on the CPU; kernels/sparse.py).
+    i = t
+    while i < x.shape[1]:
         # Zero everywhere, anchors included: iteration 0 reads beta * p and beta * q with beta = 0.
         p[b, i] = zero
         q[b, i] = zero
@@ -133,23 +135,26 @@ def cg_initial_residual(
         if d == inv_diag.dtype(0.0):
             r[b, i] = zero
             z[b, i] = zero
-            continue
-        xi = x[b, i]
-        f = rhs[b, i]
-        lap = zero
-        for k in range(indptr[i], indptr[i + 1]):
-            j = indices[k]
-            xj = x[b, j]
-            lap += xi - xj
-            if inv_diag[b, j] == inv_diag.dtype(0.0):
-                f += xj
-        ri = rhs[b, i] - lap
-        zi = ri * d
-        r[b, i] = ri
-        z[b, i] = zi
-        acc_rz += wp.cw_mul(ri, zi)
-        acc_rr += wp.cw_mul(ri, ri)
-        acc_bb += wp.cw_mul(f, f)
+        else:
+            xi = x[b, i]
+            f = rhs[b, i]
+            lap = zero
+            e = indptr[i]
+            while e < indptr[i + 1]:
+                j = indices[e]
+                xj = x[b, j]
+                lap += xi - xj
+                if inv_diag[b, j] == inv_diag.dtype(0.0):
+                    f += xj
+                e += 1
+            ri = rhs[b, i] - lap
+            zi = ri * d
+            r[b, i] = ri
+            z[b, i] = zi
+            acc_rz += wp.cw_mul(ri, zi)
+            acc_rr += wp.cw_mul(ri, ri)
+            acc_bb += wp.cw_mul(f, f)
+        i += threads
     wp.atomic_add(rz, 0, b, acc_rz)
     wp.atomic_add(rr, 0, b, acc_rr)
     wp.atomic_add(bb, b, acc_bb)
@@ -198,22 +203,26 @@ def cg_direction_matvec(
     if k > 0:
         beta = guarded_ratio(rz[k, b], rz[k - 1, b], active)
     acc = zero
-    for i in range(t, z.shape[1], threads):
-        d = inv_diag[b, i]
-        if d == inv_diag.dtype(0.0):
-            continue
-        zi = z[b, i]
-        # Dirichlet neighbours have z = 0, so the sum runs over free neighbours only.
-        nsum = zero
-        for e in range(ELL_WIDTH):
-            nsum += z[b, ell[e, i]]
-        for e in range(extra_indptr[i], extra_indptr[i + 1]):
-            nsum += z[b, extra_indices[e]]
-        pi = zi + wp.cw_mul(beta, p[b, i])
-        qi = zi * inv_diag.dtype(ell_diag[i]) - nsum + wp.cw_mul(beta, q[b, i])
-        p[b, i] = pi
-        q[b, i] = qi
-        acc += wp.cw_mul(pi, qi)
+    i = t
+    while i < z.shape[1]:  # ``while``, not ``range``: see cg_initial_residual
+        if inv_diag[b, i] != inv_diag.dtype(0.0):
+            zi = z[b, i]
+            # Dirichlet neighbours have z = 0, so the sum runs over free neighbours only.
+            nsum = zero
+            for e in range(ELL_WIDTH):
+                nsum += z[b, ell[e, i]]
+            # Not ``e`` again: a ``for`` variable reused as a ``while`` counter miscompiled in Warp
+            # (NVIDIA/warp#1534).
+            m = extra_indptr[i]
+            while m < extra_indptr[i + 1]:
+                nsum += z[b, extra_indices[m]]
+                m += 1
+            pi = zi + wp.cw_mul(beta, p[b, i])
+            qi = zi * inv_diag.dtype(ell_diag[i]) - nsum + wp.cw_mul(beta, q[b, i])
+            p[b, i] = pi
+            q[b, i] = qi
+            acc += wp.cw_mul(pi, qi)
+        i += threads
     wp.atomic_add(pq, k, b, acc)
 
 
@@ -244,17 +253,18 @@ def cg_update(
     alpha = guarded_ratio(rz[k, b], pq[k, b], active)
     acc_rz = zero
     acc_rr = zero
-    for i in range(t, x.shape[1], threads):
+    i = t
+    while i < x.shape[1]:  # ``while``, not ``range``: see cg_initial_residual
         d = inv_diag[b, i]
-        if d == inv_diag.dtype(0.0):
-            continue
-        x[b, i] = x[b, i] + wp.cw_mul(alpha, p[b, i])
-        ri = r[b, i] - wp.cw_mul(alpha, q[b, i])
-        zi = ri * d
-        r[b, i] = ri
-        z[b, i] = zi
-        acc_rz += wp.cw_mul(ri, zi)
-        acc_rr += wp.cw_mul(ri, ri)
+        if d != inv_diag.dtype(0.0):
+            x[b, i] = x[b, i] + wp.cw_mul(alpha, p[b, i])
+            ri = r[b, i] - wp.cw_mul(alpha, q[b, i])
+            zi = ri * d
+            r[b, i] = ri
+            z[b, i] = zi
+            acc_rz += wp.cw_mul(ri, zi)
+            acc_rr += wp.cw_mul(ri, ri)
+        i += threads
     wp.atomic_add(rz, k + 1, b, acc_rz)
     wp.atomic_add(rr, k + 1, b, acc_rr)
 

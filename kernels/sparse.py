@@ -68,15 +68,34 @@ def csr_spmm(
     end = indptr[i + 1]
     x_base = b * num_cols * num_channels
     o = n * num_channels
-    # The channel loop stays inside the thread: a CPU launch chunk runs its threads one after the
-    # other, and one thread per (row, channel) measured several times slower there than one per row.
-    # Looping over the nonzeros outside the channels (accumulating in out's row) measured the same;
-    # this order keeps the sum of each output in one register.
-    for c in range(num_channels):
+    # The loops are ``while`` loops: Warp's ``range`` iterator allows any step sign, and on the CPU
+    # its per-iteration bookkeeping measured 1.2-1.4x this kernel's whole time (benchmarks/RESULTS.md).
+    # A CPU launch chunk runs its threads one after the other, so the work of a row stays in one thread.
+    if num_channels == 1:
+        # One element per row (C = 1..4): the sum stays in a register.
         acc = out.dtype(0.0)
-        for k in range(first, end):
-            acc += vals[k] * x[x_base + cols[k] * num_channels + c]
-        out[o + c] = acc
+        k = first
+        while k < end:
+            acc += vals[k] * x[x_base + cols[k] * num_channels]
+            k += 1
+        out[o] = acc
+    else:
+        # Wider rows: the nonzeros outside, the contiguous channel row inside, accumulating in out's
+        # row (the one-thread loop over a few nonzeros per channel measured up to 3x slower). Every
+        # output is still summed over k in order from zero, so both branches give the same bits.
+        c = int(0)
+        while c < num_channels:
+            out[o + c] = out.dtype(0.0)
+            c += 1
+        k = first
+        while k < end:
+            v = vals[k]
+            src = x_base + cols[k] * num_channels
+            c = int(0)
+            while c < num_channels:
+                out[o + c] = out[o + c] + v * x[src + c]
+                c += 1
+            k += 1
 
 
 for (_scalar, _width), _feature in FEATURE_TYPES.items():

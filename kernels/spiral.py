@@ -38,16 +38,22 @@ def gather_spiral(
     v = n - b * num_vertices
     base = b * num_vertices * num_channels
     o = n * length * num_channels
-    for l in range(length):
+    # ``while``, not ``range``: see csr_spmm in kernels/sparse.py.
+    l = int(0)
+    while l < length:
         src = spirals[v, l]
+        c = int(0)
         if src < num_vertices:
             i = base + src * num_channels
-            for c in range(num_channels):
+            while c < num_channels:
                 out[o + c] = x[i + c]
+                c += 1
         else:
-            for c in range(num_channels):
+            while c < num_channels:
                 out[o + c] = out.dtype(0.0)
+                c += 1
         o += num_channels
+        l += 1
 
 
 for _feature in FEATURE_TYPES.values():  # scalars and vec2/vec3/vec4 of them (see kernels/sparse.py)

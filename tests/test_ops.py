@@ -108,6 +108,23 @@ def test_sparse_matmul_matches_scipy(backend, channels):
     np.testing.assert_allclose(y.numpy(), expected, rtol=1e-12, atol=1e-12)
 
 
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_sparse_matmul_loop_orders_give_the_same_bits(dtype):
+    # A row of one vector element (C = 4: one vec4) sums in a register, a wider row (C = 5: five
+    # scalars; C = 8: two vec4) with the nonzeros outside the channels; each output is the same
+    # sequence of roundings either way, so the shared channels agree to the bit.
+    m = _random_sparse(50, 40, 4, seed=3).tolil()
+    m[7, :] = 0  # an empty row in both orders
+    m = m.tocsr()
+    m.eliminate_zeros()
+    a = CSR.from_scipy(m, dtype)
+    x = torch.randn(3, 40, 8, dtype=dtype)
+    y4 = sparse_matmul(x[..., :4], a)
+    for wide in (x[..., :5], x):
+        assert torch.equal(sparse_matmul(wide, a)[..., :4], y4)
+    assert torch.all(y4[:, 7] == 0)
+
 def test_sparse_matmul_gradcheck_and_empty_rows():
     m = _random_sparse(12, 9, 2).tolil()
     m[4, :] = 0  # an empty row must give zeros
