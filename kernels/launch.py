@@ -13,6 +13,15 @@ chunk (0 on CUDA). Chunks are disjoint and every item is computed by the same co
 so for kernels without atomics the result is bitwise the same for any thread count; kernels that
 reduce (the CG's dot products) must reduce only within one leading item (a mesh), which keeps them
 deterministic too.
+
+A kernel whose items are cheap (a CSR row of a few nonzeros, a short spiral) may also take
+:data:`STOP` (the end of its chunk) and :data:`GRAIN` (items per kernel thread): kernel thread ``t``
+then computes items ``start + t * grain ...`` up to ``grain`` of them, below ``stop``, and the launch
+has ``ceil((stop - start) / grain)`` threads. On the CPU, where Warp runs kernel threads one after
+the other and each one costs a few nanoseconds of its own (it copies the launch's arguments), grain
+is :data:`CPU_GRAIN`: a CSR product of one or three nonzeros a row ran 1.8-2x faster that way
+(``benchmarks/RESULTS.md``). On CUDA it is 1, a thread per item, the mapping the device wants.
+Every item is still computed by the same code, so the grain never changes a result.
 """
 
 from __future__ import annotations
@@ -23,17 +32,27 @@ from concurrent.futures import ThreadPoolExecutor
 
 import warp as wp
 
-__all__ = ["START", "launch", "chunks"]
+__all__ = ["START", "STOP", "GRAIN", "CPU_GRAIN", "launch", "chunks"]
 
 
-class _Start:
-    """Placeholder for a kernel's ``start`` argument (the first leading index of a chunk)."""
+class _Placeholder:
+    """A launch argument that :func:`launch` fills in per chunk (see the module docstring)."""
+
+    def __init__(self, name: str):
+        self.name = name
 
     def __repr__(self) -> str:
-        return "START"
+        return self.name
 
 
-START = _Start()
+START = _Placeholder("START")  # the first leading index of a chunk
+STOP = _Placeholder("STOP")  # one past its last
+GRAIN = _Placeholder("GRAIN")  # leading items per kernel thread
+
+# Items one CPU kernel thread takes in turn where a launch passes GRAIN. 16 already took a CSR product
+# of one nonzero per row from 7.8 to 4.0 ns a row, 256 to 3.7; 64 keeps the last thread of a chunk
+# from holding much more than its share.
+CPU_GRAIN = 64
 
 # A chunk of less work than this (in units of the cheapest kernels' per-thread work, a few ns each)
 # costs more in dispatch (a pool hand-off, ~30 us) than it saves; such launches stay on one thread.
@@ -126,6 +145,7 @@ def launch(kernel, dim, inputs, outputs=(), device=None, stream=None, threads: i
     Args:
         kernel: a Warp kernel whose inputs include an ``int`` first leading index (see the module
             docstring), passed as :data:`START` in ``inputs``; without one, the launch is never split.
+            :data:`STOP` and :data:`GRAIN` in ``inputs`` are filled in too (items per kernel thread).
         dim: launch dimensions, an ``int`` or up to 4 ``int``; the first one is split.
         inputs, outputs: as for ``wp.launch``.
         device: Warp device (``None``: the device of the first array argument, else Warp's default).
@@ -138,6 +158,8 @@ def launch(kernel, dim, inputs, outputs=(), device=None, stream=None, threads: i
     dims = (int(dim),) if isinstance(dim, int) else tuple(int(d) for d in dim)
     inputs, outputs = list(inputs), list(outputs)
     at = [k for k, a in enumerate(inputs) if a is START]
+    at_stop = [k for k, a in enumerate(inputs) if a is STOP]
+    at_grain = [k for k, a in enumerate(inputs) if a is GRAIN]
     if device is None:
         device = next((a.device for a in inputs + outputs if isinstance(a, wp.array)), None)
     device = wp.get_device(device)
@@ -150,11 +172,17 @@ def launch(kernel, dim, inputs, outputs=(), device=None, stream=None, threads: i
     if not device.is_cuda and at and threads > 1:
         parts = max(1, min(int(threads), dims[0], total * int(thread_work) // MIN_CHUNK_WORK))
 
+    grain = 1 if device.is_cuda or not at_grain else CPU_GRAIN
+
     def run(start: int, stop: int, slot: int = 0) -> None:
         args = list(inputs)
         for k in at:
             args[k] = start
-        _invoke(kernel, (stop - start, *dims[1:]), args, outputs, device, stream, slot)
+        for k in at_stop:
+            args[k] = stop
+        for k in at_grain:
+            args[k] = grain
+        _invoke(kernel, (-(-(stop - start) // grain), *dims[1:]), args, outputs, device, stream, slot)
 
     if parts == 1:
         run(0, dims[0])

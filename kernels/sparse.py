@@ -22,7 +22,7 @@ from typing import Any
 
 import warp as wp
 
-from .launch import START, launch
+from .launch import GRAIN, START, STOP, launch
 
 
 VECTOR_WIDTHS = (4, 3, 2, 1)  # preferred first (3: the xyz layers, which would otherwise run as scalars)
@@ -47,6 +47,8 @@ def feature_dtype(scalar, width: int):
 @wp.kernel(enable_backward=False)
 def csr_spmm(
     start: int,
+    stop: int,
+    grain: int,
     indptr: wp.array(dtype=wp.int32),
     cols: wp.array(dtype=wp.int32),
     vals: wp.array(dtype=Any),
@@ -55,47 +57,54 @@ def csr_spmm(
     num_channels: int,
     out: wp.array(dtype=Any),
 ):
-    """``out[b, i, :] = sum_k vals[k] * x[b, cols[k], :]`` over ``k`` in row ``i``; dims ``(B * rows,)``
-    from ``start``.
+    """``out[b, i, :] = sum_k vals[k] * x[b, cols[k], :]`` over ``k`` in row ``i``, for the ``(b, i)``
+    of flat index ``n = b * rows + i`` in ``[start, stop)``; each thread takes ``grain`` of them in
+    turn (see kernels/launch.py).
 
     ``num_channels`` counts elements of ``x``'s type (vectors of channels, or scalars).
     """
-    n = wp.tid() + start
+    n = start + wp.tid() * grain
+    last = wp.min(n + grain, stop)
     num_rows = indptr.shape[0] - 1
     b = n / num_rows
     i = n - b * num_rows
-    first = indptr[i]
-    end = indptr[i + 1]
-    x_base = b * num_cols * num_channels
-    o = n * num_channels
     # The loops are ``while`` loops: Warp's ``range`` iterator allows any step sign, and on the CPU
     # its per-iteration bookkeeping measured 1.2-1.4x this kernel's whole time (benchmarks/RESULTS.md).
-    # A CPU launch chunk runs its threads one after the other, so the work of a row stays in one thread.
-    if num_channels == 1:
-        # One element per row (C = 1..4): the sum stays in a register.
-        acc = out.dtype(0.0)
-        k = first
-        while k < end:
-            acc += vals[k] * x[x_base + cols[k] * num_channels]
-            k += 1
-        out[o] = acc
-    else:
-        # Wider rows: the nonzeros outside, the contiguous channel row inside, accumulating in out's
-        # row (the one-thread loop over a few nonzeros per channel measured up to 3x slower). Every
-        # output is still summed over k in order from zero, so both branches give the same bits.
-        c = int(0)
-        while c < num_channels:
-            out[o + c] = out.dtype(0.0)
-            c += 1
-        k = first
-        while k < end:
-            v = vals[k]
-            src = x_base + cols[k] * num_channels
+    while n < last:
+        first = indptr[i]
+        end = indptr[i + 1]
+        x_base = b * num_cols * num_channels
+        o = n * num_channels
+        if num_channels == 1:
+            # One element per row (C = 1..4): the sum stays in a register.
+            acc = out.dtype(0.0)
+            k = first
+            while k < end:
+                acc += vals[k] * x[x_base + cols[k]]
+                k += 1
+            out[o] = acc
+        else:
+            # Wider rows: the nonzeros outside, the contiguous channel row inside, accumulating in
+            # out's row (one loop over a few nonzeros per channel measured up to 3x slower). Every
+            # output is still summed over k in order from zero, so both branches give the same bits.
             c = int(0)
             while c < num_channels:
-                out[o + c] = out[o + c] + v * x[src + c]
+                out[o + c] = out.dtype(0.0)
                 c += 1
-            k += 1
+            k = first
+            while k < end:
+                v = vals[k]
+                src = x_base + cols[k] * num_channels
+                c = int(0)
+                while c < num_channels:
+                    out[o + c] = out[o + c] + v * x[src + c]
+                    c += 1
+                k += 1
+        n += 1
+        i += 1
+        if i == num_rows:
+            i = 0
+            b += 1
 
 
 for (_scalar, _width), _feature in FEATURE_TYPES.items():
@@ -103,6 +112,8 @@ for (_scalar, _width), _feature in FEATURE_TYPES.items():
         csr_spmm,
         {
             "start": int,
+            "stop": int,
+            "grain": int,
             "indptr": wp.array(dtype=wp.int32),
             "cols": wp.array(dtype=wp.int32),
             "vals": wp.array(dtype=_scalar),
@@ -143,7 +154,7 @@ def spmm(
     launch(
         csr_spmm,
         dim=batch * rows,
-        inputs=[START, indptr, cols, vals, x, num_cols, num_channels],
+        inputs=[START, STOP, GRAIN, indptr, cols, vals, x, num_cols, num_channels],
         outputs=[out],
         device=x.device,
         stream=stream,

@@ -12,48 +12,58 @@ from typing import Any
 
 import warp as wp
 
-from .launch import START, launch
+from .launch import GRAIN, START, STOP, launch
 from .sparse import FEATURE_TYPES
 
 
 @wp.kernel(enable_backward=False)
 def gather_spiral(
     start: int,
+    stop: int,
+    grain: int,
     x: wp.array(dtype=Any),
     spirals: wp.array2d(dtype=wp.int32),
     num_channels: int,
     out: wp.array(dtype=Any),
 ):
-    """Dims ``(B * V,)`` from ``start``; flat views of ``x (B, V, C)`` and ``out (B, V, L*C)``; ``spirals (V, L)``.
+    """Flat views of ``x (B, V, C)`` and ``out (B, V, L*C)``, ``spirals (V, L)``; the ``(b, v)`` of flat
+    index ``n = b * V + v`` in ``[start, stop)``, ``grain`` of them per thread in turn (kernels/launch.py).
 
-    One thread per ``(b, v)`` writes its whole ``L * C`` output row, contiguous: on the CPU, where a
-    launch chunk runs its threads one after the other, this streams through ``out`` in memory order
+    Each ``(b, v)`` writes its whole ``L * C`` output row, contiguous: on the CPU, where a launch
+    chunk runs its threads one after the other, this streams through ``out`` in memory order
     (measured faster than a thread per ``(b, v, l)``, and several times faster than one per element;
-    ``benchmarks/RESULTS.md``); on CUDA consecutive threads still write consecutive rows.
+    ``benchmarks/RESULTS.md``); on CUDA (grain 1) consecutive threads still write consecutive rows.
     """
-    n = wp.tid() + start
+    n = start + wp.tid() * grain
+    last = wp.min(n + grain, stop)
     num_vertices = spirals.shape[0]
     length = spirals.shape[1]
     b = n / num_vertices
     v = n - b * num_vertices
-    base = b * num_vertices * num_channels
     o = n * length * num_channels
     # ``while``, not ``range``: see csr_spmm in kernels/sparse.py.
-    l = int(0)
-    while l < length:
-        src = spirals[v, l]
-        c = int(0)
-        if src < num_vertices:
-            i = base + src * num_channels
-            while c < num_channels:
-                out[o + c] = x[i + c]
-                c += 1
-        else:
-            while c < num_channels:
-                out[o + c] = out.dtype(0.0)
-                c += 1
-        o += num_channels
-        l += 1
+    while n < last:
+        base = b * num_vertices * num_channels
+        l = int(0)
+        while l < length:
+            src = spirals[v, l]
+            c = int(0)
+            if src < num_vertices:
+                i = base + src * num_channels
+                while c < num_channels:
+                    out[o + c] = x[i + c]
+                    c += 1
+            else:
+                while c < num_channels:
+                    out[o + c] = out.dtype(0.0)
+                    c += 1
+            o += num_channels
+            l += 1
+        n += 1
+        v += 1
+        if v == num_vertices:
+            v = 0
+            b += 1
 
 
 for _feature in FEATURE_TYPES.values():  # scalars and vec2/vec3/vec4 of them (see kernels/sparse.py)
@@ -61,6 +71,8 @@ for _feature in FEATURE_TYPES.values():  # scalars and vec2/vec3/vec4 of them (s
         gather_spiral,
         {
             "start": int,
+            "stop": int,
+            "grain": int,
             "x": wp.array(dtype=_feature),
             "spirals": wp.array2d(dtype=wp.int32),
             "num_channels": int,
@@ -85,7 +97,7 @@ def gather(x: wp.array, spirals: wp.array, out: wp.array, batch: int, num_channe
     launch(
         gather_spiral,
         dim=batch * spirals.shape[0],
-        inputs=[START, x, spirals, num_channels],
+        inputs=[START, STOP, GRAIN, x, spirals, num_channels],
         outputs=[out],
         device=x.device,
         stream=stream,

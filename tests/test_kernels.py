@@ -38,8 +38,9 @@ def test_chunks_cover_the_range_evenly():
 @pytest.mark.parametrize("batch", [1, 3, 5])
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 def test_chunked_gather_and_spmm_are_bitwise_the_same(batch, dtype, monkeypatch, sphere):
-    """Any thread count, including more threads than meshes and B not divisible by it, gives the bits
-    of one thread (no kernel here reduces across its leading dimension)."""
+    """Any thread count, including more threads than meshes and B not divisible by it, and any number
+    of items per kernel thread (the grain; 7 leaves a remainder in every chunk) give the bits of one
+    thread (no kernel here reduces across its leading dimension)."""
     from warpshape.kernels import launch as L
     from warpshape.ops import spiral_gather, spiral_index
     from warpshape.spirals import build_spirals
@@ -51,11 +52,13 @@ def test_chunked_gather_and_spmm_are_bitwise_the_same(batch, dtype, monkeypatch,
     results = []
     threads = torch.get_num_threads()
     try:
-        for n in (1, 2, 3, 8):
-            torch.set_num_threads(n)
-            y = spiral_gather(x, index)
-            (g,) = torch.autograd.grad(y, x, torch.arange(y.numel(), dtype=dtype).reshape(y.shape).sin())
-            results.append((y.detach(), g))
+        for grain in (1, 7, L.CPU_GRAIN):
+            monkeypatch.setattr(L, "CPU_GRAIN", grain)
+            for n in (1, 2, 3, 8):
+                torch.set_num_threads(n)
+                y = spiral_gather(x, index)
+                (g,) = torch.autograd.grad(y, x, torch.arange(y.numel(), dtype=dtype).reshape(y.shape).sin())
+                results.append((y.detach(), g))
     finally:
         torch.set_num_threads(threads)
     for y, g in results[1:]:
