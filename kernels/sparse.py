@@ -44,6 +44,15 @@ def feature_dtype(scalar, width: int):
     return FEATURE_TYPES[(scalar, width)]
 
 
+@wp.func
+def next_item(b: int, i: int, rows: int):
+    """``(b, i + 1)``, or ``(b + 1, 0)`` past the last row: the next item of a ``(B, rows)`` grid in a
+    kernel thread that takes several in turn (a grain, see kernels/launch.py)."""
+    if i + 1 == rows:
+        return b + 1, 0
+    return b, i + 1
+
+
 @wp.kernel(enable_backward=False)
 def csr_spmm(
     start: int,
@@ -101,10 +110,7 @@ def csr_spmm(
                     c += 1
                 k += 1
         n += 1
-        i += 1
-        if i == num_rows:
-            i = 0
-            b += 1
+        b, i = next_item(b, i, num_rows)
 
 
 for (_scalar, _width), _feature in FEATURE_TYPES.items():

@@ -13,7 +13,7 @@ from typing import Any
 import warp as wp
 
 from .launch import GRAIN, START, STOP, launch
-from .sparse import FEATURE_TYPES
+from .sparse import FEATURE_TYPES, next_item
 
 
 @wp.kernel(enable_backward=False)
@@ -60,10 +60,7 @@ def gather_spiral(
             o += num_channels
             l += 1
         n += 1
-        v += 1
-        if v == num_vertices:
-            v = 0
-            b += 1
+        b, v = next_item(b, v, num_vertices)
 
 
 for _feature in FEATURE_TYPES.values():  # scalars and vec2/vec3/vec4 of them (see kernels/sparse.py)
