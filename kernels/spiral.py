@@ -45,20 +45,31 @@ def gather_spiral(
     while n < last:
         base = b * num_vertices * num_channels
         l = int(0)
-        while l < length:
-            src = spirals[v, l]
-            c = int(0)
-            if src < num_vertices:
-                i = base + src * num_channels
-                while c < num_channels:
-                    out[o + c] = x[i + c]
-                    c += 1
-            else:
-                while c < num_channels:
-                    out[o + c] = out.dtype(0.0)
-                    c += 1
-            o += num_channels
-            l += 1
+        if num_channels == 1:
+            # One element a vertex (C = 1..4, the xyz layers among them): no channel loop to run.
+            while l < length:
+                src = spirals[v, l]
+                if src < num_vertices:
+                    out[o] = x[base + src]
+                else:
+                    out[o] = out.dtype(0.0)
+                o += 1
+                l += 1
+        else:
+            while l < length:
+                src = spirals[v, l]
+                c = int(0)
+                if src < num_vertices:
+                    i = base + src * num_channels
+                    while c < num_channels:
+                        out[o + c] = x[i + c]
+                        c += 1
+                else:
+                    while c < num_channels:
+                        out[o + c] = out.dtype(0.0)
+                        c += 1
+                o += num_channels
+                l += 1
         n += 1
         b, v = next_item(b, v, num_vertices)
 
