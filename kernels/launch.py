@@ -19,8 +19,8 @@ A kernel whose items are cheap (a CSR row of a few nonzeros, a short spiral) may
 then computes items ``start + t * grain ...`` up to ``grain`` of them, below ``stop``, and the launch
 has ``ceil((stop - start) / grain)`` threads. On the CPU, where Warp runs kernel threads one after
 the other and each one costs a few nanoseconds of its own (it copies the launch's arguments), grain
-is :data:`CPU_GRAIN`: a CSR product of one or three nonzeros a row ran 1.8-2x faster that way
-(``benchmarks/RESULTS.md``). On CUDA it is 1, a thread per item, the mapping the device wants.
+is :data:`CPU_GRAIN`, which pays for itself on CSR rows of a few nonzeros (measured in
+``benchmarks/RESULTS.md``). On CUDA it is 1, a thread per item, the mapping the device wants.
 Every item is still computed by the same code, so the grain never changes a result.
 """
 
@@ -49,9 +49,9 @@ START = _Placeholder("START")  # the first leading index of a chunk
 STOP = _Placeholder("STOP")  # one past its last
 GRAIN = _Placeholder("GRAIN")  # leading items per kernel thread
 
-# Items one CPU kernel thread takes in turn where a launch passes GRAIN. 16 already took a CSR product
-# of one nonzero per row from 7.8 to 4.0 ns a row, 256 to 3.7; 64 keeps the last thread of a chunk
-# from holding much more than its share.
+# Items one CPU kernel thread takes in turn where a launch passes GRAIN: 16 already gave most of the
+# gain on one-nonzero CSR rows and 256 little more (benchmarks/RESULTS.md); 64 keeps the last thread
+# of a chunk from holding much more than its share.
 CPU_GRAIN = 64
 
 # A chunk of less work than this (in units of the cheapest kernels' per-thread work, a few ns each)
@@ -160,6 +160,9 @@ def launch(kernel, dim, inputs, outputs=(), device=None, stream=None, threads: i
     at = [k for k, a in enumerate(inputs) if a is START]
     at_stop = [k for k, a in enumerate(inputs) if a is STOP]
     at_grain = [k for k, a in enumerate(inputs) if a is GRAIN]
+    if at_grain and not (at and at_stop):
+        # Without both bounds a kernel thread cannot tell which of its grain's items exist.
+        raise ValueError(f"{getattr(kernel, 'key', kernel)}: a launch that passes GRAIN needs START and STOP too")
     if device is None:
         device = next((a.device for a in inputs + outputs if isinstance(a, wp.array)), None)
     device = wp.get_device(device)

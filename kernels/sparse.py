@@ -78,7 +78,7 @@ def csr_spmm(
     b = n / num_rows
     i = n - b * num_rows
     # The loops are ``while`` loops: Warp's ``range`` iterator allows any step sign, and on the CPU
-    # its per-iteration bookkeeping measured 1.2-1.4x this kernel's whole time (benchmarks/RESULTS.md).
+    # its bookkeeping in every iteration cost a sizeable share of this kernel (benchmarks/RESULTS.md).
     while n < last:
         first = indptr[i]
         end = indptr[i + 1]
@@ -94,8 +94,9 @@ def csr_spmm(
             out[o] = acc
         else:
             # Wider rows: the nonzeros outside, the contiguous channel row inside, accumulating in
-            # out's row (one loop over a few nonzeros per channel measured up to 3x slower). Every
-            # output is still summed over k in order from zero, so both branches give the same bits.
+            # out's row (a loop over a few nonzeros per channel measured several times slower on the
+            # CPU). Every output is still summed over k in order from zero, so both branches give
+            # the same bits.
             c = int(0)
             while c < num_channels:
                 out[o + c] = out.dtype(0.0)

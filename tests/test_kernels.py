@@ -85,6 +85,14 @@ def test_launch_without_start_argument_runs_once(monkeypatch):
     assert calls == [(100,)] and np.all(out.numpy() == 1.0)
 
 
+def test_a_grain_needs_both_bounds_of_its_chunk():
+    from warpshape.kernels import launch as L
+    from warpshape.kernels.sparse import csr_spmm
+
+    with pytest.raises(ValueError, match="GRAIN needs START and STOP"):
+        L.launch(csr_spmm, 10, [L.START, 10, L.GRAIN], [], device="cpu", threads=2)
+
+
 def test_recorded_launches_take_the_new_arguments():
     """From the second call on a launch is replayed with its arguments swapped in: it must see the new
     arrays, scalars and sizes, never the recorded ones."""
