@@ -37,7 +37,7 @@ SCALE_AUGMENTATIONS = ("batch", "size")
 # batch 8 (batch 16 learned less per mesh seen and was level in the same minutes; lr 5e-4, 2e-3 and
 # 3e-3 did worse than 1e-3).
 # 11 epochs take ~10 minutes here (0.12 s a step), which leaves room for this shared machine's slower
-# hours. "long": the quick preset's model and recipe over 48 epochs, ~45 minutes here.
+# hours. "long": the quick preset's model and recipe over 48 epochs, ~38 minutes here run alone.
 # docs/learning_curves.md has the measurements behind every quick-preset choice.
 # Both CPU presets give T's scale per mesh, to the size of a random training mesh ("size"): the
 # quadrupeds span 10x in size and the release's +-30 % per batch let the pose code carry it; hiding it
