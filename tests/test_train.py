@@ -203,6 +203,11 @@ def _ddp_worker(rank, world, port, x1, x2, a1, a2, state, out):
     import torch.distributed as dist
 
     os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port))
+    # One thread a rank, as torchrun gives each of several ranks (OMP_NUM_THREADS=1). With two threads
+    # a rank (Warp launches split over a thread pool in each), one rank died of SIGABRT ("terminate
+    # called without an active exception") in about half of the runs here from 4a2e264 on, and in
+    # none of 26 at one thread; the cause is not found (benchmarks/RESULTS.md, issue 10 sixth session).
+    torch.set_num_threads(1)
     dist.init_process_group("gloo", rank=rank, world_size=world)
     train = load("smal", split="train", quiet=True, **TINY)
     model = ShapePoseAutoencoder(train.vertices.mean(0), train.faces, SMALL_MODEL)
