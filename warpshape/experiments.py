@@ -408,8 +408,6 @@ def main(argv=None) -> int:
         if args.variant and len(set(args.variant)) > 1:
             parser.error("extrapolation trains one variant per fold; give --variant once")
         args.variant = (args.variant or ["full"])[0]
-    elif args.variant:
-        args.variant = list(dict.fromkeys(args.variant))
     schedule = dict(PRESETS[args.preset])
     for key in ("epochs", "batch_size"):
         if getattr(args, key) is not None:
