@@ -1,10 +1,16 @@
-"""A full training step, Warp kernels vs the pure-torch path: meshes per second, step split, peak memory.
+"""A full training step, Warp kernels vs torch: meshes per second, step split, peak memory.
 
     python benchmarks/bench_train_step.py [--batch 64] [--vertices 6890] [--steps 3] [--device cpu] [--threads N]
     python benchmarks/bench_train_step.py --model quick --batch 8 --steps 40     # the default run's step
 
-Each configuration (``ModelConfig(kernels="warp")`` and ``ModelConfig(kernels="torch")``) runs in a fresh
-subprocess, so its peak resident memory (``getrusage(RUSAGE_SELF).ru_maxrss``) is its own: read once after
+Three configurations (``--kernels``), each in a fresh subprocess:
+
+* ``warp``: what ``warpshape-train`` runs, Warp kernels in the network and in ARAP;
+* ``torch``: ``--kernels torch``, the network's spiral and pooling ops in torch, ARAP still Warp's;
+* ``pure-torch``: ``--kernels torch --arap-backend torch``, no Warp kernel at all (ARAP's CG in torch ops,
+  :class:`warpshape.torch_arap.TorchARAP`, the same iterations to the same tolerance).
+
+Each process's peak resident memory (``getrusage(RUSAGE_SELF).ru_maxrss``) is its own: read once after
 the set-up (data, model, trainer) and once after the steps; the difference is what the training step adds
 on top. On CUDA ``torch.cuda.max_memory_allocated`` is reported too.
 
@@ -12,7 +18,7 @@ Inputs: the release's architecture (``ModelConfig()``: 4 levels, 16 + 112 codes)
 ``--vertices`` vertices (default 6,890, the SMPL template of the paper's AMASS model; the ``smal``
 dataset's default template has 2,500), and a synthetic training set of 4 subjects x ``ceil(B / 4)``
 poses (:func:`warpshape.synthetic.synthetic_dataset`); the step is the paper's full variant with one ARAP
-iteration (Warp ARAP in both configurations: only the network's kernels differ).
+iteration.
 
 ``--model quick`` times the step of ``warpshape-train --dataset smal`` instead: the quick preset's model
 (``PRESET_MODELS["quick"]``) and schedule on the default ``smal`` training set (2,500 vertices, made or
@@ -54,6 +60,7 @@ def child(args) -> None:
     if args.threads:
         torch.set_num_threads(args.threads)
     device = torch.device(args.device)
+    kernels, arap_backend = ("torch", "torch") if args.kernels == "pure-torch" else (args.kernels, "warp")
     if args.model == "quick":
         from warpshape.datasets import load
         from warpshape.model import default_code_sizes
@@ -61,16 +68,17 @@ def child(args) -> None:
 
         data = load("smal", split="train", quiet=True)
         shape_dim, pose_dim = default_code_sizes(data)
-        config = ModelConfig(**PRESET_MODELS["quick"], shape_dim=shape_dim, pose_dim=pose_dim, kernels=args.kernels)
+        config = ModelConfig(**PRESET_MODELS["quick"], shape_dim=shape_dim, pose_dim=pose_dim, kernels=kernels)
         model = build_model(data, config, 0)
-        train_config = TrainConfig(**{**PRESETS["quick"], "batch_size": args.batch}, preset="quick")
+        train_config = TrainConfig(**{**PRESETS["quick"], "batch_size": args.batch}, preset="quick",
+                                   arap_backend=arap_backend)
         warm = 5
     else:
         v, f = closed_mesh(args.vertices)
         data = synthetic_dataset(v, f, 4, max(2, -(-args.batch // 4)))
         torch.manual_seed(0)
-        model = ShapePoseAutoencoder(data.vertices.mean(0), data.faces, ModelConfig(kernels=args.kernels))
-        train_config = TrainConfig(epochs=1, batch_size=args.batch)
+        model = ShapePoseAutoencoder(data.vertices.mean(0), data.faces, ModelConfig(kernels=kernels))
+        train_config = TrainConfig(epochs=1, batch_size=args.batch, arap_backend=arap_backend)
         warm = 1
     with tempfile.TemporaryDirectory() as out:
         trainer = Trainer(model, data, None, train_config, out, device=device, quiet=True)
@@ -119,7 +127,9 @@ def main() -> None:
                    help="release: the release's architecture on a closed mesh of --vertices; quick: the quick "
                         "preset's model on the default smal data (the step of warpshape-train --dataset smal)")
     p.add_argument("--device", default="cpu")
-    p.add_argument("--kernels", nargs="+", default=["warp", "torch"], choices=["warp", "torch"])
+    p.add_argument("--kernels", nargs="+", default=["warp", "torch", "pure-torch"],
+                   choices=["warp", "torch", "pure-torch"],
+                   help="configurations, the first is the base of the ratios (see above)")
     p.add_argument("--threads", type=int, default=0,
                    help="torch intra-op threads (0: torch's default; 1 avoids barrier stalls on a shared machine)")
     p.add_argument("--json", help="write the results here")
@@ -144,22 +154,22 @@ def main() -> None:
             sys.exit(f"{kernels}: the benchmark process failed (exit {proc.returncode}):\n{proc.stderr[-3000:]}")
         results.append(json.loads(lines[-1][len("RESULT "):]))
     base = results[0]
-    print(f"\n{'kernels':8s} " + " ".join(f"{k + ' ms':>12s}" for k in KEYS)
+    print(f"\n{'kernels':10s} " + " ".join(f"{k + ' ms':>12s}" for k in KEYS)
           + f" {'total ms':>10s} {'spread ms':>15s} {'meshes/s':>9s} {'ARAP %':>7s} {'first step s':>13s}")
     for r in results:
         med = r["median_s"]
         spread = f"{1e3 * r['min_total_s']:.0f}-{1e3 * r['max_total_s']:.0f}"
-        print(f"{r['kernels']:8s} " + " ".join(f"{1e3 * med[k]:12.0f}" for k in KEYS)
+        print(f"{r['kernels']:10s} " + " ".join(f"{1e3 * med[k]:12.0f}" for k in KEYS)
               + f" {1e3 * r['total_s']:10.0f} {spread:>15s}"
               f" {r['meshes_per_s']:9.2f} {100 * r['arap_share']:7.1f} {r['first_step_s']:13.1f}")
     for r in results[1:]:
-        print(f"\nwarp kernels vs {r['kernels']}: {r['total_s'] / base['total_s']:.2f}x the throughput "
+        print(f"\n{base['kernels']} vs {r['kernels']}: {r['total_s'] / base['total_s']:.2f}x the throughput "
               f"({base['meshes_per_s']:.2f} vs {r['meshes_per_s']:.2f} meshes/s)")
-    print(f"\n{'kernels':8s} {'RSS after set-up MiB':>21s} {'peak RSS MiB':>13s} {'step adds MiB':>14s}"
+    print(f"\n{'kernels':10s} {'RSS after set-up MiB':>21s} {'peak RSS MiB':>13s} {'step adds MiB':>14s}"
           + (f" {'CUDA peak MiB':>14s}" if base["cuda_peak_mib"] is not None else ""))
     for r in results:
         extra = f" {r['cuda_peak_mib']:14.0f}" if r["cuda_peak_mib"] is not None else ""
-        print(f"{r['kernels']:8s} {r['rss_setup_mib']:21.0f} {r['rss_peak_mib']:13.0f} "
+        print(f"{r['kernels']:10s} {r['rss_setup_mib']:21.0f} {r['rss_peak_mib']:13.0f} "
               f"{r['rss_peak_mib'] - r['rss_setup_mib']:14.0f}{extra}")
     print(f"# load after {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
     if args.json:

@@ -1,4 +1,4 @@
-"""ARAP: the Warp backend against the NumPy/SciPy reference, and the properties ARAP must have."""
+"""ARAP: the Warp and torch backends against the NumPy/SciPy reference, and the properties ARAP must have."""
 
 from __future__ import annotations
 
@@ -70,12 +70,13 @@ def mesh(request):
     return request.getfixturevalue(request.param)
 
 
+@pytest.mark.parametrize("backend", ["warp", "torch"])
 @pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
 @pytest.mark.parametrize("per_sample", [False, True])
-def test_warp_matches_reference(mesh, dtype, per_sample):
+def test_cg_backends_match_reference(mesh, dtype, per_sample, backend):
     rest, guess, faces, size = _batch(mesh, dtype)
     anchors = _anchors(rest.shape[1], rest.shape[0], per_sample)
-    out = arap(rest, guess, faces, anchors)
+    out = arap(rest, guess, faces, anchors, backend=backend)
     ref = arap(rest, guess, faces, anchors, backend="numpy")
     assert out.shape == guess.shape and out.dtype == dtype and ref.dtype == dtype
     err = float((out.double() - ref.double()).norm(dim=-1).max()) / size
@@ -127,7 +128,7 @@ def test_rotations_are_proper_and_match_numpy():
     np.testing.assert_allclose(np.delete(r, 1, 0), np.delete(ref, 1, 0), atol=1e-6)
 
 
-@pytest.mark.parametrize("backend", ["warp", "numpy"])
+@pytest.mark.parametrize("backend", ["warp", "torch", "numpy"])
 def test_rigid_motion_is_kept(sphere, backend):
     v = torch.as_tensor(sphere[0])
     q = _rot(0, torch.tensor(0.7, dtype=v.dtype)) @ _rot(2, torch.tensor(-1.1, dtype=v.dtype))
@@ -136,7 +137,7 @@ def test_rigid_motion_is_kept(sphere, backend):
     assert float((out - guess).abs().max()) < 1e-6
 
 
-@pytest.mark.parametrize("backend", ["warp", "numpy"])
+@pytest.mark.parametrize("backend", ["warp", "torch", "numpy"])
 def test_one_iteration_does_not_raise_energy(capsule, backend):
     rest, guess, faces, _ = _batch(capsule, torch.float64)
     out = arap(rest, guess, faces, _anchors(rest.shape[1], 3, True), backend=backend)
@@ -165,7 +166,7 @@ def test_iterations_converge_to_reference(capsule):
 
 
 @pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
-@pytest.mark.parametrize("backend", ["warp", "numpy"])
+@pytest.mark.parametrize("backend", ["warp", "torch", "numpy"])
 def test_anchors_exact_and_output_like_guess(sphere, dtype, backend):
     rest, guess, faces, _ = _batch(sphere, dtype)
     guess.requires_grad_(True)
@@ -213,7 +214,7 @@ def test_nonconvergence_warns(capsule):
     assert not out.arap_stats.converged and torch.isfinite(out).all()
 
 
-@pytest.mark.parametrize("backend", ["warp", "numpy"])
+@pytest.mark.parametrize("backend", ["warp", "torch", "numpy"])
 def test_degenerate_cells_give_no_nan(sphere, backend):
     v, f = sphere
     rest = torch.as_tensor(v).clone()
@@ -264,7 +265,7 @@ def _bad_inputs(sphere):
     }
 
 
-@pytest.mark.parametrize("backend", ["warp", "numpy"])
+@pytest.mark.parametrize("backend", ["warp", "torch", "numpy"])
 def test_bad_input_raises(sphere, backend):
     for name, (r, g, f, a, msg) in _bad_inputs(sphere).items():
         with pytest.raises(ValueError, match=msg):
@@ -322,28 +323,31 @@ def test_component_without_anchor_keeps_the_guess_centroid(sphere, dtype):
     anchors[1, :10] += n  # sample 1 anchors both spheres
     rest = v.expand(2, -1, -1)
     warp_out = arap(rest, guess, faces, anchors, backend="warp")
+    torch_out = arap(rest, guess, faces, anchors, backend="torch")
     ref = arap(rest, guess, faces, anchors, backend="numpy")
-    for out in (warp_out, ref):
+    for out in (warp_out, torch_out, ref):
         assert torch.isfinite(out).all()
         assert out.arap_stats.unanchored_components.tolist() == [1, 0]
         torch.testing.assert_close(out[0, n:].double().mean(0), guess[0, n:].double().mean(0), atol=1e-5, rtol=0)
     size = float((v.max(0).values - v.min(0).values).norm())
     tol = TOL64 if dtype == torch.float64 else TOL32
     assert float((warp_out - ref).abs().max()) < tol * size
+    assert float((torch_out - ref).abs().max()) < tol * size
     # The free component is solved, not left at the guess: its ARAP energy drops.
     e0 = arap_energy(v[n:], guess[0, n:], sphere[1])
     assert float(arap_energy(v[n:], warp_out[0, n:], sphere[1])) < 0.5 * float(e0)
 
 
+@pytest.mark.parametrize("backend", ["warp", "torch"])
 @pytest.mark.parametrize("scale", [1e11, 1e-12])
-def test_far_out_of_range_coordinates_are_solved_in_float32(sphere, scale):
+def test_far_out_of_range_coordinates_are_solved_in_float32(sphere, scale, backend):
     """ARAP commutes with scaling: float32 meshes of 1e11 (whose squares overflow float32) or 1e-12 units
     give the scaled float64 reference answer, finite and converged."""
     v = torch.as_tensor(sphere[0])
     guess = _deform(v, "bend")[None]
     anchors = _anchors(len(v), 1, True)
     ref = arap(v[None], guess, sphere[1], anchors, backend="numpy")
-    out = arap((v * scale).float()[None], (guess * scale).float(), sphere[1], anchors)
+    out = arap((v * scale).float()[None], (guess * scale).float(), sphere[1], anchors, backend=backend)
     assert torch.isfinite(out).all() and out.arap_stats.converged
     assert float((out.double() / scale - ref).abs().max()) < TOL32 * 2
 
@@ -376,24 +380,27 @@ def test_anchors_only_on_unused_vertices_leave_the_mesh_unanchored(sphere):
     x = torch.as_tensor(verts)
     guess = _deform(x, "bend")[None]
     anchors = torch.tensor([[len(verts) - 1]])
-    outs = [arap(x[None], guess, f, anchors, backend=b) for b in ("warp", "numpy")]
+    outs = [arap(x[None], guess, f, anchors, backend=b) for b in ("numpy", "warp", "torch")]
     for out in outs:
         assert out.arap_stats.unanchored_components.tolist() == [1]
         torch.testing.assert_close(out[0, :-1].mean(0), guess[0, :-1].mean(0), atol=1e-9, rtol=0)
-    assert float((outs[0] - outs[1]).abs().max()) < TOL64
+        assert float((out - outs[0]).abs().max()) < TOL64
 
 
+@pytest.mark.parametrize("backend", ["warp", "torch"])
 @pytest.mark.parametrize("dtype, tiny", [(torch.float32, 1e-39), (torch.float64, 1e-310)])
-def test_subnormal_coordinates_give_a_finite_answer(sphere, dtype, tiny):
+def test_subnormal_coordinates_give_a_finite_answer(sphere, dtype, tiny, backend):
     v = torch.as_tensor(sphere[0])
     guess = _deform(v, "bend")[None]
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)  # the CG on such inputs may not converge
-        out = arap((v * tiny).to(dtype)[None], (guess * tiny).to(dtype), sphere[1], _anchors(len(v), 1, True))
+        out = arap((v * tiny).to(dtype)[None], (guess * tiny).to(dtype), sphere[1], _anchors(len(v), 1, True),
+                   backend=backend)
     assert torch.isfinite(out).all()
 
 
-def test_anchors_stay_bit_exact_when_the_mesh_is_rescaled(sphere):
+@pytest.mark.parametrize("backend", ["warp", "torch"])
+def test_anchors_stay_bit_exact_when_the_mesh_is_rescaled(sphere, backend):
     """A far-out vertex makes the solver rescale by a power of two; an anchor tiny enough to go subnormal
     on the way must still come back bit-exact."""
     v = torch.as_tensor(sphere[0], dtype=torch.float32)
@@ -403,5 +410,5 @@ def test_anchors_stay_bit_exact_when_the_mesh_is_rescaled(sphere):
     anchors = torch.tensor([[0, 1, 2, 3]])
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
-        out = arap(v[None], guess, sphere[1], anchors)
+        out = arap(v[None], guess, sphere[1], anchors, backend=backend)
     assert torch.equal(out[0, :4], guess[0, :4])

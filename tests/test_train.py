@@ -58,10 +58,16 @@ def test_variants_run_and_log(data, tmp_path, variant):
         assert key in lines[0]
 
 
-def test_numpy_arap_backend_matches_warp(data, tmp_path):
+@pytest.mark.parametrize("backend", ["numpy", "torch"])
+def test_other_arap_backends_match_warp(data, tmp_path, backend):
     a = make_trainer(data, tmp_path / "a", epochs=1).fit(log=lambda s: None)
-    b = make_trainer(data, tmp_path / "b", epochs=1, arap_backend="numpy").fit(log=lambda s: None)
+    b = make_trainer(data, tmp_path / "b", epochs=1, arap_backend=backend).fit(log=lambda s: None)
     assert abs(a[0]["loss"] - b[0]["loss"]) < 1e-4 * a[0]["loss"]
+    # The two CG backends solve to the same tolerance in the same iterations; the direct one reports none.
+    if backend == "torch":
+        assert b[0]["arap_cg_iterations"] == pytest.approx(a[0]["arap_cg_iterations"], rel=0.05)
+    else:
+        assert "arap_cg_iterations" not in b[0]
 
 
 def test_resume_reproduces_losses(data, tmp_path):

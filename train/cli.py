@@ -52,8 +52,9 @@ def build_parser() -> argparse.ArgumentParser:
                      help="replace the run in OUT: its checkpoint, metrics, pictures and TensorBoard logs are "
                           "removed first (without this or --resume, a folder holding a run is refused)")
     t.add_argument("--variant", choices=VARIANTS, default="full", help="Table 1 row (default full)")
-    t.add_argument("--arap-backend", choices=("warp", "numpy"), default="warp",
-                   help="warp (default) or numpy (the reference)")
+    t.add_argument("--arap-backend", choices=("warp", "torch", "numpy"), default="warp",
+                   help="warp (default), torch (the same solver in plain torch ops; with --kernels torch no "
+                        "Warp kernel runs) or numpy (the reference)")
     t.add_argument("--kernels", choices=("warp", "torch"), default="warp",
                    help="spiral/pooling ops: warp (default) or torch")
     t.add_argument("--shape-dim", type=int_at_least(1), default=None,

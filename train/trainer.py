@@ -74,7 +74,8 @@ class TrainConfig:
         epochs, batch_size, lr, eta_min: schedule (``batch_size`` is the global batch over all ranks).
         restart_epochs: cosine warm-restart period in epochs (``None``: one cycle over the run).
         variant: ``"full"``, ``"no-arap"``, ``"no-self-consistency"`` or ``"supervised"`` (Table 1).
-        arap_backend: ``"warp"`` or ``"numpy"``.
+        arap_backend: ``"warp"``, ``"torch"`` (the same CG in plain torch ops: with ``kernels="torch"``,
+            a step with no Warp kernel) or ``"numpy"`` (the reference).
         anchor_fraction: range of the share of ARAP anchors, drawn per batch (release: 1-10 %).
         seed: seeds triplets, augmentation, anchors and the initial weights.
         val_pairs: held-out pose-transfer pairs evaluated per epoch (parametric data only).
@@ -110,8 +111,8 @@ class TrainConfig:
         if self.scale_augmentation not in SCALE_AUGMENTATIONS:
             raise ValueError(f"unknown scale augmentation {self.scale_augmentation!r}; expected "
                              f"{' or '.join(SCALE_AUGMENTATIONS)}")
-        if self.arap_backend not in ("warp", "numpy"):
-            raise ValueError(f"unknown ARAP backend {self.arap_backend!r}; expected warp or numpy")
+        if self.arap_backend not in ("warp", "torch", "numpy"):
+            raise ValueError(f"unknown ARAP backend {self.arap_backend!r}; expected warp, torch or numpy")
         if self.epochs < 1 or self.batch_size < 1 or not self.lr > 0:
             raise ValueError("epochs and batch size must be >= 1 and the learning rate > 0")
         self.anchor_fraction = tuple(float(x) for x in self.anchor_fraction)
@@ -182,6 +183,7 @@ class Trainer:
             from warpshape.arap import ARAPSolver
 
             self.arap = ARAPSolver(train_set.faces, train_set.num_vertices, self.device)
+        self._cg_stats = None  # ARAPStats of the latest CG-solved ARAP step, for the epoch's record
         self.faces = torch.as_tensor(train_set.faces)
         self.epoch = 0  # epochs completed
         self.saved_epoch: int | None = None  # epoch of the checkpoint on disk, written or resumed from
@@ -234,10 +236,12 @@ class Trainer:
                 anchors = self._anchors(len(idx), generator)
                 if self.arap is not None:
                     proxy = self.arap(x3, proxy, anchors, iterations=1)
+                    self._cg_stats = self.arap.last_stats
                 else:
                     from warpshape.arap import arap
 
-                    proxy = arap(x3, proxy, self.faces, anchors, iterations=1, backend="numpy")
+                    proxy = arap(x3, proxy, self.faces, anchors, iterations=1, backend=self.config.arap_backend)
+                    self._cg_stats = proxy.arap_stats if self.config.arap_backend == "torch" else None
                 _sync(self.device)
                 timings["arap"] += time.perf_counter() - t
         return proxy
@@ -310,8 +314,8 @@ class Trainer:
         step_total = sum(timings.values())
         record["arap_share"] = timings["arap"] / step_total if step_total else 0.0
         record["step_seconds"] = {k: v / max(steps, 1) for k, v in timings.items()}
-        if self.arap is not None and self.arap.last_stats is not None:
-            record["arap_cg_iterations"] = float(np.mean(self.arap.last_stats.cg_iterations))
+        if self._cg_stats is not None:
+            record["arap_cg_iterations"] = float(np.mean(self._cg_stats.cg_iterations))
         self.epoch = epoch
         return record
 

@@ -10,12 +10,13 @@ guess ``Y``, uniform weights ``w_ij = 1`` and the one-ring ``N(i)``, one ARAP it
   anchors held at their positions in ``Y`` (Dirichlet values). Its matrix is the uniform graph
   Laplacian restricted to the free vertices, symmetric positive definite.
 
-Two backends with one signature: ``"warp"`` (:class:`ARAPSolver`: Warp kernels, the global step by a
-batched Jacobi-preconditioned conjugate gradient warm-started from the current iterate) and
-``"numpy"`` (a reference in NumPy/SciPy with a sparse LU factorisation, written independently of the
-kernels, for checking the Warp path).
+Three backends with one signature: ``"warp"`` (:class:`ARAPSolver`: Warp kernels, the global step by a
+batched Jacobi-preconditioned conjugate gradient warm-started from the current iterate), ``"torch"``
+(the same algorithm in plain torch ops, :class:`warpshape.torch_arap.TorchARAP`: the pure-torch peer
+the kernels are timed against) and ``"numpy"`` (a reference in NumPy/SciPy with a sparse LU
+factorisation, written independently of the kernels, for checking the Warp path).
 
-Vertices no face uses have no one-ring; both backends keep them at the guess, like anchors.
+Vertices no face uses have no one-ring; every backend keeps them at the guess, like anchors.
 """
 
 from __future__ import annotations
@@ -34,7 +35,7 @@ from .mesh import Template, check_faces
 __all__ = ["arap", "arap_energy", "ARAPSolver", "ARAPStats", "ARAPWorkspace", "reference_operators",
            "reference_rotations", "reference_rhs"]
 
-BACKENDS = ("warp", "numpy")
+BACKENDS = ("warp", "numpy", "torch")
 
 
 @dataclass
@@ -693,6 +694,19 @@ def _solver_for(faces: np.ndarray, num_vertices: int, device) -> ARAPSolver:
     return solver
 
 
+def torch_solver_for(faces: np.ndarray, num_vertices: int, device):
+    """The :class:`~warpshape.torch_arap.TorchARAP` of a topology and device, kept between calls."""
+    from .torch_arap import TorchARAP
+
+    key = ("torch", Template.from_faces(faces, num_vertices).key, str(device))
+    solver = _SOLVERS.get(key)
+    if solver is None:
+        if len(_SOLVERS) >= 8:
+            _SOLVERS.pop(next(iter(_SOLVERS)))
+        solver = _SOLVERS[key] = TorchARAP(faces, num_vertices, device)
+    return solver
+
+
 def arap(rest, guess, faces, anchors, iterations: int = 1, backend: str = "warp", tol: float = 1e-6,
          max_iter: int | None = None) -> torch.Tensor:
     """Make ``guess`` as rigid as possible with respect to ``rest``, anchors held at the guess.
@@ -706,10 +720,13 @@ def arap(rest, guess, faces, anchors, iterations: int = 1, backend: str = "warp"
         anchors: ``(K,)`` vertex indices shared by the batch, or ``(B, K)`` one set per sample; ``K >= 1``,
             no index twice in a set.
         iterations: ARAP iterations (local + global step); the paper uses 1 per training step.
-        backend: ``"warp"`` (Warp kernels + conjugate gradient, on the tensors' device) or ``"numpy"``
-            (NumPy/SciPy reference with a sparse LU factorisation, on the CPU).
+        backend: ``"warp"`` (Warp kernels + conjugate gradient, on the tensors' device), ``"torch"`` (the
+            same Jacobi-preconditioned CG in plain torch ops, :class:`~warpshape.torch_arap.TorchARAP`, on
+            the tensors' device: no Warp kernel) or ``"numpy"`` (NumPy/SciPy reference with a sparse LU
+            factorisation, on the CPU).
         tol: relative residual ``||f - L_ff y_f|| / ||f||`` at which each CG system (mesh x coordinate)
-            stops. Ignored by ``"numpy"``, which solves directly.
+            stops (``"torch"``: the batch stops when all its systems are there). Ignored by ``"numpy"``,
+            which solves directly.
         max_iter: CG iteration cap per global step; default ``max(200, 20 sqrt(V))``. Systems still above
             ``tol`` at the cap are reported with a ``RuntimeWarning``.
 
@@ -737,6 +754,14 @@ def arap(rest, guess, faces, anchors, iterations: int = 1, backend: str = "warp"
     batched = rest.ndim == 3
     a = _check_anchors(anchors, rest.shape[0] if batched else 1, v, batched)
     iterations, tol, max_iter = _check_options(iterations, tol, max_iter)
+    if backend == "torch":
+        r3, g3 = (rest, guess) if batched else (rest[None], guess[None])
+        out, stats = torch_solver_for(f, v, rest.device).solve(
+            r3, g3, torch.as_tensor(a, device=rest.device), iterations, tol, max_iter)
+        out = out if batched else out[0]
+        _warn_unconverged(stats)
+        out.arap_stats = stats
+        return out
     with torch.no_grad():
         out, stats = _arap_numpy(rest, guess, f, a, iterations, tol)
     _warn_unconverged(stats)

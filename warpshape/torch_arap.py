@@ -1,9 +1,12 @@
 """One uniform-weight ARAP iteration in plain torch: the torch counterpart of every ARAP kernel.
 
 :class:`TorchARAP` composes gathers, ``index_add_``, ``torch.linalg.svd`` and a Jacobi-preconditioned
-CG on a torch sparse Laplacian, the way one would write ARAP in torch alone. ``warpshape-profile`` and
-the benchmarks time the Warp kernels against it; ``tests/test_torch_arap.py`` checks it against
-:func:`warpshape.arap.arap`. Anchors are Dirichlet vertices held at the guess, as there.
+CG on a torch sparse Laplacian, the way one would write ARAP in torch alone. It is
+``arap(backend="torch")`` and the trainer's ``--arap-backend torch`` (with ``--kernels torch``, a
+training step with no Warp kernel: the pure-torch peer of ``benchmarks/bench_train_step.py``);
+``warpshape-profile`` times the Warp kernels against its parts. ``tests/test_torch_arap.py`` and
+``tests/test_arap.py`` check it against the NumPy reference. Anchors are Dirichlet vertices held at the
+guess, as there.
 """
 
 from __future__ import annotations
@@ -59,6 +62,9 @@ class TorchARAP:
             self.lap = lap.coalesce()
         self.deg = torch.as_tensor(deg, dtype=torch.float32, device=device)
         self.V = num_vertices
+        self.template = t
+        self._laps = {torch.float32: self.lap}
+        self._components = None
 
     def covariances(self, x, y):
         """``S (B, V, 3, 3)`` from rest ``x`` and guess ``y`` ``(B, V, 3)``."""
@@ -80,23 +86,30 @@ class TorchARAP:
     def cg_state(self, y, b, anchors):
         """Jacobi-PCG state for ``L_ff y_f = b_f + A_fd y_d``, warm-started at ``y``; vectors ``(V, B*3)``."""
         B = y.shape[0]
-        free = torch.ones(B, self.V, device=y.device)
+        # Vertices no face uses have no equation: they stay at the guess, like anchors.
+        free = (self.deg > 0).to(y.dtype).expand(B, -1).clone()
         free.scatter_(1, anchors, 0.0)
         free = free.T.repeat_interleave(3, dim=1)  # (V, B*3), column b*3 + c
-        inv_diag = free / self.deg.clamp(min=1)[:, None]
+        inv_diag = free / self.deg.to(y.dtype).clamp(min=1)[:, None]
         xk = y.permute(1, 0, 2).reshape(self.V, B * 3).clone()
         bk = b.permute(1, 0, 2).reshape(self.V, B * 3)
-        f = free * (bk - torch.sparse.mm(self.lap, xk * (1 - free)))  # Dirichlet values moved to the right-hand side
-        r = free * (bk - torch.sparse.mm(self.lap, xk))
+        lap = self._lap(y.dtype)
+        f = free * (bk - torch.sparse.mm(lap, xk * (1 - free)))  # Dirichlet values moved to the right-hand side
+        r = free * (bk - torch.sparse.mm(lap, xk))
         z = r * inv_diag
         return {"x": xk, "r": r, "z": z, "p": z.clone(), "rz": (r * z).sum(0), "ff": (f * f).sum(0),
-                "free": free, "inv_diag": inv_diag}
+                "free": free, "inv_diag": inv_diag, "lap": lap}
 
-    def cg_iteration(self, s):
-        """One PCG iteration in place: one sparse product, three reductions."""
-        q = s["free"] * torch.sparse.mm(self.lap, s["p"])
+    def cg_iteration(self, s, active=None):
+        """One PCG iteration in place: one sparse product, three reductions.
+
+        ``active``: optional ``(B*3,)`` bool, the systems that take the step (the others stay as they are).
+        """
+        q = s["free"] * torch.sparse.mm(s["lap"], s["p"])
         pq = (s["p"] * q).sum(0)
         alpha = torch.where(pq != 0, s["rz"] / pq, torch.zeros_like(pq))
+        if active is not None:
+            alpha = torch.where(active, alpha, torch.zeros_like(alpha))
         s["x"] += alpha * s["p"]
         s["r"] -= alpha * q
         s["z"] = s["r"] * s["inv_diag"]
@@ -104,6 +117,77 @@ class TorchARAP:
         beta = torch.where(s["rz"] != 0, rz / s["rz"], torch.zeros_like(rz))
         s["p"] = s["z"] + beta * s["p"]
         s["rz"] = rz
+
+    def solve(self, rest, guess, anchors, iterations: int = 1, tol: float = 1e-6, max_iter: int | None = None,
+              check_every: int = 4):
+        """:func:`warpshape.arap.arap`'s semantics in torch alone: its ``backend="torch"``.
+
+        Args:
+            rest, guess: ``(B, V, 3)`` float32/float64 tensors on this object's device, checked by the caller.
+            anchors: ``(B, K)`` int64 tensor of checked, distinct vertex indices per sample.
+            iterations, tol, max_iter: as :func:`~warpshape.arap.arap` (``max_iter=None``:
+                ``max(200, 20 sqrt(V))``); every system runs until all of the batch reach ``tol``, checked
+                every ``check_every`` iterations, and reports the first iteration it was below ``tol``.
+
+        Returns:
+            ``(y, stats)``: ``y (B, V, 3)`` like ``guess``, equal to it at the anchors bit-exactly, and an
+            :class:`~warpshape.arap.ARAPStats`. Unanchored components and far-out-of-range coordinates are
+            handled as the Warp backend handles them (a pinned vertex, then a translation; a power-of-two
+            scale).
+        """
+        import time
+
+        from warpshape.arap import ARAPStats, Components, _power_of_two_scale
+
+        start = time.perf_counter()
+        rest, guess = rest.detach(), guess.detach()
+        B, V = rest.shape[0], self.V
+        max_iter = max(200, 20 * int(np.sqrt(V))) if max_iter is None else int(max_iter)
+        if self._components is None:
+            self._components = Components(self.template, rest.device)
+        comps = self._components
+        loose = comps.unanchored(anchors)
+        held = anchors if not bool(loose.any()) else torch.cat([anchors, comps.pins(loose, anchors)], 1)
+        scale = _power_of_two_scale(rest, guess)
+        x = rest * scale if scale != 1.0 else rest
+        y = guess * scale if scale != 1.0 else guess
+        its, res = [], []
+        with torch.no_grad():
+            for _ in range(int(iterations)):
+                b = self.rhs(x, self.rotations(self.covariances(x, y)))
+                s = self.cg_state(y, b, held)
+                hist = [(s["r"] * s["r"]).sum(0)]
+                k = 0
+                # Converged systems take no further steps, as in the Warp CG.
+                while k < max_iter and not (k % check_every == 0 and bool((hist[-1] <= tol * tol * s["ff"]).all())):
+                    self.cg_iteration(s, hist[-1] > tol * tol * s["ff"])
+                    hist.append((s["r"] * s["r"]).sum(0))
+                    k += 1
+                h = torch.stack(hist).double().cpu().numpy().reshape(k + 1, B, 3)
+                ff = s["ff"].double().cpu().numpy().reshape(B, 3)
+                done = h <= tol * tol * ff[None]
+                first = np.where(done.any(0), done.argmax(0), k)
+                final = np.take_along_axis(h, first[None], 0)[0]
+                rel = np.sqrt(np.divide(final, ff, out=np.zeros_like(final), where=ff > 0))
+                y = s["x"].reshape(V, B, 3).permute(1, 0, 2).contiguous()
+                rel[~torch.isfinite(y).flatten(1).all(1).cpu().numpy()] = np.inf
+                its.append(first.astype(np.int64))
+                res.append(rel)
+            if bool(loose.any()):
+                comps.recentre(y, guess * scale if scale != 1.0 else guess, loose)
+            if scale != 1.0:
+                y = y / scale
+            idx = anchors[..., None].expand(-1, -1, 3)  # scaling back is exact but for subnormals: copy
+            y.scatter_(1, idx, torch.gather(guess, 1, idx))
+        stats = ARAPStats(np.stack(its), np.stack(res), float(tol), max_iter, time.perf_counter() - start,
+                          unanchored_components=loose.sum(1).cpu().numpy().astype(np.int64))
+        return y, stats
+
+    def _lap(self, dtype):
+        lap = self._laps.get(dtype)
+        if lap is None:
+            lap = self._laps[dtype] = self.lap.to(dtype)
+        return lap
 
     def step(self, x, y, anchors, tol: float = 1e-6, max_iter: int = 2000, check_every: int = 4):
         """One ARAP iteration, CG to relative residual ``tol``; returns ``(B, V, 3)``."""
