@@ -37,7 +37,7 @@ median and the p10-p90 spread; ``x warp`` is the counterpart's median over Warp'
 ``--train-step`` adds one training step of :class:`warpshape.train.trainer.Trainer` (the release's
 architecture on the same mesh, synthetic subjects x poses) with Warp kernels and with the pure-torch
 path, split as :meth:`Trainer.step` splits it: data, forward (encode/decode, proxy and losses), ARAP,
-backward, optimiser.
+backward, optimiser. The pure-torch path runs ARAP in torch too (``--arap-backend torch``).
 
 Defaults (V = 6890, B = 8, C = 16, 5 repeats) run in about a minute on a 2-core CPU; the issue's batch
 sizes (32, 64) are in ``benchmarks/``. ``--json`` writes a list of records
@@ -371,7 +371,9 @@ def profile_train_step(rep: Report, vertices, faces, batch, repeat, device, sync
         for kernels in ("warp", "torch"):
             torch.manual_seed(0)
             model = ShapePoseAutoencoder(data.vertices.mean(0), data.faces, ModelConfig(kernels=kernels))
-            trainer = Trainer(model, data, None, TrainConfig(epochs=1, batch_size=batch), out, device=device, quiet=True)
+            # The torch path is torch alone: its ARAP too (TorchARAP, the same CG iterations).
+            config = TrainConfig(epochs=1, batch_size=batch, arap_backend=kernels)
+            trainer = Trainer(model, data, None, config, out, device=device, quiet=True)
             idx = trainer.sampler.triplets(0)[:batch]
             gen = torch.Generator(device=device).manual_seed(0)
             with warnings.catch_warnings():

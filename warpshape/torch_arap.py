@@ -98,14 +98,14 @@ class TorchARAP:
         r = free * (bk - torch.sparse.mm(lap, xk))
         z = r * inv_diag
         return {"x": xk, "r": r, "z": z, "p": z.clone(), "rz": (r * z).sum(0), "ff": (f * f).sum(0),
-                "free": free, "inv_diag": inv_diag, "lap": lap}
+                "free": free, "inv_diag": inv_diag}
 
     def cg_iteration(self, s, active=None):
         """One PCG iteration in place: one sparse product, three reductions.
 
         ``active``: optional ``(B*3,)`` bool, the systems that take the step (the others stay as they are).
         """
-        q = s["free"] * torch.sparse.mm(s["lap"], s["p"])
+        q = s["free"] * torch.sparse.mm(self._lap(s["p"].dtype), s["p"])
         pq = (s["p"] * q).sum(0)
         alpha = torch.where(pq != 0, s["rz"] / pq, torch.zeros_like(pq))
         if active is not None:
