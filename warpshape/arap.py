@@ -694,7 +694,7 @@ def _solver_for(faces: np.ndarray, num_vertices: int, device) -> ARAPSolver:
     return solver
 
 
-def torch_solver_for(faces: np.ndarray, num_vertices: int, device):
+def _torch_solver_for(faces: np.ndarray, num_vertices: int, device):
     """The :class:`~warpshape.torch_arap.TorchARAP` of a topology and device, kept between calls."""
     from .torch_arap import TorchARAP
 
@@ -756,7 +756,7 @@ def arap(rest, guess, faces, anchors, iterations: int = 1, backend: str = "warp"
     iterations, tol, max_iter = _check_options(iterations, tol, max_iter)
     if backend == "torch":
         r3, g3 = (rest, guess) if batched else (rest[None], guess[None])
-        out, stats = torch_solver_for(f, v, rest.device).solve(
+        out, stats = _torch_solver_for(f, v, rest.device).solve(
             r3, g3, torch.as_tensor(a, device=rest.device), iterations, tol, max_iter)
         out = out if batched else out[0]
         _warn_unconverged(stats)

@@ -189,12 +189,7 @@ class TorchARAP:
             lap = self._laps[dtype] = self.lap.to(dtype)
         return lap
 
-    def step(self, x, y, anchors, tol: float = 1e-6, max_iter: int = 2000, check_every: int = 4):
-        """One ARAP iteration, CG to relative residual ``tol``; returns ``(B, V, 3)``."""
-        b = self.rhs(x, self.rotations(self.covariances(x, y)))
-        s = self.cg_state(y, b, anchors)
-        for k in range(max_iter):
-            if k % check_every == 0 and bool(((s["r"] * s["r"]).sum(0) <= tol * tol * s["ff"]).all()):
-                break
-            self.cg_iteration(s)
-        return s["x"].reshape(self.V, x.shape[0], 3).permute(1, 0, 2)
+    def step(self, x, y, anchors, tol: float = 1e-6, max_iter: int | None = None, check_every: int = 4):
+        """One ARAP iteration of ``(B, V, 3)`` meshes with ``(B, K)`` anchors; returns ``(B, V, 3)``
+        (:meth:`solve` without its statistics)."""
+        return self.solve(x, y, anchors, 1, tol, max_iter, check_every)[0]
