@@ -684,26 +684,19 @@ def _arap_numpy(rest, guess, faces, anchors, iterations, tol) -> tuple[torch.Ten
 _SOLVERS: dict = {}
 
 
-def _solver_for(faces: np.ndarray, num_vertices: int, device) -> ARAPSolver:
-    key = (Template.from_faces(faces, num_vertices).key, str(device))
+def _solver_for(faces: np.ndarray, num_vertices: int, device, backend: str = "warp"):
+    """The solver of a backend (``"warp"``: :class:`ARAPSolver`, ``"torch"``:
+    :class:`~warpshape.torch_arap.TorchARAP`) for a topology and device, kept between calls (eight at most)."""
+    key = (backend, Template.from_faces(faces, num_vertices).key, str(device))
     solver = _SOLVERS.get(key)
     if solver is None:
         if len(_SOLVERS) >= 8:
             _SOLVERS.pop(next(iter(_SOLVERS)))
-        solver = _SOLVERS[key] = ARAPSolver(faces, num_vertices, device)
-    return solver
-
-
-def _torch_solver_for(faces: np.ndarray, num_vertices: int, device):
-    """The :class:`~warpshape.torch_arap.TorchARAP` of a topology and device, kept between calls."""
-    from .torch_arap import TorchARAP
-
-    key = ("torch", Template.from_faces(faces, num_vertices).key, str(device))
-    solver = _SOLVERS.get(key)
-    if solver is None:
-        if len(_SOLVERS) >= 8:
-            _SOLVERS.pop(next(iter(_SOLVERS)))
-        solver = _SOLVERS[key] = TorchARAP(faces, num_vertices, device)
+        if backend == "torch":
+            from .torch_arap import TorchARAP as cls
+        else:
+            cls = ARAPSolver
+        solver = _SOLVERS[key] = cls(faces, num_vertices, device)
     return solver
 
 
@@ -756,7 +749,7 @@ def arap(rest, guess, faces, anchors, iterations: int = 1, backend: str = "warp"
     iterations, tol, max_iter = _check_options(iterations, tol, max_iter)
     if backend == "torch":
         r3, g3 = (rest, guess) if batched else (rest[None], guess[None])
-        out, stats = _torch_solver_for(f, v, rest.device).solve(
+        out, stats = _solver_for(f, v, rest.device, "torch").solve(
             r3, g3, torch.as_tensor(a, device=rest.device), iterations, tol, max_iter)
         out = out if batched else out[0]
         _warn_unconverged(stats)
