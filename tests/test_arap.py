@@ -182,12 +182,13 @@ def test_anchors_exact_and_output_like_guess(sphere, dtype, backend):
     assert torch.allclose(one, out[0], atol=1e-6 if dtype == torch.float64 else 1e-4)
 
 
-def test_batch_equals_per_sample(capsule):
+@pytest.mark.parametrize("backend", ["warp", "torch"])
+def test_batch_equals_per_sample(capsule, backend):
     rest, guess, faces, _ = _batch(capsule, torch.float64)
     anchors = _anchors(rest.shape[1], 3, True)
-    out = arap(rest, guess, faces, anchors)
+    out = arap(rest, guess, faces, anchors, backend=backend)
     for b in range(3):
-        single = arap(rest[b : b + 1], guess[b : b + 1], faces, anchors[b : b + 1])
+        single = arap(rest[b : b + 1], guess[b : b + 1], faces, anchors[b : b + 1], backend=backend)
         # Each mesh is an independent set of CG systems: the same arithmetic, batch or not.
         assert torch.allclose(single[0], out[b], atol=1e-12, rtol=0)
 
@@ -207,10 +208,26 @@ def test_solver_reuse_and_stats(sphere):
     assert torch.allclose(b, c, atol=1e-6, rtol=0)
 
 
-def test_nonconvergence_warns(capsule):
+def test_torch_backend_is_the_warp_cg_in_torch(capsule):
+    """Same systems, same stopping rule: in float64 the torch backend takes Warp's iteration counts, in
+    every ARAP iteration, and lands on Warp's answer to rounding. A system that kept iterating after it
+    converged (or stopped early) would move the answer by far more than that."""
+    rest, guess, faces, size = _batch(capsule, torch.float64)
+    anchors = _anchors(rest.shape[1], 3, True)
+    w = arap(rest, guess, faces, anchors, iterations=3)
+    t = arap(rest, guess, faces, anchors, iterations=3, backend="torch")
+    assert t.arap_stats.cg_iterations.shape == (3, 3, 3) and t.arap_stats.converged
+    assert np.array_equal(t.arap_stats.cg_iterations, w.arap_stats.cg_iterations)
+    assert len(np.unique(w.arap_stats.cg_iterations[0])) > 1  # systems stop at different iterations
+    assert float((t - w).abs().max()) < 1e-12 * size
+    np.testing.assert_allclose(t.arap_stats.residuals, w.arap_stats.residuals, rtol=1e-6)
+
+
+@pytest.mark.parametrize("backend", ["warp", "torch"])
+def test_nonconvergence_warns(capsule, backend):
     rest, guess, faces, _ = _batch(capsule, torch.float64)
     with pytest.warns(RuntimeWarning, match=r"did not reach relative residual 1e-06 within 1 iterations"):
-        out = arap(rest, guess, faces, _anchors(rest.shape[1], 3, False), max_iter=1)
+        out = arap(rest, guess, faces, _anchors(rest.shape[1], 3, False), max_iter=1, backend=backend)
     assert not out.arap_stats.converged and torch.isfinite(out).all()
 
 
@@ -335,7 +352,8 @@ def test_component_without_anchor_keeps_the_guess_centroid(sphere, dtype):
     assert float((torch_out - ref).abs().max()) < tol * size
     # The free component is solved, not left at the guess: its ARAP energy drops.
     e0 = arap_energy(v[n:], guess[0, n:], sphere[1])
-    assert float(arap_energy(v[n:], warp_out[0, n:], sphere[1])) < 0.5 * float(e0)
+    for out in (warp_out, torch_out):
+        assert float(arap_energy(v[n:], out[0, n:], sphere[1])) < 0.5 * float(e0)
 
 
 @pytest.mark.parametrize("backend", ["warp", "torch"])

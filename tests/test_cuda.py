@@ -61,8 +61,9 @@ def test_model_forward_and_backward_match_the_cpu(mesh, kernels):
         torch.testing.assert_close(g, p.grad.cpu(), rtol=1e-8, atol=1e-9)
 
 
+@pytest.mark.parametrize("backend", ["warp", "torch"])
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
-def test_arap_matches_the_reference(mesh, dtype):
+def test_arap_matches_the_reference(mesh, dtype, backend):
     from warpshape.arap import arap
     from warpshape.synthetic import deformed_batch, random_anchors
 
@@ -70,7 +71,7 @@ def test_arap_matches_the_reference(mesh, dtype):
     rest, guess = deformed_batch(v, 5, dtype=dtype)
     anchors = random_anchors(5, len(v))
     ref = arap(rest, guess, f, anchors, backend="numpy")
-    out = arap(rest.cuda(), guess.cuda(), f, anchors.cuda())
+    out = arap(rest.cuda(), guess.cuda(), f, anchors.cuda(), backend=backend)
     assert out.device.type == "cuda" and out.arap_stats.converged
     size = float((rest[0].max(0).values - rest[0].min(0).values).norm())
     assert float((out.cpu().double() - ref.double()).abs().max()) < (2e-5 if dtype == torch.float32 else 1e-4) * size

@@ -23,7 +23,7 @@ def test_each_step_and_the_whole_iteration_match_the_reference():
         ref_rot = reference_rotations(x, y, src, dst, scatter)
         np.testing.assert_allclose(rot[b].numpy(), ref_rot, atol=1e-8)
         np.testing.assert_allclose(t.rhs(rest, rot)[b].numpy(), reference_rhs(x, ref_rot, src, dst, scatter), atol=1e-10)
-    # TorchARAP's CG runs in float32 (its Laplacian is float32), like the Warp float32 path.
+    # The CG in float32, like the Warp float32 path.
     out = t.step(rest.float(), guess.float(), anchors)
     ref = arap(rest, guess, f, anchors, backend="numpy")
     size = float((rest[0].max(0).values - rest[0].min(0).values).norm())

@@ -46,7 +46,8 @@ class ARAPStats:
         cg_iterations: ``(iterations, B, 3)`` int64 conjugate-gradient iterations of every system
             (ARAP iteration, mesh, coordinate); 0 for the direct ``"numpy"`` backend.
         residuals: ``(iterations, B, 3)`` float64 final relative residuals ``||f - L_ff y_f|| / ||f||``
-            (for ``"warp"`` the CG's recursive residual, for ``"numpy"`` recomputed from the solution).
+            (for ``"warp"`` and ``"torch"`` the CG's recursive residual, for ``"numpy"`` recomputed from the
+            solution).
             A mesh whose result is not finite (float32 overflow, say) has ``inf``: never converged.
         tol: the requested relative tolerance.
         max_iter: the CG iteration cap used (``None`` for ``"numpy"``).
@@ -718,8 +719,7 @@ def arap(rest, guess, faces, anchors, iterations: int = 1, backend: str = "warp"
             the tensors' device: no Warp kernel) or ``"numpy"`` (NumPy/SciPy reference with a sparse LU
             factorisation, on the CPU).
         tol: relative residual ``||f - L_ff y_f|| / ||f||`` at which each CG system (mesh x coordinate)
-            stops (``"torch"``: the batch stops when all its systems are there). Ignored by ``"numpy"``,
-            which solves directly.
+            stops (``"warp"`` and ``"torch"`` alike). Ignored by ``"numpy"``, which solves directly.
         max_iter: CG iteration cap per global step; default ``max(200, 20 sqrt(V))``. Systems still above
             ``tol`` at the cap are reported with a ``RuntimeWarning``.
 

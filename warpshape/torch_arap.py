@@ -35,13 +35,15 @@ def rotations_from_svd(u, vt, lib):
 
 
 class TorchARAP:
-    """One uniform-weight ARAP iteration in plain torch: the torch counterpart of every ARAP kernel.
+    """Uniform-weight ARAP iterations in plain torch: the torch counterpart of every ARAP kernel.
 
     Args:
         faces: ``(F, 3)`` int64; num_vertices: ``V``; device: torch device.
 
     Edges are the directed one-ring ``(src, dst)``, both directions, ``(E,)`` int64; the Laplacian is a
-    coalesced torch sparse COO ``(V, V)`` float32; CG vectors are ``(V, B*3)`` so one sparse product serves the batch.
+    coalesced torch sparse COO ``(V, V)`` in the meshes' dtype (float32 built here, float64 on first
+    use); CG vectors are ``(V, B*3)`` so one sparse product serves the batch. :meth:`solve` is
+    ``arap(backend="torch")``; the other methods are its parts, which the profiler times one by one.
     """
 
     def __init__(self, faces, num_vertices: int, device):
@@ -124,10 +126,11 @@ class TorchARAP:
 
         Args:
             rest, guess: ``(B, V, 3)`` float32/float64 tensors on this object's device, checked by the caller.
-            anchors: ``(B, K)`` int64 tensor of checked, distinct vertex indices per sample.
+            anchors: ``(B, K)`` int64 tensor of checked, distinct vertex indices per sample, on the same device.
             iterations, tol, max_iter: as :func:`~warpshape.arap.arap` (``max_iter=None``:
-                ``max(200, 20 sqrt(V))``); every system runs until all of the batch reach ``tol``, checked
-                every ``check_every`` iterations, and reports the first iteration it was below ``tol``.
+                ``max(200, 20 sqrt(V))``), as the Warp CG does them: a system that reaches ``tol`` takes no
+                further steps, the batch stops when all have (checked every ``check_every`` iterations),
+                and each reports the first iteration it was at or below ``tol`` and its recursive residual.
 
         Returns:
             ``(y, stats)``: ``y (B, V, 3)`` like ``guess``, equal to it at the anchors bit-exactly, and an
@@ -152,9 +155,14 @@ class TorchARAP:
         x = rest * scale if scale != 1.0 else rest
         y = guess * scale if scale != 1.0 else guess
         its, res = [], []
+        eye = torch.eye(3, dtype=torch.float64, device=rest.device)
         with torch.no_grad():
             for _ in range(int(iterations)):
-                b = self.rhs(x, self.rotations(self.covariances(x, y)))
+                # Rotations fitted in float64 for both dtypes, as the Warp local step does, and the
+                # identity where S_i = 0 (a collapsed one-ring) rather than whatever the SVD returns.
+                cov = self.covariances(x, y).double()
+                rot = torch.where((cov == 0).flatten(-2).all(-1)[..., None, None], eye, self.rotations(cov))
+                b = self.rhs(x, rot.to(x.dtype))
                 s = self.cg_state(y, b, held)
                 hist = [(s["r"] * s["r"]).sum(0)]
                 k = 0
@@ -170,7 +178,8 @@ class TorchARAP:
                 final = np.take_along_axis(h, first[None], 0)[0]
                 rel = np.sqrt(np.divide(final, ff, out=np.zeros_like(final), where=ff > 0))
                 y = s["x"].reshape(V, B, 3).permute(1, 0, 2).contiguous()
-                rel[~torch.isfinite(y).flatten(1).all(1).cpu().numpy()] = np.inf
+                finite = torch.isfinite(y).flatten(1).all(1).cpu().numpy()
+                rel[~(finite & np.isfinite(rel).all(1))] = np.inf
                 its.append(first.astype(np.int64))
                 res.append(rel)
             if bool(loose.any()):
