@@ -1,4 +1,4 @@
-"""One uniform-weight ARAP iteration in plain torch: the torch counterpart of every ARAP kernel.
+"""Uniform-weight ARAP in plain torch: the torch counterpart of every ARAP kernel.
 
 :class:`TorchARAP` composes gathers, ``index_add_``, ``torch.linalg.svd`` and a Jacobi-preconditioned
 CG on a torch sparse Laplacian, the way one would write ARAP in torch alone. It is
