@@ -437,15 +437,8 @@ class ARAPWorkspace:
         A system's count is the first iteration at which it met the tolerance (it took no steps after);
         a mesh whose iterate is not finite (float32 overflow, say) gets residual ``inf``, never converged.
         """
-        bb = self._bb_host()
-        hist = self.w["rr"].numpy()[: k + 1].astype(np.float64)  # (k + 1, B, 3)
-        done = hist <= float(self.tol2) * bb[None]
-        its = np.where(done.any(0), done.argmax(0), k)
-        final = np.take_along_axis(hist, its[None], 0)[0]
-        rel = np.sqrt(np.divide(final, bb, out=np.zeros_like(final), where=bb > 0))
-        finite = torch.isfinite(self.y).flatten(1).all(1).cpu().numpy()
-        rel[~(finite & np.isfinite(rel).all(1))] = np.inf
-        return its, rel
+        hist = self.w["rr"].numpy()[: k + 1]  # (k + 1, B, 3)
+        return _cg_report(hist, self._bb_host(), float(self.tol2), self.y)
 
     def solve(self, iterations: int = 1) -> torch.Tensor:
         """Run ``iterations`` ARAP iterations on the whole batch; returns the iterate ``y (B, V, 3)``."""
@@ -476,6 +469,30 @@ class ARAPWorkspace:
         self.stats.residuals = np.stack(res)
         self.stats.seconds = time.perf_counter() - start
         return self.y
+
+
+def _cg_report(hist, bb, tol2: float, y: torch.Tensor) -> tuple[np.ndarray, np.ndarray]:
+    """``(B, 3)`` int64 iterations and float64 relative residuals of every CG system, from its history.
+
+    Args:
+        hist: ``(k + 1, B, 3)`` ``||r||^2`` of every system after each of ``k`` iterations (row 0: start).
+        bb: ``(B, 3)`` ``||f||^2`` of every system; tol2: the squared relative tolerance the CG used.
+        y: ``(B, V, 3)`` the iterate; a mesh whose iterate is not finite (float32 overflow, say) gets
+            residual ``inf``, never converged.
+
+    A system's count is the first iteration at which it met the tolerance (it took no steps after), else
+    ``k``; its residual is the one at that iteration. Shared by the Warp and torch CG backends.
+    """
+    hist = np.asarray(hist, dtype=np.float64)
+    bb = np.asarray(bb, dtype=np.float64)
+    k = hist.shape[0] - 1
+    done = hist <= tol2 * bb[None]
+    its = np.where(done.any(0), done.argmax(0), k)
+    final = np.take_along_axis(hist, its[None], 0)[0]
+    rel = np.sqrt(np.divide(final, bb, out=np.zeros_like(final), where=bb > 0))
+    finite = torch.isfinite(y).flatten(1).all(1).cpu().numpy()
+    rel[~(finite & np.isfinite(rel).all(1))] = np.inf
+    return its.astype(np.int64), rel
 
 
 def _power_of_two_scale(rest: torch.Tensor, guess: torch.Tensor) -> float:
@@ -752,11 +769,9 @@ def arap(rest, guess, faces, anchors, iterations: int = 1, backend: str = "warp"
         out, stats = _solver_for(f, v, rest.device, "torch").solve(
             r3, g3, torch.as_tensor(a, device=rest.device), iterations, tol, max_iter)
         out = out if batched else out[0]
-        _warn_unconverged(stats)
-        out.arap_stats = stats
-        return out
-    with torch.no_grad():
-        out, stats = _arap_numpy(rest, guess, f, a, iterations, tol)
+    else:
+        with torch.no_grad():
+            out, stats = _arap_numpy(rest, guess, f, a, iterations, tol)
     _warn_unconverged(stats)
     out.arap_stats = stats
     return out

@@ -140,7 +140,7 @@ class TorchARAP:
         """
         import time
 
-        from warpshape.arap import ARAPStats, Components, _power_of_two_scale
+        from warpshape.arap import ARAPStats, Components, _power_of_two_scale, _cg_report
 
         start = time.perf_counter()
         rest, guess = rest.detach(), guess.detach()
@@ -171,16 +171,10 @@ class TorchARAP:
                     self.cg_iteration(s, hist[-1] > tol * tol * s["ff"])
                     hist.append((s["r"] * s["r"]).sum(0))
                     k += 1
-                h = torch.stack(hist).double().cpu().numpy().reshape(k + 1, B, 3)
-                ff = s["ff"].double().cpu().numpy().reshape(B, 3)
-                done = h <= tol * tol * ff[None]
-                first = np.where(done.any(0), done.argmax(0), k)
-                final = np.take_along_axis(h, first[None], 0)[0]
-                rel = np.sqrt(np.divide(final, ff, out=np.zeros_like(final), where=ff > 0))
                 y = s["x"].reshape(V, B, 3).permute(1, 0, 2).contiguous()
-                finite = torch.isfinite(y).flatten(1).all(1).cpu().numpy()
-                rel[~(finite & np.isfinite(rel).all(1))] = np.inf
-                its.append(first.astype(np.int64))
+                first, rel = _cg_report(torch.stack(hist).cpu().numpy().reshape(k + 1, B, 3),
+                                       s["ff"].cpu().numpy().reshape(B, 3), tol * tol, y)
+                its.append(first)
                 res.append(rel)
             if bool(loose.any()):
                 comps.recentre(y, guess * scale if scale != 1.0 else guess, loose)
