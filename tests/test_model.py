@@ -8,6 +8,7 @@ import torch
 import trimesh
 
 from warpshape.model import ModelConfig, ShapePoseAutoencoder
+from warpshape.nn import SpiralConv
 
 SMALL = ModelConfig(shape_dim=3, pose_dim=5, shape_channels=(4, 8, 8, 8), pose_channels=(8, 8, 16, 16),
                     decoder_channels=(16, 16, 8, 8))
@@ -69,6 +70,24 @@ def test_warp_and_torch_kernels_agree(mesh):
     gb = torch.autograd.grad(yb.square().sum(), list(b.parameters()))
     for p, q in zip(ga, gb):
         torch.testing.assert_close(p, q, rtol=1e-8, atol=1e-10)
+
+
+def test_encoders_compute_only_the_vertices_their_selection_keeps(mesh):
+    v, f = mesh
+    torch.manual_seed(0)
+    model = ShapePoseAutoencoder(v, f, SMALL).double()
+    x = torch.as_tensor(v)[None].repeat(2, 1, 1) * torch.tensor([1.0, 0.8])[:, None, None]
+    for enc in (model.shape_encoder, model.pose_encoder):
+        assert all(enc.fused)
+        for conv, down in zip(enc.convs, enc.downs):
+            assert conv.num_rows == down.shape[0] and conv.num_vertices == down.shape[1]
+        # The release's order, every vertex convolved and then D applied, gives the same code.
+        h = model._normalized(x)
+        for conv, down in zip(enc.convs, enc.downs):
+            whole = SpiralConv(conv.in_channels, conv.out_channels, conv.spirals).double()
+            whole.load_state_dict(conv.state_dict())
+            h = down(enc.act(whole(h)))
+        torch.testing.assert_close(enc(model._normalized(x)), enc.head(h.reshape(2, -1)), rtol=1e-12, atol=1e-12)
 
 
 def test_config_validation():

@@ -9,8 +9,8 @@ import scipy.sparse as sp
 import torch
 
 from warpshape.hierarchy import build_hierarchy
-from warpshape.nn import Pool, SpiralConv
-from warpshape.ops import CSR, sparse_matmul, spiral_gather
+from warpshape.nn import Pool, SpiralConv, selected_rows
+from warpshape.ops import CSR, sparse_matmul, spiral_gather, spiral_index
 from warpshape.spirals import build_spirals
 
 
@@ -155,6 +155,70 @@ def test_spiral_conv_forms_agree(spirals, c_in, c_out):
         for a, b in zip(g, grads[0]):
             torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-10)
     assert SpiralConv(c_in, c_out, spirals).form == ("gather-sum" if c_out < c_in else "gather")
+
+
+@pytest.mark.parametrize("backend,form", [("warp", "gather"), ("warp", "gather-sum"), ("torch", "gather")])
+@pytest.mark.parametrize("c_in,c_out", [(3, 8), (8, 3)])
+def test_spiral_conv_at_some_rows_is_the_conv_then_those_rows(spirals, backend, form, c_in, c_out):
+    torch.manual_seed(1)
+    v = spirals.shape[0]
+    rows = torch.randperm(v)[: v // 4]  # in any order, as a selection's kept vertices come
+    full = SpiralConv(c_in, c_out, spirals, backend=backend, form=form).double()
+    part = SpiralConv(c_in, c_out, spirals, backend=backend, form=form, rows=rows).double()
+    part.load_state_dict(full.state_dict())  # same persistent state: old checkpoints load
+    x = torch.randn(3, v, c_in, dtype=torch.float64, requires_grad=True)
+    y = part(x)
+    assert y.shape == (3, len(rows), c_out)
+    # The same numbers a whole-mesh conv gives at those rows (a gather copies; each row is its own sum).
+    assert torch.equal(y, full(x)[:, rows])
+    g = torch.randn_like(y)
+    gx, gw = torch.autograd.grad(y, [x, part.layer.weight], g)
+    # Its gradients are the whole conv's with the other rows' output gradients zero.
+    g_full = torch.zeros(3, v, c_out, dtype=torch.float64)
+    g_full[:, rows] = g
+    fx, fw = torch.autograd.grad(full(x), [x, full.layer.weight], g_full)
+    torch.testing.assert_close(gx, fx, rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(gw, fw, rtol=1e-12, atol=1e-12)
+    assert f"rows={len(rows)} of {v}" in repr(part)
+
+
+def test_spiral_conv_at_some_rows_gradcheck(padded_spirals):
+    s, v = padded_spirals
+    for form in ("gather", "gather-sum"):
+        conv = SpiralConv(3, 2, s, form=form, rows=torch.tensor([5, 1, 3])).double()
+        x = torch.randn(2, v, 3, dtype=torch.float64, requires_grad=True)
+        assert torch.autograd.gradcheck(conv, (x,))
+        assert torch.autograd.gradgradcheck(lambda t: conv(t) ** 2, (x,))
+
+
+def test_spiral_rows_bad_input(spirals):
+    v = spirals.shape[0]
+    for rows, message in [(torch.tensor([0, v]), "rows: vertex indices must lie"),
+                          (torch.tensor([-1]), "rows: vertex indices must lie"),
+                          (torch.tensor([[0, 1]]), "1-D integer"), (torch.tensor([0.0]), "1-D integer")]:
+        with pytest.raises(ValueError, match=message):
+            SpiralConv(3, 4, spirals, rows=rows)
+    x = torch.randn(2, v, 3)
+    # A plain table of fewer rows is another mesh's, not a subset: only a SpiralIndex says which V it reads.
+    with pytest.raises(ValueError, match="rows, x has"):
+        spiral_gather(x, spirals[:10])
+    index = spiral_index(spirals[:10], num_vertices=v)
+    assert spiral_gather(x, index).shape == (2, 10, 9 * 3)
+    with pytest.raises(ValueError, match="vertices|rows"):
+        spiral_gather(x[:, :-1], index)
+    with pytest.raises(ValueError, match="indices must lie"):
+        spiral_index(spirals[:10], num_vertices=v - 100)
+
+
+def test_selected_rows_reads_a_selection_only(sphere):
+    v, f = sphere
+    levels = build_hierarchy(v, f, factors=(4,))
+    down = CSR.from_scipy(levels[1].down, torch.float64)
+    keep = selected_rows(down)
+    assert keep is not None and torch.equal(keep, torch.as_tensor(levels[1].down.indices).long())
+    assert selected_rows(CSR.from_scipy(levels[1].up, torch.float64)) is None  # barycentric rows
+    scaled = CSR(down.indptr, down.indices, down.values * 2, down.shape)
+    assert selected_rows(scaled) is None
 
 
 def test_spiral_conv_gradcheck(padded_spirals):

@@ -27,7 +27,7 @@ from torch import nn
 
 from .hierarchy import Level, build_hierarchy, check_csr, check_index, from_arrays, level_sizes, to_arrays
 from .mesh import check_faces, check_vertices
-from .nn import Pool, SpiralConv
+from .nn import Pool, SpiralConv, selected_rows
 from .spirals import build_spirals, spiral_length
 
 NEGATIVE_SLOPE = 0.02  # LeakyReLU slope of the release
@@ -124,21 +124,31 @@ def _act() -> nn.Module:
 
 
 class SpiralEncoder(nn.Module):
-    """Spiral convolutions with down-sampling, then a Linear map to a code: ``(B, V, 3) -> (B, dim)``."""
+    """Spiral convolutions with down-sampling, then a Linear map to a code: ``(B, V, 3) -> (B, dim)``.
+
+    Where a level's down-sampling is a selection (the COMA hierarchy's ``D``), its convolution is
+    computed at the kept vertices only (:class:`SpiralConv`'s ``rows``): the activation acts per entry,
+    so ``act(conv(x))[keep]`` is ``D act(conv(x))`` without the three quarters of the level that ``D``
+    drops. Other down-sampling matrices are applied as they are.
+    """
 
     def __init__(self, spirals, downs, coarse_vertices: int, channels, dim: int, kernels: str):
         super().__init__()
         widths = (3,) + tuple(channels)
+        keep = [selected_rows(down.matrix) for down in downs]
         self.convs = nn.ModuleList(
-            SpiralConv(widths[k], widths[k + 1], spirals[k], backend=kernels) for k in range(len(downs))
+            SpiralConv(widths[k], widths[k + 1], spirals[k], backend=kernels, rows=keep[k]) for k in range(len(downs))
         )
-        self.downs = nn.ModuleList(downs)
+        self.downs = nn.ModuleList(downs)  # saved with the weights and checked on load, even where fused
+        self.fused = tuple(k is not None for k in keep)
         self.act = _act()
         self.head = nn.Linear(coarse_vertices * widths[-1], dim)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        for conv, down in zip(self.convs, self.downs):
-            x = down(self.act(conv(x)))
+        for conv, down, fused in zip(self.convs, self.downs, self.fused):
+            x = self.act(conv(x))
+            if not fused:
+                x = down(x)
         return self.head(x.reshape(x.shape[0], -1))
 
 

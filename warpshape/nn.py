@@ -36,14 +36,35 @@ def _csr_buffer(module: nn.Module, prefix: str, shape, dtype: torch.dtype | None
                static=True)
 
 
-def _gather_sum_csr(spirals: torch.Tensor) -> CSR:
-    """``(V, V*L)`` matrix summing row ``spirals[v, l] * L + l`` of ``Z (B, V*L, C)`` into ``v``."""
-    v, length = spirals.shape
+def _gather_sum_csr(spirals: torch.Tensor, num_vertices: int) -> CSR:
+    """``(R, V*L)`` matrix summing row ``spirals[r, l] * L + l`` of ``Z (B, V*L, C)`` into ``r``, for an
+    ``(R, L)`` table with entries in ``[0, V]`` (``V``: padding, summed as nothing)."""
+    r, length = spirals.shape
     flat = spirals.reshape(-1)
-    keep = flat < v
-    rows = torch.arange(v).repeat_interleave(length)[keep]
-    cols = (flat * length + torch.arange(length).repeat(v))[keep]
-    return CSR.from_coo(rows, cols, torch.ones(int(keep.sum())), (v, v * length))
+    keep = flat < num_vertices
+    rows = torch.arange(r).repeat_interleave(length)[keep]
+    cols = (flat * length + torch.arange(length).repeat(r))[keep]
+    return CSR.from_coo(rows, cols, torch.ones(int(keep.sum())), (r, num_vertices * length))
+
+
+def _check_rows(rows, num_vertices: int) -> torch.Tensor:
+    r = torch.as_tensor(rows)
+    if r.dim() != 1 or r.dtype.is_floating_point or r.dtype == torch.bool:
+        raise ValueError(f"rows: expected a 1-D integer tensor, got {tuple(r.shape)} {r.dtype}")
+    if r.numel() and (int(r.min()) < 0 or int(r.max()) >= num_vertices):
+        raise ValueError(f"rows: vertex indices must lie in [0, {num_vertices}), found {int(r.min())}..{int(r.max())}")
+    return r.long().cpu()
+
+
+def selected_rows(matrix: CSR) -> torch.Tensor | None:
+    """The kept columns of a selection matrix (every row one entry equal to 1), else ``None``.
+
+    Shapes: ``matrix`` ``(R, N)``; returns ``(R,)`` int64, ``rows[i]`` the column row ``i`` selects.
+    """
+    indptr = matrix.indptr.cpu().long()
+    if not torch.equal(indptr, torch.arange(matrix.shape[0] + 1)) or not bool((matrix.values.cpu() == 1).all()):
+        return None
+    return matrix.indices.cpu().long()
 
 
 class SpiralConv(nn.Module):
@@ -58,17 +79,25 @@ class SpiralConv(nn.Module):
     (``gather-sum`` when ``C_out < C_in``), which is also the one that measured faster on every pair
     of the release's widths (``benchmarks/bench_spiral.py``; figures in ``benchmarks/RESULTS.md``).
 
+    ``rows`` computes the outputs of those vertices only, ``y[:, rows]``: an encoder level whose
+    down-sampling is a selection keeps a quarter of the vertices, so the other three quarters of the
+    gather, the Linear and their gradients need not be computed (the output is the same numbers).
+
     Args:
         in_channels: ``C_in``.
         out_channels: ``C_out``.
         spirals: ``(V, L)`` integer spiral table (entries in ``[0, V]``, ``V`` = padding).
         backend: ``"warp"`` or ``"torch"`` (``index_select`` reference; always the gather form).
         form: ``"auto"``, ``"gather"`` or ``"gather-sum"``.
+        rows: optional ``(R,)`` integer vertex indices in ``[0, V)``: the vertices whose outputs are
+            computed, in this order (default: all ``V``).
 
-    Shapes: input ``(B, V, C_in)``, output ``(B, V, C_out)``, float32 or float64.
+    Shapes: input ``(B, V, C_in)``, output ``(B, R, C_out)`` (``R = V`` without ``rows``), float32 or
+    float64.
     """
 
-    def __init__(self, in_channels: int, out_channels: int, spirals, backend: str = "warp", form: str = "auto"):
+    def __init__(self, in_channels: int, out_channels: int, spirals, backend: str = "warp", form: str = "auto",
+                 rows=None):
         super().__init__()
         check_backend(backend)
         if form not in FORMS:
@@ -77,6 +106,9 @@ class SpiralConv(nn.Module):
         self.in_channels = int(in_channels)
         self.out_channels = int(out_channels)
         self.num_vertices, self.seq_length = int(s.shape[0]), int(s.shape[1])
+        self.rows = None if rows is None else _check_rows(rows, self.num_vertices)
+        table = s if self.rows is None else s[self.rows]
+        self.num_rows = int(table.shape[0])
         self.backend = backend
         if backend == "torch":
             form = "gather"  # the reference is SpiralNet++'s index_select + Linear
@@ -84,15 +116,18 @@ class SpiralConv(nn.Module):
             form = "gather-sum" if out_channels < in_channels else "gather"
         self.form = form
         self.layer = nn.Linear(in_channels * self.seq_length, out_channels)
-        self.register_buffer("spirals", s)
-        # The kernels read int32; converting once here keeps the cast out of every forward pass.
-        self.register_buffer("spirals_int32", s.to(torch.int32), persistent=False)
-        if form == "gather" and backend == "warp":  # the inverse gather: the backward of the Warp gather
-            index = spiral_index(s)
+        self.register_buffer("spirals", s)  # the whole table: saved, and checked on load (model.py)
+        # The table gathered, spirals[rows]. The kernels read int32; converting once here keeps the cast
+        # out of every forward pass.
+        self.register_buffer("spirals_int32", table.to(torch.int32), persistent=False)
+        if form == "gather" and (backend == "warp" or self.rows is not None):
+            # The inverse gather, the backward of the Warp gather (the torch reference needs only the
+            # table, but spiral_gather takes a table of fewer rows as a SpiralIndex alone).
+            index = spiral_index(table, num_vertices=self.num_vertices)
             _register_csr(self, "inverse", index.inverse, persistent=False)
             _register_csr(self, "gather", index.gather, persistent=False)
         elif form == "gather-sum":
-            a = _gather_sum_csr(s)
+            a = _gather_sum_csr(table, self.num_vertices)
             _register_csr(self, "gsum", a, persistent=False)
             _register_csr(self, "gsum_t", a.transpose(), persistent=False)
         self.reset_parameters()
@@ -102,11 +137,11 @@ class SpiralConv(nn.Module):
         nn.init.zeros_(self.layer.bias)
 
     def _index(self) -> SpiralIndex:
-        v, length = self.num_vertices, self.seq_length
+        v, r, length = self.num_vertices, self.num_rows, self.seq_length
         return SpiralIndex(
             self.spirals_int32,
-            _csr_buffer(self, "inverse", (v, v * length)),
-            _csr_buffer(self, "gather", (v * length, v)),
+            _csr_buffer(self, "inverse", (v, r * length)),
+            _csr_buffer(self, "gather", (r * length, v)),
             static=True,
         )
 
@@ -116,22 +151,24 @@ class SpiralConv(nn.Module):
                 f"SpiralConv: expected input (B, {self.num_vertices}, {self.in_channels}), got {tuple(x.shape)}"
             )
         if self.backend == "torch":
-            return self.layer(spiral_gather(x, self.spirals, backend="torch"))
+            table = self.spirals if self.rows is None else self._index()
+            return self.layer(spiral_gather(x, table, backend="torch"))
         if self.form == "gather":
             return self.layer(spiral_gather(x, self._index()))
         b, v, c_in = x.shape
-        length, c_out = self.seq_length, self.out_channels
+        r, length, c_out = self.num_rows, self.seq_length, self.out_channels
         # W (C_out, L*C_in) -> (C_in, L*C_out): block l maps x[u] to its contribution at spiral slot l.
         w = self.layer.weight.reshape(c_out, length, c_in).permute(2, 1, 0).reshape(c_in, length * c_out)
         z = (x @ w).reshape(b, v * length, c_out)
-        a = _csr_buffer(self, "gsum", (v, v * length), z.dtype)
-        a_t = _csr_buffer(self, "gsum_t", (v * length, v), z.dtype)
+        a = _csr_buffer(self, "gsum", (r, v * length), z.dtype)
+        a_t = _csr_buffer(self, "gsum_t", (v * length, r), z.dtype)
         return sparse_matmul(z, a, a_t) + self.layer.bias
 
     def extra_repr(self) -> str:
+        rows = "" if self.rows is None else f", rows={self.num_rows} of {self.num_vertices}"
         return (
             f"{self.in_channels}, {self.out_channels}, seq_length={self.seq_length}, "
-            f"form={self.form!r}, backend={self.backend!r}"
+            f"form={self.form!r}, backend={self.backend!r}{rows}"
         )
 
 
@@ -158,6 +195,11 @@ class Pool(nn.Module):
         self.backend = backend
         _register_csr(self, "a", a, persistent=True)
         _register_csr(self, "a_t", a.transpose(), persistent=False)
+
+    @property
+    def matrix(self) -> CSR:
+        """The ``(R, N)`` matrix, as held in the buffers (float64 values unless the module was cast)."""
+        return _csr_buffer(self, "a", self.shape)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         a = _csr_buffer(self, "a", self.shape, x.dtype)

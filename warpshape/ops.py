@@ -185,10 +185,12 @@ class SpiralIndex:
     """A spiral table prepared for the Warp gather.
 
     Attributes:
-        spirals: ``(V, L)`` int32, entries in ``[0, V]``; ``V`` is the zero padding row.
-        inverse: the transposed gather as a ``(V, V*L)`` :class:`CSR` matrix (row ``u`` lists the
-            flattened output positions ``v*L + l`` that read vertex ``u``), used by the backward pass.
-        gather: the gather itself as a ``(V*L, V)`` :class:`CSR` matrix (the backward of the
+        spirals: ``(R, L)`` int32, entries in ``[0, V]``; ``V`` is the zero padding row. ``R = V`` for
+            the spirals of a whole mesh; a table of fewer rows gathers the spirals of some vertices only
+            (those a following selection keeps, see :class:`warpshape.nn.SpiralConv`).
+        inverse: the transposed gather as a ``(V, R*L)`` :class:`CSR` matrix (row ``u`` lists the
+            flattened output positions ``r*L + l`` that read vertex ``u``), used by the backward pass.
+        gather: the gather itself as a ``(R*L, V)`` :class:`CSR` matrix (the backward of the
             backward, for double differentiation).
         static: ``spirals`` is long-lived (a module's buffer): its Warp view is made once (see
             :class:`CSR`).
@@ -201,6 +203,12 @@ class SpiralIndex:
 
     @property
     def num_vertices(self) -> int:
+        """``V``, the vertices of the features the table reads."""
+        return int(self.inverse.shape[0])
+
+    @property
+    def num_rows(self) -> int:
+        """``R``, the vertices whose spirals are gathered."""
         return int(self.spirals.shape[0])
 
     @property
@@ -213,15 +221,19 @@ class SpiralIndex:
                            static=self.static and spirals is self.spirals)
 
 
-def check_spirals(spirals, num_vertices: int | None = None) -> torch.Tensor:
-    """Validate a ``(V, L)`` spiral table (entries in ``[0, V]``) and return it as int64."""
+def check_spirals(spirals, num_vertices: int | None = None, square: bool = True) -> torch.Tensor:
+    """Validate an ``(R, L)`` spiral table (entries in ``[0, V]``, ``V = num_vertices``) and return it as int64.
+
+    ``V`` defaults to ``R``. With ``square`` (the default) the table must have one row per vertex,
+    ``R = V``: a table of another mesh then fails here instead of reading the wrong vertices.
+    """
     s = torch.as_tensor(spirals)
     if s.dim() != 2 or s.shape[1] == 0:
         raise ValueError(f"spirals: expected shape (V, L) with L >= 1, got {tuple(s.shape)}")
     if s.dtype.is_floating_point or s.dtype == torch.bool:
         raise ValueError(f"spirals: expected an integer tensor, got {s.dtype}")
-    v = s.shape[0] if num_vertices is None else num_vertices
-    if s.shape[0] != v:
+    v = s.shape[0] if num_vertices is None else int(num_vertices)
+    if square and s.shape[0] != v:
         raise ValueError(f"spirals: has {s.shape[0]} rows, x has {v} vertices")
     if s.numel() and (int(s.min()) < 0 or int(s.max()) > v):
         raise ValueError(f"spirals: indices must lie in [0, {v}] ({v} is the zero padding), found "
@@ -229,16 +241,24 @@ def check_spirals(spirals, num_vertices: int | None = None) -> torch.Tensor:
     return s.long()
 
 
-def spiral_index(spirals, dtype=torch.float32) -> SpiralIndex:
-    """Prepare a ``(V, L)`` spiral table for :func:`spiral_gather` (int32 copy plus the inverse CSR)."""
-    s = check_spirals(spirals)
-    v, length = s.shape
+def spiral_index(spirals, dtype=torch.float32, num_vertices: int | None = None) -> SpiralIndex:
+    """Prepare an ``(R, L)`` spiral table for :func:`spiral_gather` (int32 copy plus the inverse CSR).
+
+    Args:
+        spirals: ``(R, L)`` integer table, entries in ``[0, V]`` (``V`` gathers zeros).
+        dtype: float dtype of the CSR values (the features' dtype).
+        num_vertices: ``V``, the vertices of the features it will read; default ``R``. Give it to gather
+            the spirals of some vertices only (``R < V`` rows, e.g. ``spirals[keep]``).
+    """
+    s = check_spirals(spirals, num_vertices, square=num_vertices is None)
+    r, length = s.shape
+    v = r if num_vertices is None else int(num_vertices)
     flat = s.reshape(-1).cpu()
     keep = flat < v
-    positions = torch.arange(v * length)[keep]
+    positions = torch.arange(r * length)[keep]
     ones = torch.ones(int(keep.sum()), dtype=dtype)
-    inverse = CSR.from_coo(flat[keep], positions, ones, (v, v * length), dtype)
-    gather = CSR.from_coo(positions, flat[keep], ones, (v * length, v), dtype)
+    inverse = CSR.from_coo(flat[keep], positions, ones, (v, r * length), dtype)
+    gather = CSR.from_coo(positions, flat[keep], ones, (r * length, v), dtype)
     return SpiralIndex(s.to(torch.int32), inverse.to(s.device), gather.to(s.device))
 
 
@@ -250,7 +270,7 @@ class _SpiralGather(torch.autograd.Function):
 
         x = x.contiguous()
         b, v, c = x.shape
-        out = torch.empty((b, v, index.length * c), dtype=x.dtype, device=x.device)
+        out = torch.empty((b, index.num_rows, index.length * c), dtype=x.dtype, device=x.device)
         width = vector_width(c)
         kspiral.gather(
             _feature_view(x, width),
@@ -260,6 +280,7 @@ class _SpiralGather(torch.autograd.Function):
             num_channels=c // width,
             stream=_warp.stream_of(x),
             threads=torch.get_num_threads(),
+            num_inputs=v,
         )
         ctx.index = index
         ctx.channels = c
@@ -268,8 +289,8 @@ class _SpiralGather(torch.autograd.Function):
     @staticmethod
     def backward(ctx, grad_out):
         index = ctx.index
-        b, v, _ = grad_out.shape
-        rows = grad_out.contiguous().view(b, v * index.length, ctx.channels)
+        b, r, _ = grad_out.shape
+        rows = grad_out.contiguous().view(b, r * index.length, ctx.channels)
         # The inverse gather is a sparse product with the transposed selection; differentiable again.
         return sparse_matmul(rows, index.inverse, index.gather), None
 
@@ -281,12 +302,13 @@ def spiral_gather(x: torch.Tensor, spirals, backend: str = "warp") -> torch.Tens
         x: ``(B, V, C)`` float32/float64 vertex features.
         spirals: ``(V, L)`` integer tensor with entries in ``[0, V]`` (``V`` gathers zeros, for padding),
             or a :class:`SpiralIndex` built once by :func:`spiral_index` (faster in loops: it caches the
-            inverse index the backward pass needs).
+            inverse index the backward pass needs). Only a :class:`SpiralIndex` may hold ``R != V`` rows
+            (``spiral_index(table, num_vertices=V)``), so a plain table of another mesh is an error.
         backend: ``"warp"`` (default) or ``"torch"`` (``index_select``, the reference).
 
     Returns:
-        ``(B, V, L*C)`` with ``x``'s dtype and device. Differentiable in ``x``; padding entries get
-        zero values and pass no gradient.
+        ``(B, R, L*C)`` with ``x``'s dtype and device (``R = V`` for a plain table). Differentiable in
+        ``x``; padding entries get zero values and pass no gradient.
     """
     check_backend(backend)
     if isinstance(spirals, SpiralIndex):
@@ -298,9 +320,9 @@ def spiral_gather(x: torch.Tensor, spirals, backend: str = "warp") -> torch.Tens
         table = check_spirals(spirals, x.shape[1]).to(x.device)
         index = None
     if backend == "torch":
-        b, v, c = x.shape
+        b, _, c = x.shape
         padded = torch.cat([x, x.new_zeros(b, 1, c)], dim=1)
-        return padded.index_select(1, table.to(x.device).long().reshape(-1)).reshape(b, v, -1)
+        return padded.index_select(1, table.to(x.device).long().reshape(-1)).reshape(b, table.shape[0], -1)
     if index is None:
         index = spiral_index(table, x.dtype)
     elif index.spirals.device != x.device or index.inverse.values.dtype != x.dtype:
