@@ -32,8 +32,9 @@ def build_parser() -> argparse.ArgumentParser:
     add_dataset_arguments(p)
     t = p.add_argument_group("training")
     t.add_argument("--preset", choices=sorted(PRESETS), default="quick",
-                   help="training schedule. quick (default): a useful model in under 15 min on a 2-core CPU; "
-                        "long: the same over 48 epochs instead of 11 (under an hour); "
+                   help=f"training schedule. quick (default): a useful model in under 15 min on a 2-core CPU "
+                        f"({PRESETS['quick']['epochs']} epochs); long: the same over {PRESETS['long']['epochs']} "
+                        "epochs (under an hour); "
                         "paper: the release's (200 epochs, batch 64), with smal's paper-sized data unless "
                         "--data-preset says otherwise")
     t.add_argument("--out", default=None, help=f"output folder (default {DEFAULT_OUT}/<dataset>)")
