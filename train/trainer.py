@@ -36,15 +36,16 @@ SCALE_AUGMENTATIONS = ("batch", "size")
 # dataset (3,456 training meshes, 432 steps an epoch) on a 2-core CPU in under fifteen minutes, at
 # batch 8 (batch 16 learned less per mesh seen and was level in the same minutes; lr 5e-4, 2e-3 and
 # 3e-3 did worse than 1e-3).
-# 17 epochs take ~14 minutes here with a cold dataset cache (0.11 s a step): the fewest that brought the
-# held-out reconstruction under 20 mm (14: 20.8, 16: 19.9-20.0, 17: 19.7). "long": the quick preset's
-# model and recipe over 48 epochs, ~38 minutes here run alone.
+# 19 epochs took 13 min 8 s here with a cold dataset cache (0.095 s a step), leaving ~2 minutes for
+# slower hours; 17 were the fewest that brought the held-out reconstruction under 20 mm (14: 20.8,
+# 16: 19.9-20.0, 17: 19.7, 19: 19.1). "long": the quick preset's model and recipe over 48 epochs,
+# about 35 minutes here run alone.
 # docs/learning_curves.md has the measurements behind every quick-preset choice.
 # Both CPU presets give T's scale per mesh, to the size of a random training mesh ("size"): the
 # quadrupeds span 10x in size and the release's +-30 % per batch let the pose code carry it; hiding it
 # took 6.6 mm off the pose-transfer error at equal steps (two seeds), for 3.9 mm of reconstruction.
 PRESETS = {
-    "quick": dict(epochs=17, batch_size=8, lr=1e-3, eta_min=1e-5, restart_epochs=None, scale_augmentation="size"),
+    "quick": dict(epochs=19, batch_size=8, lr=1e-3, eta_min=1e-5, restart_epochs=None, scale_augmentation="size"),
     "long": dict(epochs=48, batch_size=8, lr=1e-3, eta_min=1e-5, restart_epochs=None, scale_augmentation="size"),
     "paper": dict(epochs=200, batch_size=64, lr=1e-3, eta_min=1e-5, restart_epochs=50),
 }
