@@ -32,9 +32,9 @@ def gather_spiral(
     wanted); the ``(b, r)`` of flat index ``n = b * R + r`` in ``[start, stop)``, ``grain`` of them per
     thread in turn (kernels/launch.py).
 
-    Each ``(b, v)`` writes its whole ``L * C`` output row, contiguous: on the CPU, where a launch
+    Each ``(b, r)`` writes its whole ``L * C`` output row, contiguous: on the CPU, where a launch
     chunk runs its threads one after the other, this streams through ``out`` in memory order
-    (measured faster than a thread per ``(b, v, l)``, and several times faster than one per element;
+    (measured faster than a thread per ``(b, r, l)``, and several times faster than one per element;
     ``benchmarks/RESULTS.md``); on CUDA (grain 1) consecutive threads still write consecutive rows.
     """
     n = start + wp.tid() * grain

@@ -23,14 +23,18 @@ def mesh():
     return closed_mesh(1200)
 
 
+@pytest.mark.parametrize("some_rows", [False, True])
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 @pytest.mark.parametrize("channels", [3, 8, 16])
-def test_spiral_gather_and_its_gradient_match_the_cpu(mesh, dtype, channels):
+def test_spiral_gather_and_its_gradient_match_the_cpu(mesh, dtype, channels, some_rows):
     from warpshape.ops import spiral_gather, spiral_index
     from warpshape.spirals import build_spirals
 
     v, f = mesh
-    index = spiral_index(build_spirals(f, len(v), 9), dtype)
+    table = build_spirals(f, len(v), 9)
+    if some_rows:  # the spirals of a quarter of the vertices, as an encoder level gathers them
+        table = table[torch.randperm(len(v), generator=torch.Generator().manual_seed(0))[: len(v) // 4]]
+    index = spiral_index(table, dtype, num_vertices=len(v))
     x = torch.randn(4, len(v), channels, dtype=dtype, requires_grad=True)
     xc = x.detach().cuda().requires_grad_(True)
     y, yc = spiral_gather(x, index), spiral_gather(xc, index.to("cuda"))

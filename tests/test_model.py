@@ -90,6 +90,27 @@ def test_encoders_compute_only_the_vertices_their_selection_keeps(mesh):
         torch.testing.assert_close(enc(model._normalized(x)), enc.head(h.reshape(2, -1)), rtol=1e-12, atol=1e-12)
 
 
+def test_an_encoder_applies_a_down_sampling_that_is_not_a_selection(mesh):
+    from warpshape.hierarchy import build_hierarchy
+    from warpshape.model import SpiralEncoder
+    from warpshape.nn import Pool
+    from warpshape.spirals import build_spirals
+
+    v, f = mesh
+    levels = build_hierarchy(v, f, factors=(4,))
+    spirals = [build_spirals(f, len(v), 9)]
+    # U^T sums several fine vertices into each coarse one: a real down-sampling, not a selection.
+    downs = [Pool(levels[1].up.T.tocsr())]
+    torch.manual_seed(0)
+    enc = SpiralEncoder(spirals, downs, levels[1].num_vertices, (4,), 5, "warp").double()
+    assert enc.fused == (False,) and enc.convs[0].num_rows == len(v)
+    x = torch.randn(2, len(v), 3, dtype=torch.float64)
+    h = torch.from_numpy(np.stack([levels[1].up.T @ y for y in enc.act(enc.convs[0](x)).detach().numpy()]))
+    torch.testing.assert_close(enc(x), enc.head(h.reshape(2, -1)), rtol=1e-12, atol=1e-12)
+    with pytest.raises(ValueError, match="down-sampling reads"):
+        SpiralEncoder(spirals, [Pool(levels[1].up)], len(v), (4,), 5, "warp")
+
+
 def test_config_validation():
     with pytest.raises(ValueError, match="kernels"):
         ModelConfig(kernels="cuda")

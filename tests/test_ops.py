@@ -157,36 +157,59 @@ def test_spiral_conv_forms_agree(spirals, c_in, c_out):
     assert SpiralConv(c_in, c_out, spirals).form == ("gather-sum" if c_out < c_in else "gather")
 
 
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
 @pytest.mark.parametrize("backend,form", [("warp", "gather"), ("warp", "gather-sum"), ("torch", "gather")])
 @pytest.mark.parametrize("c_in,c_out", [(3, 8), (8, 3)])
-def test_spiral_conv_at_some_rows_is_the_conv_then_those_rows(spirals, backend, form, c_in, c_out):
+def test_spiral_conv_at_some_rows_is_the_conv_then_those_rows(spirals, backend, form, c_in, c_out, dtype):
     torch.manual_seed(1)
     v = spirals.shape[0]
     rows = torch.randperm(v)[: v // 4]  # in any order, as a selection's kept vertices come
-    full = SpiralConv(c_in, c_out, spirals, backend=backend, form=form).double()
-    part = SpiralConv(c_in, c_out, spirals, backend=backend, form=form, rows=rows).double()
+    full = SpiralConv(c_in, c_out, spirals, backend=backend, form=form).to(dtype)
+    part = SpiralConv(c_in, c_out, spirals, backend=backend, form=form, rows=rows).to(dtype)
     part.load_state_dict(full.state_dict())  # same persistent state: old checkpoints load
-    x = torch.randn(3, v, c_in, dtype=torch.float64, requires_grad=True)
+    x = torch.randn(3, v, c_in, dtype=dtype, requires_grad=True)
     y = part(x)
-    assert y.shape == (3, len(rows), c_out)
-    # The same numbers a whole-mesh conv gives at those rows (a gather copies; each row is its own sum).
-    assert torch.equal(y, full(x)[:, rows])
+    assert y.shape == (3, len(rows), c_out) and y.dtype == dtype
+    # The same numbers a whole-mesh conv gives at those rows. The gather-sum form sums each row in the
+    # same order either way, so its bits are the same; the gather form's Linear over fewer rows may
+    # round differently in another BLAS.
+    tol = 1e-13 if dtype == torch.float64 else 1e-6
+    if form == "gather-sum":
+        assert torch.equal(y, full(x)[:, rows])
+    else:
+        torch.testing.assert_close(y, full(x)[:, rows], rtol=tol, atol=tol)
     g = torch.randn_like(y)
     gx, gw = torch.autograd.grad(y, [x, part.layer.weight], g)
     # Its gradients are the whole conv's with the other rows' output gradients zero.
-    g_full = torch.zeros(3, v, c_out, dtype=torch.float64)
+    g_full = torch.zeros(3, v, c_out, dtype=dtype)
     g_full[:, rows] = g
     fx, fw = torch.autograd.grad(full(x), [x, full.layer.weight], g_full)
-    torch.testing.assert_close(gx, fx, rtol=1e-12, atol=1e-12)
-    torch.testing.assert_close(gw, fw, rtol=1e-12, atol=1e-12)
+    tol = 1e-12 if dtype == torch.float64 else 1e-5
+    torch.testing.assert_close(gx, fx, rtol=tol, atol=tol)
+    torch.testing.assert_close(gw, fw, rtol=tol, atol=tol)
     assert f"rows={len(rows)} of {v}" in repr(part)
 
 
-def test_spiral_conv_at_some_rows_gradcheck(padded_spirals):
+def test_auto_form_weighs_the_rows_against_the_inputs(spirals):
+    v = spirals.shape[0]
+    quarter = torch.arange(0, v, 4)
+    # A whole mesh: gather-sum where C_out < C_in. A quarter of the rows: the gather form moves
+    # R * L * C_in numbers where gather-sum still multiplies all V inputs, V * L * C_out.
+    assert SpiralConv(8, 3, spirals).form == "gather-sum"
+    assert SpiralConv(8, 3, spirals, rows=quarter).form == "gather"
+    assert SpiralConv(16, 3, spirals, rows=quarter).form == "gather-sum"
+
+
+def test_spiral_conv_at_some_rows_with_padding(padded_spirals):
     s, v = padded_spirals
+    rows = torch.tensor([5, 1, 3])  # 3's spiral is mostly padding
     for form in ("gather", "gather-sum"):
-        conv = SpiralConv(3, 2, s, form=form, rows=torch.tensor([5, 1, 3])).double()
+        torch.manual_seed(2)
+        full = SpiralConv(3, 2, s, form=form).double()
+        conv = SpiralConv(3, 2, s, form=form, rows=rows).double()
+        conv.load_state_dict(full.state_dict())
         x = torch.randn(2, v, 3, dtype=torch.float64, requires_grad=True)
+        torch.testing.assert_close(conv(x), full(x)[:, rows], rtol=1e-13, atol=1e-13)
         assert torch.autograd.gradcheck(conv, (x,))
         assert torch.autograd.gradgradcheck(lambda t: conv(t) ** 2, (x,))
 
@@ -219,6 +242,12 @@ def test_selected_rows_reads_a_selection_only(sphere):
     assert selected_rows(CSR.from_scipy(levels[1].up, torch.float64)) is None  # barycentric rows
     scaled = CSR(down.indptr, down.indices, down.values * 2, down.shape)
     assert selected_rows(scaled) is None
+    n = down.shape[0]  # an empty row, and a row of two ones, are not selections either
+    empty = CSR.from_coo(torch.arange(1, n), down.indices.long()[1:], torch.ones(n - 1), down.shape, torch.float64)
+    two = CSR.from_coo(torch.cat([torch.arange(n), torch.zeros(1, dtype=torch.long)]),
+                       torch.cat([down.indices.long(), (down.indices[:1].long() + 1) % down.shape[1]]),
+                       torch.ones(n + 1), down.shape, torch.float64)
+    assert selected_rows(empty) is None and selected_rows(two) is None
 
 
 def test_spiral_conv_gradcheck(padded_spirals):

@@ -136,10 +136,17 @@ class SpiralEncoder(nn.Module):
         super().__init__()
         widths = (3,) + tuple(channels)
         keep = [selected_rows(down.matrix) for down in downs]
+        for k, down in enumerate(downs):
+            if down.shape[1] != len(spirals[k]):
+                raise ValueError(f"level {k}: the down-sampling reads {down.shape[1]} vertices, the spirals have "
+                                 f"{len(spirals[k])}")
         self.convs = nn.ModuleList(
             SpiralConv(widths[k], widths[k + 1], spirals[k], backend=kernels, rows=keep[k]) for k in range(len(downs))
         )
-        self.downs = nn.ModuleList(downs)  # saved with the weights and checked on load, even where fused
+        # Saved with the weights and checked on load even where fused, but a fused level never reads its
+        # D again: its kept vertices are fixed here (ShapePoseAutoencoder.load_state_dict refuses a D
+        # that differs from the hierarchy's, so a loaded model cannot disagree with them).
+        self.downs = nn.ModuleList(downs)
         self.fused = tuple(k is not None for k in keep)
         self.act = _act()
         self.head = nn.Linear(coarse_vertices * widths[-1], dim)

@@ -72,16 +72,19 @@ class SpiralConv(nn.Module):
 
     ``y[b, v] = W @ concat_l x[b, spirals[v, l]] + bias``, with zeros where the spiral is padded.
 
-    Two forms compute the same map. ``"gather"`` materialises the gathered ``(B, V, L*C_in)`` tensor, then
-    multiplies. ``"gather-sum"`` first multiplies every vertex by each of the ``L`` weight blocks,
+    Two forms compute the same map. ``"gather"`` materialises the gathered ``(B, R, L*C_in)`` tensor, then
+    multiplies. ``"gather-sum"`` first multiplies every input vertex by each of the ``L`` weight blocks,
     ``Z (B, V, L*C_out)``, then sums ``Z`` along the spiral with a Warp sparse product; it moves
     ``L*C_out`` instead of ``L*C_in`` numbers per vertex. ``"auto"`` takes the form that moves fewer
-    (``gather-sum`` when ``C_out < C_in``), which is also the one that measured faster on every pair
-    of the release's widths (``benchmarks/bench_spiral.py``; figures in ``benchmarks/RESULTS.md``).
+    (``gather-sum`` when ``V * C_out < R * C_in``, that is ``C_out < C_in`` for a whole mesh), which is
+    also the one that measured faster on every pair of the release's widths (``benchmarks/bench_spiral.py``;
+    figures in ``benchmarks/RESULTS.md``).
 
-    ``rows`` computes the outputs of those vertices only, ``y[:, rows]``: an encoder level whose
-    down-sampling is a selection keeps a quarter of the vertices, so the other three quarters of the
-    gather, the Linear and their gradients need not be computed (the output is the same numbers).
+    ``rows`` computes the outputs of those ``R`` vertices only, ``y[:, rows]``: an encoder level whose
+    down-sampling is a selection keeps a quarter of the vertices, so in the gather form the other three
+    quarters of the gather, the Linear and their gradients are not computed (the output is the same
+    numbers). The gather-sum form still multiplies all ``V`` input vertices and saves only in its sum,
+    which is why ``"auto"`` weighs ``R`` against ``V``.
 
     Args:
         in_channels: ``C_in``.
@@ -113,7 +116,7 @@ class SpiralConv(nn.Module):
         if backend == "torch":
             form = "gather"  # the reference is SpiralNet++'s index_select + Linear
         elif form == "auto":
-            form = "gather-sum" if out_channels < in_channels else "gather"
+            form = "gather-sum" if self.num_vertices * out_channels < self.num_rows * in_channels else "gather"
         self.form = form
         self.layer = nn.Linear(in_channels * self.seq_length, out_channels)
         self.register_buffer("spirals", s)  # the whole table: saved, and checked on load (model.py)
