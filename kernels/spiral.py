@@ -42,7 +42,7 @@ def gather_spiral(
     num_rows = spirals.shape[0]
     length = spirals.shape[1]
     b = n / num_rows
-    v = n - b * num_rows
+    r = n - b * num_rows
     o = n * length * num_channels
     # ``while``, not ``range``: see csr_spmm in kernels/sparse.py.
     while n < last:
@@ -51,7 +51,7 @@ def gather_spiral(
         if num_channels == 1:
             # One element a vertex (C = 1..4, the xyz layers among them): no channel loop to run.
             while l < length:
-                src = spirals[v, l]
+                src = spirals[r, l]
                 if src < num_inputs:
                     out[o] = x[base + src]
                 else:
@@ -60,7 +60,7 @@ def gather_spiral(
                 l += 1
         else:
             while l < length:
-                src = spirals[v, l]
+                src = spirals[r, l]
                 c = int(0)
                 if src < num_inputs:
                     i = base + src * num_channels
@@ -74,7 +74,7 @@ def gather_spiral(
                 o += num_channels
                 l += 1
         n += 1
-        b, v = next_item(b, v, num_rows)
+        b, r = next_item(b, r, num_rows)
 
 
 for _feature in FEATURE_TYPES.values():  # scalars and vec2/vec3/vec4 of them (see kernels/sparse.py)
