@@ -39,7 +39,7 @@ SCALE_AUGMENTATIONS = ("batch", "size")
 # 19 epochs took 13 min 8 s here with a cold dataset cache (0.095 s a step), leaving ~2 minutes for
 # slower hours; 17 were the fewest that brought the held-out reconstruction under 20 mm (14: 20.8,
 # 16: 19.9-20.0, 17: 19.7, 19: 19.1). "long": the quick preset's model and recipe over 48 epochs,
-# about 35 minutes here run alone.
+# 32 min 46 s here run alone.
 # docs/learning_curves.md has the measurements behind every quick-preset choice.
 # Both CPU presets give T's scale per mesh, to the size of a random training mesh ("size"): the
 # quadrupeds span 10x in size and the release's +-30 % per batch let the pose code carry it; hiding it
