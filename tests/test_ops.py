@@ -184,7 +184,9 @@ def test_spiral_conv_at_some_rows_is_the_conv_then_those_rows(spirals, backend, 
     g_full = torch.zeros(3, v, c_out, dtype=dtype)
     g_full[:, rows] = g
     fx, fw = torch.autograd.grad(full(x), [x, full.layer.weight], g_full)
-    tol = 1e-12 if dtype == torch.float64 else 1e-5
+    # float32: the weight gradient sums 3 R rows here and 3 V rows (zeros among them) there, in blocks
+    # that depend on the row count and the thread count.
+    tol = 1e-12 if dtype == torch.float64 else 1e-4
     torch.testing.assert_close(gx, fx, rtol=tol, atol=tol)
     torch.testing.assert_close(gw, fw, rtol=tol, atol=tol)
     assert f"rows={len(rows)} of {v}" in repr(part)
