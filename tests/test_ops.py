@@ -218,9 +218,10 @@ def test_spiral_conv_at_some_rows_with_padding(padded_spirals):
 
 def test_spiral_rows_bad_input(spirals):
     v = spirals.shape[0]
-    for rows, message in [(torch.tensor([0, v]), "rows: vertex indices must lie"),
-                          (torch.tensor([-1]), "rows: vertex indices must lie"),
-                          (torch.tensor([[0, 1]]), "1-D integer"), (torch.tensor([0.0]), "1-D integer")]:
+    for rows, message in [(torch.tensor([0, v]), rf"rows: index {v} out of range \[0, {v}\)"),
+                          (torch.tensor([-1]), rf"rows: index -1 out of range \[0, {v}\)"),
+                          (torch.tensor([[0, 1]]), "rows: expected a 1-D tensor"),
+                          (torch.tensor([0.0]), "rows: expected integers")]:
         with pytest.raises(ValueError, match=message):
             SpiralConv(3, 4, spirals, rows=rows)
     x = torch.randn(2, v, 3)

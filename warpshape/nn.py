@@ -9,6 +9,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from .hierarchy import check_index
 from .ops import CSR, SpiralIndex, check_backend, check_spirals, sparse_matmul, spiral_gather, spiral_index
 
 FORMS = ("auto", "gather", "gather-sum")
@@ -48,12 +49,10 @@ def _gather_sum_csr(spirals: torch.Tensor, num_vertices: int) -> CSR:
 
 
 def _check_rows(rows, num_vertices: int) -> torch.Tensor:
-    r = torch.as_tensor(rows)
-    if r.dim() != 1 or r.dtype.is_floating_point or r.dtype == torch.bool:
-        raise ValueError(f"rows: expected a 1-D integer tensor, got {tuple(r.shape)} {r.dtype}")
-    if r.numel() and (int(r.min()) < 0 or int(r.max()) >= num_vertices):
-        raise ValueError(f"rows: vertex indices must lie in [0, {num_vertices}), found {int(r.min())}..{int(r.max())}")
-    return r.long().cpu()
+    r = torch.as_tensor(rows).cpu()
+    if r.dim() != 1:
+        raise ValueError(f"rows: expected a 1-D tensor of vertex indices, got shape {tuple(r.shape)}")
+    return torch.from_numpy(check_index(r.numpy(), num_vertices, "rows"))
 
 
 def selected_rows(matrix: CSR) -> torch.Tensor | None:
