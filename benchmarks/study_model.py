@@ -1,0 +1,63 @@
+"""``warpshape-train`` with the CPU presets' model changed in one way the CLI does not offer (a study).
+
+    OMP_NUM_THREADS=1 python benchmarks/study_model.py --width 3 --dataset smal --preset long --out runs/long-wide3
+    OMP_NUM_THREADS=1 python benchmarks/study_model.py --no-normalize --dataset smal --out runs/quick-no-normalize
+    OMP_NUM_THREADS=1 python benchmarks/study_model.py --init he --dataset smal --out runs/quick-init-he
+
+The options before the first ``warpshape-train`` argument are this script's; every other argument goes to
+``warpshape-train``. They change the ``quick`` and ``long`` presets of this process only:
+
+* ``--width W``: the release's encoder and decoder widths (``ModelConfig``'s defaults) times ``W``
+  (default 2, the presets' own).
+* ``--no-normalize``: ``ModelConfig(normalize=False)``: the encoders see metres and the decoder
+  returns metres, where by default they see ``(x - mean) / std`` of the training set (SpiralNet++).
+* ``--init he``: every spiral convolution's weight drawn by He's rule for LeakyReLU(0.02) (``kaiming_uniform_``,
+  fan in) instead of SpiralNet++'s and the release's ``xavier_uniform_``; biases zero as before. The
+  Linear layers keep torch's default either way.
+
+The checkpoint records the model it trained (its widths, its normalisation, and the weights, so the
+initialisation needs no record), so ``warpshape-eval`` and ``--resume`` (with the same options) work on
+the run as on any other. ``docs/learning_curves.md`` has what it measured.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+import warpshape  # noqa: F401  (before torch: it sets torch's OpenMP wait policy)
+from torch import nn
+from warpshape.model import ModelConfig
+from warpshape.nn import SpiralConv
+from warpshape.train import trainer as T
+
+
+def he_reset(self: SpiralConv) -> None:
+    nn.init.kaiming_uniform_(self.layer.weight, a=0.02, mode="fan_in", nonlinearity="leaky_relu")
+    nn.init.zeros_(self.layer.bias)
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], add_help=False)
+    p.add_argument("--width", type=float, default=2.0)
+    p.add_argument("--no-normalize", action="store_true")
+    p.add_argument("--init", choices=("xavier", "he"), default="xavier")
+    args, rest = p.parse_known_args()
+    release = ModelConfig()
+    change = {k: tuple(int(round(args.width * c)) for c in getattr(release, k))
+              for k in ("shape_channels", "pose_channels", "decoder_channels")}
+    if args.no_normalize:
+        change["normalize"] = False
+    for preset in ("quick", "long"):
+        T.PRESET_MODELS[preset] = {**T._CPU_MODEL, **change}
+    if args.init == "he":
+        SpiralConv.reset_parameters = he_reset
+    print(f"study_model: {args.width:g}x the release's widths, normalize={not args.no_normalize}, "
+          f"init={args.init}: {change}", flush=True)
+    from warpshape.train.cli import main as train
+
+    return train(rest)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
