@@ -15,11 +15,21 @@ cuts the Laplacian products (the cost of an iteration on every device), not just
   ``P`` (``V / 4`` coarse unknowns, Galerkin operator ``P_f^T A_ff P_f`` per anchor set), additive, or
   multiplicative with one damped-Jacobi smoothing before and after. The exact coarse solve is not
   counted: this is the best such a method could do.
+* ``plain aggregation, k rings``: the same aggregates with the piecewise-constant prolongation as it is,
+  and its exact Galerkin operator per anchor set (cheap: sums of the Laplacian's entries over pairs of
+  aggregates). Restriction and prolongation are then a segment sum and a gather that the CG's own
+  kernels could do in passing, so it is the variant whose extra work fuses best.
 * ``smoothed aggregation, k rings``: a coarse space from the topology alone (what ``ARAPSolver`` has):
   aggregates of k-ring neighbourhoods, the piecewise-constant prolongation smoothed by one damped
   Jacobi step, and a coarse operator that needs no Galerkin product per anchor set: ``P^T (L + D_a) P``
   with the anchors as springs of their vertex's degree (``D_a``), a fixed ``P^T L P`` plus a low-rank
   update per sample. Its coarse solve is dense, so it costs ``N_c^2`` per coordinate per iteration.
+
+``--price`` then puts milliseconds on the counts, on this machine: the Warp CG's own time per iteration
+(``ARAPSolver`` profiled, a batch of 8 meshes at each anchor share, torch's threads) and the extra work
+of the smoothed-aggregation correction per iteration done with warpshape's Warp CSR product
+(``sparse_matmul``: restriction ``P^T r``, a dense ``N_c x N_c`` product standing for the two triangular
+solves of the coarse Cholesky factor, prolongation ``P e``), each a launch of its own.
 """
 
 from __future__ import annotations
@@ -88,6 +98,7 @@ def main() -> None:
                     help="sphere: closed_mesh(--vertices); smal: the default smal data's quadruped template "
                          "(2,500 vertices), its first training mesh as the rest pose")
     ap.add_argument("--anchors", type=float, nargs="+", default=[0.01, 0.05, 0.10])
+    ap.add_argument("--price", action="store_true", help="also time the Warp CG and the correction's extra work")
     args = ap.parse_args()
     if args.mesh == "smal":
         from warpshape.datasets import load
@@ -103,14 +114,15 @@ def main() -> None:
     deg = np.asarray(adj.sum(1)).ravel()
     lap = (sp.diags(deg) - adj).tocsr()
     prolong = build_hierarchy(v, f, (4,))[1].up.tocsr()  # (V, V/4) barycentric up-sampling
-    smoothed = {}
+    smoothed, plain = {}, {}
     for rings in (1, 2, 3):
         agg, n = aggregates(adj.tocsr(), rings)
-        p0 = sp.csr_matrix((np.ones(V), (np.arange(V), agg)), shape=(V, n))
-        smoothed[rings] = ((sp.identity(V) - (2 / 3) * sp.diags(1 / deg) @ lap) @ p0).tocsr()
+        plain[rings] = sp.csr_matrix((np.ones(V), (np.arange(V), agg)), shape=(V, n))
+        smoothed[rings] = ((sp.identity(V) - (2 / 3) * sp.diags(1 / deg) @ lap) @ plain[rings]).tocsr()
     rhs_all = reference_rhs(x, reference_rotations(x, y, src, dst, scatter), src, dst, scatter)
     print(f"V = {V} ({args.mesh}), one mesh, 3 coordinates, tol 1e-6, warm start at the guess")
     print(f"{'anchors':>8s} {'preconditioner':44s} {'iterations':>10s} {'products':>9s}")
+    counts = {}
     for frac in args.anchors:
         fixed = np.zeros(V, bool)
         fixed[random_anchors(1, V, frac)[0].numpy()] = True
@@ -157,8 +169,16 @@ def main() -> None:
             p_free = p[free].tocsr()
             return lambda r: jacobi(r) + p_free @ la.cho_solve(chol, p_free.T @ r)
 
+        def plain_aggregation(rings):
+            # Exact Galerkin coarse operator of the free vertices: with 0/1 columns it is the sum of
+            # A_ff's entries over pairs of aggregates, one pass over the edges per sample.
+            p_free = plain[rings][free].tocsr()
+            p_free = p_free[:, np.asarray(p_free.sum(0)).ravel() > 0].tocsr()
+            chol = la.cho_factor((p_free.T @ a @ p_free).toarray())
+            return lambda r: jacobi(r) + p_free @ la.cho_solve(chol, p_free.T @ r)
+
         for name, m, products in (
-            ("jacobi (warpshape)", jacobi, 1),
+            ("jacobi", jacobi, 1),
             ("chebyshev 3", lambda r: chebyshev(r, 3), 3),
             ("chebyshev 5", lambda r: chebyshev(r, 5), 5),
             ("symmetric gauss-seidel", sgs, 3),
@@ -166,9 +186,66 @@ def main() -> None:
             ("two-level V(1,1) (exact coarse)", multiplicative, 3),
             *((f"smoothed aggregation, {k} ring{'s' * (k > 1)} (N_c {smoothed[k].shape[1]})", aggregation(k), 1)
               for k in (1, 2, 3)),
+            *((f"plain aggregation, {k} ring{'s' * (k > 1)} (N_c {plain[k].shape[1]})", plain_aggregation(k), 1)
+              for k in (1, 2, 3)),
         ):
             k = pcg(a, rhs, y[free], m)
+            counts[frac, name.split(" (N_c")[0]] = k
             print(f"{frac:8.0%} {name:44s} {k:10d} {k * products:9d}", flush=True)
+    if args.price:
+        price(v, f, smoothed, counts, args.anchors)
+
+
+def price(v, f, smoothed, counts, shares, batch: int = 8, repeats: int = 30) -> None:
+    """Print the Warp CG's ms per iteration and what the smoothed-aggregation correction would add."""
+    import time
+
+    from warpshape.arap import ARAPSolver
+    from warpshape.ops import CSR, sparse_matmul
+
+    V = len(v)
+    rest, guess = deformed_batch(v, batch, dtype=torch.float32)
+    solver = ARAPSolver(f, V, "cpu")
+    solver.profile = True
+    print(f"\nWarp, B = {batch}, {torch.get_num_threads()} threads, float32, ms")
+    per_iteration = {}
+    for frac in shares:
+        anchors = random_anchors(batch, V, frac, seed=1)
+        solver(rest, guess, anchors)
+        ms = its = 0.0
+        for _ in range(5):
+            solver(rest, guess, anchors)
+            st = solver.last_stats
+            ms += sum(t for k, t in st.phases.items() if k in ("cg: direction + matvec", "cg: update")) * 1000
+            its += st.cg_iterations.max()
+        per_iteration[frac] = ms / its
+        print(f"{frac:8.0%} Jacobi CG: {its / 5:.0f} iterations (the batch's slowest system), "
+              f"{per_iteration[frac]:.3f} ms an iteration")
+
+    def timed(fn) -> float:
+        fn()
+        t = time.perf_counter()
+        for _ in range(repeats):
+            fn()
+        return (time.perf_counter() - t) / repeats * 1000
+
+    x = torch.randn(batch, V, 3)
+    for rings, pm in smoothed.items():
+        n = pm.shape[1]
+        p, pt = CSR.from_scipy(pm), CSR.from_scipy(pm.T.tocsr())
+        dense = CSR.from_scipy(sp.csr_matrix(np.ones((n, n))))
+        e = torch.randn(batch, n, 3)
+        extra = (timed(lambda: sparse_matmul(x, pt, p)) + timed(lambda: sparse_matmul(e, dense, dense))
+                 + timed(lambda: sparse_matmul(e, p, pt)))
+        name = f"smoothed aggregation, {rings} ring{'s' * (rings > 1)}"
+        row = []
+        for frac in shares:
+            jac = counts[frac, "jacobi"] * per_iteration[frac]
+            two = counts[frac, name] * (per_iteration[frac] + extra)
+            even = jac / counts[frac, name] - per_iteration[frac]
+            row.append(f"{frac:.0%}: {jac:.1f} -> {two:.1f} ms ({jac / two:.2f}x; break-even at +{even:.3f})")
+        print(f"{name} (N_c {n}): +{extra:.3f} ms an iteration in three launches. CG of the batch at the "
+              f"one-mesh counts above, Jacobi -> two-level: " + ", ".join(row))
 
 
 if __name__ == "__main__":
