@@ -509,6 +509,22 @@ def test_cli_options_reach_load():
     assert len(ds) == 40
     args = parser.parse_args(["--dataset", "x.npz", "--no-cache", "--dataset-seed", "3", "--smal-model", "m.pkl"])
     assert dataset_options(args) == dict(cache=False, seed=3, smal_model="m.pkl")
+    args = parser.parse_args(["--pose-std", "0.3", "--num-shapes", "4", "--num-poses", "3", "--vertices", "600"])
+    wide = load(args.dataset, "all", cache=False, **dataset_options(args))
+    narrow = load("smal", "all", cache=False, num_shapes=4, num_poses=3, vertices=600)
+    assert wide.options["pose_std"] == 0.3
+    # the same draws scaled: the joint angles are 1.5 times the default's where the limits leave them
+    ratio = np.abs(wide.pose_params).sum() / np.abs(narrow.pose_params).sum()
+    assert 1.2 < ratio <= 1.5 + 1e-9
+    for bad in ("0", "-0.1", "nan", "inf"):
+        with pytest.raises(SystemExit):
+            parser.parse_args(["--pose-std", bad])
+
+
+@pytest.mark.parametrize("bad", [0.0, -0.2, float("nan"), float("inf"), "wide", None, True])
+def test_smal_rejects_a_pose_std_that_is_not_a_positive_angle(bad):
+    with pytest.raises(ValueError, match="pose_std"):
+        load("smal", "all", num_shapes=2, num_poses=2, vertices=600, pose_std=bad, cache=False)
 
 
 def test_data_preset_and_training_preset_are_both_reachable():

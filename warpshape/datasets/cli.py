@@ -19,6 +19,7 @@ _OPTIONS = {
     "num_poses": "num_poses",
     "vertices": "vertices",
     "dataset_seed": "seed",
+    "pose_std": "pose_std",
     "test_fraction": "test_fraction",
     "smal_model": "smal_model",
     "smal_data": "smal_data",
@@ -40,6 +41,8 @@ def add_dataset_arguments(parser: argparse.ArgumentParser) -> argparse._Argument
     g.add_argument("--vertices", type=int_at_least(4, " (the fewest a closed surface has)"), default=None,
                    help="template vertex count (warpshape's quadruped)")
     g.add_argument("--dataset-seed", type=int, default=None, help="seed of the shapes, poses and split (default 0)")
+    g.add_argument("--pose-std", type=positive_float, default=None,
+                   help="smal: std of the random joint angles, radians (default 0.2, 3D-CODED's recipe)")
     g.add_argument("--test-fraction", type=float, default=None, help="share of subjects held out (default 0.1)")
     g.add_argument("--smal-model", default=None,
                    help="path to smal_CVPR2017.pkl (default $WARPSHAPE_SMAL_MODEL; unset: warpshape's quadruped)")
