@@ -1,6 +1,6 @@
 """Preconditioners for the ARAP global step, counted in CG iterations and in Laplacian products (run by hand).
 
-    python benchmarks/bench_preconditioners.py [--vertices 6890 | --mesh smal] [--anchors 0.01 0.05 0.10]
+    python benchmarks/bench_preconditioners.py [--vertices 6890 | --mesh smal] [--anchors 0.01 0.05 0.10] [--price]
 
 The system is the one ``ARAPSolver`` solves: the uniform Laplacian restricted to the free vertices of
 one mesh with random anchors, the right-hand side of one ARAP step on a bent, twisted guess, the CG warm
@@ -217,9 +217,10 @@ def price(v, f, smoothed, counts, shares, batch: int = 8, repeats: int = 30) -> 
             solver(rest, guess, anchors)
             st = solver.last_stats
             ms += sum(t for k, t in st.phases.items() if k in ("cg: direction + matvec", "cg: update")) * 1000
-            its += st.cg_iterations.max()
+            # the host checks convergence every check_every iterations, so that many may run past it
+            its += min(st.max_iter, -(-int(st.cg_iterations.max()) // solver.check_every) * solver.check_every)
         per_iteration[frac] = ms / its
-        print(f"{frac:8.0%} Jacobi CG: {its / 5:.0f} iterations (the batch's slowest system), "
+        print(f"{frac:8.0%} Jacobi CG of the batch: {its / 5:.0f} iterations launched, {ms / 5:.1f} ms, "
               f"{per_iteration[frac]:.3f} ms an iteration")
 
     def timed(fn) -> float:

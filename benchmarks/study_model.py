@@ -4,16 +4,20 @@
     OMP_NUM_THREADS=1 python benchmarks/study_model.py --no-normalize --dataset smal --out runs/quick-no-normalize
     OMP_NUM_THREADS=1 python benchmarks/study_model.py --init he --dataset smal --out runs/quick-init-he
 
-The options before the first ``warpshape-train`` argument are this script's; every other argument goes to
-``warpshape-train``. They change the ``quick`` and ``long`` presets of this process only:
+Three options are this script's, wherever they stand on the line; every other argument goes to
+``warpshape-train``. They change this process only:
 
-* ``--width W``: the release's encoder and decoder widths (``ModelConfig``'s defaults) times ``W``
-  (default 2, the presets' own).
-* ``--no-normalize``: ``ModelConfig(normalize=False)``: the encoders see metres and the decoder
-  returns metres, where by default they see ``(x - mean) / std`` of the training set (SpiralNet++).
-* ``--init he``: every spiral convolution's weight drawn by He's rule for LeakyReLU(0.02) (``kaiming_uniform_``,
-  fan in) instead of SpiralNet++'s and the release's ``xavier_uniform_``; biases zero as before. The
-  Linear layers keep torch's default either way.
+* ``--width W``: the ``quick`` and ``long`` presets' model at the release's encoder and decoder widths
+  (``ModelConfig``'s defaults) times ``W`` (default 2, the presets' own).
+* ``--no-normalize``: the same presets' model with ``normalize=False``: the encoders see metres and the
+  decoder returns metres, where by default they see ``(x - mean) / std`` of the training set
+  (SpiralNet++).
+* ``--init he``: every spiral convolution's weight drawn by He's rule for LeakyReLU(0.02)
+  (``kaiming_uniform_``, fan in) instead of SpiralNet++'s and the release's ``xavier_uniform_``, with
+  any preset; biases zero as before. The Linear layers keep torch's default either way.
+
+``--preset paper`` with ``--width`` or ``--no-normalize`` is refused: the paper preset is the release's
+model as it is.
 
 The checkpoint records the model it trained (its widths, its normalisation, and the weights, so the
 initialisation needs no record), so ``warpshape-eval`` and ``--resume`` (with the same options) work on
@@ -38,14 +42,21 @@ def he_reset(self: SpiralConv) -> None:
 
 
 def main() -> int:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], add_help=False)
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], add_help=False, allow_abbrev=False)
     p.add_argument("--width", type=float, default=2.0)
     p.add_argument("--no-normalize", action="store_true")
     p.add_argument("--init", choices=("xavier", "he"), default="xavier")
+    p.add_argument("--preset")  # read, and passed on: the paper preset takes no change
     args, rest = p.parse_known_args()
+    if args.preset is not None:
+        rest = [*rest, "--preset", args.preset]
     release = ModelConfig()
     change = {k: tuple(int(round(args.width * c)) for c in getattr(release, k))
               for k in ("shape_channels", "pose_channels", "decoder_channels")}
+    if min(min(c) for c in change.values()) < 1:
+        p.error(f"--width {args.width:g} leaves a layer without channels: {change}")
+    if args.preset == "paper" and (args.width != 2.0 or args.no_normalize):
+        p.error("--width and --no-normalize change the quick and long presets' model, not the paper preset's")
     if args.no_normalize:
         change["normalize"] = False
     for preset in ("quick", "long"):

@@ -521,7 +521,7 @@ def test_cli_options_reach_load():
             parser.parse_args(["--pose-std", bad])
 
 
-@pytest.mark.parametrize("bad", [0.0, -0.2, float("nan"), float("inf"), "wide", None, True])
+@pytest.mark.parametrize("bad", [0.0, -0.2, float("nan"), float("inf"), "wide", "0.3", None, True, np.True_])
 def test_smal_rejects_a_pose_std_that_is_not_a_positive_angle(bad):
     with pytest.raises(ValueError, match="pose_std"):
         load("smal", "all", num_shapes=2, num_poses=2, vertices=600, pose_std=bad, cache=False)

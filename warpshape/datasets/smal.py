@@ -13,6 +13,7 @@ Subject ``s`` owns meshes ``s * num_poses ... (s + 1) * num_poses - 1``; every m
 from __future__ import annotations
 
 import math
+import numbers
 import os
 from pathlib import Path
 
@@ -96,13 +97,10 @@ def load_smal(
         raise ValueError(f"smal: need at least 2 shapes and 2 poses, got {p['num_shapes']} x {p['num_poses']}")
     if p["vertices"] < 4:
         raise ValueError(f"smal: vertices must be >= 4 (a closed template), got {p['vertices']}")
-    try:
-        std = float(pose_std)
-    except (TypeError, ValueError):
-        std = math.nan
-    if isinstance(pose_std, bool) or not (math.isfinite(std) and std > 0):
+    if (isinstance(pose_std, (bool, np.bool_)) or not isinstance(pose_std, numbers.Real)
+            or not (math.isfinite(pose_std) and pose_std > 0)):
         raise ValueError(f"smal: pose_std must be a finite number of radians > 0, got {pose_std!r}")
-    pose_std = std
+    pose_std = float(pose_std)
     smal_model = smal_model if smal_model is not None else os.environ.get(ENV_MODEL) or None
     if smal_model is not None:
         ds = _real_smal(p["num_shapes"], p["num_poses"], seed, pose_std, Path(smal_model), smal_data, cache, quiet)
