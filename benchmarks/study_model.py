@@ -42,12 +42,20 @@ def he_reset(self: SpiralConv) -> None:
 
 
 def main() -> int:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], add_help=False, allow_abbrev=False)
-    p.add_argument("--width", type=float, default=2.0)
-    p.add_argument("--no-normalize", action="store_true")
-    p.add_argument("--init", choices=("xavier", "he"), default="xavier")
-    p.add_argument("--preset")  # read, and passed on: the paper preset takes no change
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], add_help=False, allow_abbrev=False,
+                                usage="%(prog)s [--width W] [--no-normalize] [--init {xavier,he}] "
+                                      "[warpshape-train options]")
+    p.add_argument("--width", type=float, default=2.0,
+                   help="the quick and long presets' widths as a multiple of the release's (default 2, theirs)")
+    p.add_argument("--no-normalize", action="store_true",
+                   help="encoders see metres, decoder returns metres (default: the training set's mean/std)")
+    p.add_argument("--init", choices=("xavier", "he"), default="xavier",
+                   help="spiral convolutions' weights: xavier_uniform_ (default, SpiralNet++'s) or He's rule")
+    p.add_argument("--preset", help=argparse.SUPPRESS)  # read, and passed on: the paper preset takes no change
     args, rest = p.parse_known_args()
+    if "-h" in rest or "--help" in rest:  # this script's options, then warpshape-train's own help
+        p.print_help()
+        print()
     if args.preset is not None:
         rest = [*rest, "--preset", args.preset]
     release = ModelConfig()
