@@ -43,3 +43,21 @@ def test_anny_datasets(kind):
         assert np.all(theta >= lo - 1e-6) and np.all(theta <= hi + 1e-6)
     test = load(kind, split="test", num_shapes=3, num_poses=2)
     assert test.num_subjects == 1 and not set(test.subjects) & set(load(kind, num_shapes=3, num_poses=2).subjects)
+
+
+def test_humans_redraw_bodies_whose_parts_pass_through_each_other():
+    """Drawn joint by joint, some bodies put a hand through the head or an arm through the chest; the
+    humans data draws those poses again, so none of its bodies interpenetrates."""
+    pytest.importorskip("anny")
+    from warpshape.datasets import anny_sets
+
+    ds = load("humans", split="all", num_shapes=4, num_poses=8)
+    assert not anny_sets.interpenetrating(ds).any()
+    np.testing.assert_allclose(ds.generate(ds.shape_params, ds.pose_params), ds.vertices, atol=1e-6)
+    # the same subjects in poses drawn as before, without the redraw: the test does find penetrations
+    raw = anny_sets._sample_poses("humans", len(ds), np.random.default_rng(3)).reshape(len(ds), -1)
+    posed = ds.subset(np.arange(len(ds)))
+    posed.vertices = ds.generate(ds.shape_params, raw)
+    assert anny_sets.interpenetrating(posed).sum() >= 2
+    with pytest.raises(ValueError, match="humans, hands"):
+        anny_sets.interpenetrating(load("faces", split="all", num_shapes=3, num_poses=2))

@@ -201,6 +201,27 @@ def test_scale_each_fills_panels(tmp_path, ball):
         render.mesh_row([(v, f)], tmp_path / "x.png", scale="big")
 
 
+def test_dataset_views_stand_each_dataset_upright(tmp_path):
+    """A body 1.8 m tall along +z (anny's up axis) is drawn taller than wide with the humans view that
+    dataset_view gives anny's data, and lying down with the quadruped's +y-up view."""
+    box = trimesh.creation.box(extents=(0.4, 0.3, 1.8))
+    v, f = np.asarray(box.vertices, dtype=np.float32), np.asarray(box.faces, dtype=np.int64)
+
+    def extent(view):
+        img = _image(render.mesh_row([(v, f)], tmp_path / "b.png", view=view))
+        drawn = np.abs(img - np.array(render.PANEL_COLOR)).max(axis=-1) > 0.25  # the box, not its shadow
+        rows, cols = np.flatnonzero(drawn.any(axis=1)), np.flatnonzero(drawn.any(axis=0))
+        return np.ptp(rows), np.ptp(cols)
+
+    tall, wide = extent(render.dataset_view("humans"))
+    assert tall > 2 * wide
+    tall, wide = extent(render.dataset_view("smal-quadruped"))
+    assert wide > 1.5 * tall
+    assert render.dataset_view("smal-quadruped") == render.VIEWS["smal"] == render.dataset_view("SMAL")
+    assert render.dataset_view("faces") == render.VIEWS["faces"]
+    assert render.dataset_view("/data/my_scans") == render.View() == render.dataset_view(None)
+
+
 TINY = dict(num_shapes=6, num_poses=4, vertices=500, test_fraction=0.34)
 
 
@@ -263,7 +284,8 @@ def test_grid_captions_are_the_errors_warpshape_eval_reports(tmp_path, run, monk
     folder, drawn = run
     test = load("smal", split="test", quiet=True, **TINY)
     rows, cols = render.grid_indices(test, 4)
-    assert len(drawn) == 1  # the trainer's grid, on the held-out split
+    assert len(drawn) == 1  # the trainer's grid, on the held-out split, seen as the dataset is
+    assert drawn[0][1]["view"] == render.dataset_view("smal")
     np.testing.assert_allclose(_cell_errors(*drawn[0]), _eval_errors(folder / "checkpoint.pt", rows, cols),
                                rtol=1e-6)
 

@@ -362,7 +362,7 @@ class Trainer:
         """Write ``curves.png`` (from ``metrics.jsonl``) and ``pose_transfer.png``: up to ``size`` held-out
         subjects (rows) in up to ``size`` held-out poses (columns), coloured by the error against the
         generator's truth where the data has one (both centred, as ``warpshape-eval`` measures)."""
-        from warpshape.render import grid_indices, model_pose_transfer_grid, training_curves
+        from warpshape.render import dataset_view, grid_indices, model_pose_transfer_grid, training_curves
 
         written = []
         if (self.out_dir / "metrics.jsonl").is_file():
@@ -375,7 +375,8 @@ class Trainer:
             self.model, self.out_dir / "pose_transfer.png", [(ds, i) for i in rows], ds, cols, device=self.device,
             shape_titles=[f"subject {int(ds.subjects[i])}" for i in rows],
             pose_titles=[f"mesh {i} (subject {int(ds.subjects[i])})" for i in cols],
-            title=f"pose transfer on held-out subjects after {self.epoch} epochs"))
+            title=f"pose transfer on held-out subjects after {self.epoch} epochs",
+            view=dataset_view(self.dataset_info.get("name"))))
         return written
 
     # ------------------------------------------------------------------------------------------

@@ -142,6 +142,14 @@ def _model(args):
     return load_model(args.checkpoint, device=parse_device(args.device))
 
 
+def _view(args):
+    """The camera of the dataset the checkpoint was trained on, for ``--png`` pictures."""
+    from .checkpoint import read_checkpoint
+    from .render import dataset_view
+
+    return dataset_view((read_checkpoint(args.checkpoint).get("dataset") or {}).get("name"))
+
+
 def _checkpoint_files(args) -> list[Path]:
     """The checkpoint as given and, for a run folder, the file in it (inputs no output may replace)."""
     return [Path(args.checkpoint), Path(args.checkpoint) / "checkpoint.pt"]
@@ -255,7 +263,8 @@ def transfer_main(argv=None) -> int:
         if args.png:
             from .render import pose_transfer_grid
 
-            _png(Path(args.png), lambda path: pose_transfer_grid(shape[None], poses, results[None], faces, path))
+            _png(Path(args.png), lambda path: pose_transfer_grid(shape[None], poses, results[None], faces, path,
+                                                                  view=_view(args)))
 
     return _run_cli(p, body, argv)
 
@@ -291,7 +300,8 @@ def interpolate_main(argv=None) -> int:
         if args.png:
             from .render import interpolation_strip
 
-            _png(Path(args.png), lambda path: interpolation_strip(meshes, faces, path, label=f"{args.what} interpolation"))
+            _png(Path(args.png), lambda path: interpolation_strip(meshes, faces, path, label=f"{args.what} interpolation",
+                                                                   view=_view(args)))
 
     return _run_cli(p, body, argv)
 
@@ -331,7 +341,7 @@ def retrieve_main(argv=None) -> int:
             from .render import retrieval_rows
 
             _png(Path(args.png), lambda path: retrieval_rows(query[None], gallery[idx][None], model.faces.cpu().numpy(),
-                                                             path, distances=dist[None]))
+                                                             path, distances=dist[None], view=_view(args)))
 
     return _run_cli(p, body, argv)
 

@@ -12,9 +12,12 @@ for the bones listed in :data:`BODY_JOINTS` / :data:`HAND_JOINTS` in that order;
 their rest orientation.
 
 - ``humans``: the full body; each listed angle is drawn from a Beta(2, 2) stretched over its limits
-  (most mass mid-range, none beyond the limits), independently. Default topology
-  ``notoes_collapse10pc`` (1229 vertices, trains on a CPU); ``topology="anny"`` is the full 13718-vertex
-  mesh (any anny topology name works).
+  (most mass mid-range, none beyond the limits), independently, and a body whose parts pass through
+  each other is drawn again (:func:`interpenetrating`: anny's own triangle-triangle test between parts of
+  the body that share no bone, such as a hand inside the head or a forearm through the chest). Drawn
+  independently, about one body in eight had such a penetration, which neither motion capture nor its
+  registrations have. Default topology ``notoes_collapse10pc`` (1229 vertices, trains on a CPU);
+  ``topology="anny"`` is the full 13718-vertex mesh (any anny topology name works).
 - ``hands``: the right hand (1609 vertices). A grasp level ``g ~ U(0, 1)`` per mesh, each finger's flexion
   ``lo + (hi - lo) * clip(g + 0.2 N(0, 1), 0, 1)`` on all its joints (fingers curl together, as real
   hands do), spread at the knuckles Beta(2, 2) over its limits.
@@ -34,7 +37,7 @@ from tqdm.auto import tqdm
 
 from .base import DEFAULT_TEST_FRACTION, MeshDataset, cached_arrays, centre, split_dataset
 
-ANNY_VERSION = 1  # bump when the recipes below change
+ANNY_VERSION = 2  # bump when the recipes below change (2: humans redraw interpenetrating bodies)
 INSTALL_HINT = 'pip install "warpshape[anny]"'
 
 # bone: ((lo_x, lo_y, lo_z), (hi_x, hi_y, hi_z)) radians, anny local-bone frames (measured on anny 0.6:
@@ -165,6 +168,34 @@ def _sample_poses(kind: str, num: int, rng) -> np.ndarray:
     return theta
 
 
+MAX_REDRAWS = 200  # rounds of redrawing interpenetrating bodies before giving up (one in eight needs one)
+
+
+class _Collisions:
+    """anny's self-interpenetration test on one model (built on first use: it compiles a Warp kernel)."""
+
+    def __init__(self, model):
+        from anny.utils.collision import SelfInterpenetrationModule
+
+        self._module = SelfInterpenetrationModule(model)
+
+    def __call__(self, vertices: np.ndarray) -> np.ndarray:
+        """``(M, V, 3)`` meshes -> ``(M,)`` bool, True where two parts of the body pass through each other."""
+        import torch
+
+        return np.array([bool((self._module.detect_self_intersections(torch.as_tensor(v, dtype=torch.float32)) >= 0).any())
+                         for v in np.asarray(vertices)], dtype=bool)
+
+
+def interpenetrating(dataset: MeshDataset) -> np.ndarray:
+    """``(N,)`` bool: which meshes of an anny ``humans`` or ``hands`` dataset have a penetration between
+    parts of the body that share no bone (anny's ``SelfInterpenetrationModule``, triangle against
+    triangle, every skinning bone its own group but the toes, eyes and tongue)."""
+    if not isinstance(dataset.generator, _Generator) or dataset.generator.kind == "faces":
+        raise ValueError(f"{dataset.name}: interpenetration is tested on anny's posed bodies (humans, hands)")
+    return _Collisions(dataset.generator.model)(dataset.vertices)
+
+
 class _Generator:
     """Builds the anny model on first use (a cached dataset needs none until ``generate``)."""
 
@@ -199,6 +230,25 @@ class _Generator:
                 v = m(**kwargs)["vertices"].numpy()
             out[s : s + len(v)] = centre(v)
         return out
+
+
+def _redraw_interpenetrating(gen, shape_params, pose_params, verts, rng, quiet) -> None:
+    """Draw the poses of interpenetrating bodies again, in place, until none is left (each subject keeps
+    its shape; the redraws continue ``rng``, so the data stays a function of the seed)."""
+    collide = _Collisions(gen.model)
+    bad = np.flatnonzero(collide(verts))
+    with tqdm(total=len(bad), desc="humans: redrawing interpenetrating bodies", disable=quiet) as bar:
+        for _ in range(MAX_REDRAWS):
+            if not len(bad):
+                return
+            pose_params[bad] = _sample_poses("humans", len(bad), rng).reshape(len(bad), -1).astype(np.float32)
+            for s in range(0, len(bad), CHUNK):
+                rows = bad[s : s + CHUNK]
+                verts[rows] = gen(shape_params[rows], pose_params[rows])
+            still = collide(verts[bad])
+            bar.update(int((~still).sum()))
+            bad = bad[still]
+    raise RuntimeError(f"humans: {len(bad)} bodies still interpenetrate after {MAX_REDRAWS} redraws of their poses")
 
 
 def _load(kind: str, split: str, num_shapes, num_poses, topology, seed, test_fraction, cache, quiet) -> MeshDataset:
@@ -244,6 +294,8 @@ def _load(kind: str, split: str, num_shapes, num_poses, topology, seed, test_fra
             for s in range(0, len(pose_params), CHUNK):
                 verts[s : s + CHUNK] = gen(shape_params[s : s + CHUNK], pose_params[s : s + CHUNK])
                 bar.update(len(verts[s : s + CHUNK]))
+        if kind == "humans":
+            _redraw_interpenetrating(gen, shape_params, pose_params, verts, rng, quiet)
         arrays.update(vertices=verts, subjects=np.repeat(np.arange(num_shapes, dtype=np.int64), per_subject),
                       shape_params=shape_params, pose_params=pose_params, phenotype_labels=np.array(labels))
         return arrays

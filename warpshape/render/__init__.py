@@ -17,7 +17,7 @@ Figures (after the paper's):
 
 Conventions: vertices ``(..., V, 3)`` in metres (arrays or tensors), faces ``(F, 3)`` integers.
 The camera's frame comes from :class:`View`: the model's up and forward axes, an azimuth about up and
-an elevation above the ground. :data:`VIEWS` holds one per built-in dataset.
+an elevation above the ground. :data:`VIEWS` holds one per built-in dataset, and :func:`dataset_view` picks a dataset's own.
 
 Modules: :mod:`.camera` (views), :mod:`.raster` (one mesh into an Axes: shading, depth order, shadow),
 :mod:`.layout` (sheets of panels, shared scale, PNG writing), :mod:`.figures` (the figure layouts),
@@ -25,7 +25,7 @@ Modules: :mod:`.camera` (views), :mod:`.raster` (one mesh into an Axes: shading,
 command), :mod:`.style` (colours and sizes), :mod:`.checks` (input checks).
 """
 
-from .camera import VIEWS, View
+from .camera import VIEWS, View, dataset_view
 from .cli import main
 from .curves import training_curves
 from .figures import interpolation_strip, mesh_row, pose_transfer_grid, retrieval_rows
@@ -36,6 +36,7 @@ from .style import DPI, MARGIN_COLOR, PANEL_COLOR, PANEL_INCHES, RESULT_COLOR, S
 __all__ = [
     "View",
     "VIEWS",
+    "dataset_view",
     "Drawn",
     "render_mesh",
     "mesh_row",

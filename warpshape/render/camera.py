@@ -86,3 +86,17 @@ def resolve_view(view) -> View:
             return VIEWS[key]
         raise ValueError(f"view: unknown preset {view!r} (choose from {', '.join(VIEWS)})")
     raise ValueError(f"view: expected a View or a preset name, got {type(view).__name__}")
+
+
+def dataset_view(name) -> View:
+    """The camera of a dataset, by the name it is loaded or was trained under.
+
+    ``name``: a :data:`VIEWS` key (``"smal"``, ``"humans"``, ``"hands"``, ``"faces"``), the quadruped
+    stand-in's ``"smal-quadruped"``, or anything else (a user's folder or file), which gets the default
+    view. Every picture of a dataset or of a model trained on one uses this, so that anny's people (``+z``
+    up) stand upright instead of lying on their backs in the quadruped's ``+y``-up frame.
+    """
+    key = str(name).lower() if name is not None else ""
+    if key == "smal-quadruped":
+        key = "smal"
+    return VIEWS.get(key, View())

@@ -8,7 +8,7 @@ import sys
 from pathlib import Path
 
 from .._cli import ArgumentParser, check_writable, refuse_overwriting_inputs
-from .camera import VIEWS, View, resolve_view
+from .camera import VIEWS, View, dataset_view, resolve_view
 from .curves import training_curves
 from .figures import mesh_row
 from .model_grid import grid_indices, model_pose_transfer_grid
@@ -59,7 +59,7 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def _view_from(args, default: str) -> View:
+def _view_from(args, default) -> View:
     base = resolve_view(args.view or default)
     view = View(
         azimuth=base.azimuth if args.azimuth is None else args.azimuth,
@@ -122,7 +122,7 @@ def _checkpoint_grid(args) -> Path:
     if "name" not in info:
         raise ValueError(f"{path}: the checkpoint does not say which dataset it was trained on")
     name = info["name"]
-    view = _view_from(args, name if str(name).lower() in VIEWS else "smal")
+    view = _view_from(args, dataset_view(name))
     model = load_model(path)
     ds = load_data(info, args.split, path)
     if ds.num_vertices != model.num_vertices:
