@@ -97,7 +97,8 @@ PEAK_RANGE = (0.7, 1.0)
 
 _SOURCES = {
     # name: (anny rig, default topology, default sizes, description)
-    "humans": ("anny", "notoes_collapse10pc", dict(num_shapes=40, num_poses=24), "anny full body"),
+    # humans: 160 subjects, as smal's default (there 144 training subjects were 2-4 mm better than 36)
+    "humans": ("anny", "notoes_collapse10pc", dict(num_shapes=160, num_poses=24), "anny full body"),
     "hands": ("anny-hand.R", "hand.R", dict(num_shapes=40, num_poses=24), "anny right hand"),
     "faces": ("makehuman-head", "head-noeyes-notongue", dict(num_shapes=12, num_poses=10), "anny head"),
 }
