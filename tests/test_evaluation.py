@@ -308,3 +308,26 @@ def test_nearest_other_matches_the_dense_version(monkeypatch, n, dim):
             np.testing.assert_array_equal(got, _nearest_other_dense(codes, exclude))
     with pytest.raises(ValueError, match="exclude"):
         evaluation.nearest_other(codes, np.zeros((n + 1, n + 1), dtype=bool))
+
+
+@pytest.mark.parametrize("n, components", [(60, 5), (12, 8)])  # ARPACK's path, and the dense one
+def test_pca_reconstruction_errors_against_a_dense_svd(n, components):
+    """The linear baseline of Table 3: the error of projecting onto the training meshes' mean and
+    leading principal directions, equal to NumPy's full SVD; zero for meshes in that affine space."""
+    from warpshape.evaluation import pca_reconstruction_errors
+
+    rng = np.random.default_rng(0)
+    train, test = rng.standard_normal((n, 40, 3)), rng.standard_normal((7, 40, 3))
+    X = train.reshape(n, -1)
+    mean = X.mean(0)
+    basis = np.linalg.svd(X - mean, full_matrices=False)[2][:components]
+    fit = (test.reshape(7, -1) - mean) @ basis.T @ basis + mean
+    want = 1000 * np.linalg.norm((fit - test.reshape(7, -1)).reshape(7, 40, 3), axis=-1).mean(-1)
+    got = pca_reconstruction_errors(train, test, components)
+    np.testing.assert_allclose(got, want, rtol=1e-8)
+    inside = (mean + rng.standard_normal((3, components)) @ basis).reshape(3, 40, 3)
+    assert pca_reconstruction_errors(train, inside, components).max() < 1e-8
+    with pytest.raises(ValueError, match=f"more than {n} training meshes"):
+        pca_reconstruction_errors(train, test, n)
+    with pytest.raises(ValueError, match="one topology"):
+        pca_reconstruction_errors(train, test[:, :20], components)

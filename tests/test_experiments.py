@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from warpshape.datasets import load
+from warpshape.evaluation import pca_reconstruction_errors
 from warpshape.experiments import main
 from warpshape.mesh import save_mesh
 
@@ -77,10 +78,10 @@ def test_extrapolation_on_a_coma_layout_folder(tmp_path, capsys):
     import torch
 
     # A COMA-style folder root/<subject>/<expression>/*.ply with two expression classes.
-    ds = load("smal", split="all", quiet=True, num_shapes=4, num_poses=4, vertices=500)
+    ds = load("smal", split="all", quiet=True, num_shapes=4, num_poses=6, vertices=500)
     root = tmp_path / "coma"
     for i, (v, s) in enumerate(zip(ds.vertices, ds.subjects)):
-        expression = "open" if i % 4 < 2 else "closed"
+        expression = "open" if i % 6 < 3 else "closed"
         save_mesh(root / f"s{s}" / expression / f"{i:03d}.ply", v, ds.faces)
     out, both = tmp_path / "x", tmp_path / "both"
     args = ["extrapolation", "--dataset", str(root), "--epochs", "1", "--batch-size", "4"]
@@ -95,9 +96,18 @@ def test_extrapolation_on_a_coma_layout_folder(tmp_path, capsys):
         torch.set_num_threads(saved)
     report = json.loads((out / "extrapolation.json").read_text())
     assert set(report["folds"]) == {"open", "closed"}
-    assert all(f["meshes"] == 8 and f["mean_mm"] > 0 for f in report["folds"].values())
+    assert all(f["meshes"] == 12 and f["mean_mm"] > 0 for f in report["folds"].values())
     assert np.isclose(report["average_mm"], np.mean([f["mean_mm"] for f in report["folds"].values()]))
-    assert "| **average** |" in (out / "extrapolation.md").read_text()
+    # The linear baselines of 8 and 16 components (4 + 4 dimensions), each fitted to its fold's 12
+    # training meshes: PCA-8 exists and is the projection's error; 12 meshes have no 16 components.
+    train = ds.subset(np.flatnonzero(np.arange(len(ds)) % 6 >= 3))  # the "open" fold's training meshes
+    held = ds.subset(np.flatnonzero(np.arange(len(ds)) % 6 < 3))
+    fold = report["folds"]["open"]["pca_mean_mm"]
+    assert fold["16"] is None and report["pca_average_mm"]["16"] is None
+    assert np.isclose(fold["8"], pca_reconstruction_errors(train.vertices, held.vertices, 8).mean())
+    assert np.isclose(report["pca_average_mm"]["8"], np.mean([f["pca_mean_mm"]["8"] for f in report["folds"].values()]))
+    text = (out / "extrapolation.md").read_text()
+    assert "| **average** |" in text and "PCA-8 (mm)" in text and "n/a" in text
     for fold in ("fold_00", "fold_01"):
         one, two = _checkpoint_tensors(out / fold / "checkpoint.pt"), _checkpoint_tensors(both / fold / "checkpoint.pt")
         assert one.keys() == two.keys() and all(torch.equal(one[k], two[k]) for k in one), fold

@@ -90,6 +90,45 @@ def reconstruction_errors(model, vertices, batch_size: int = 64, device=None) ->
     return np.concatenate(out)
 
 
+def pca_reconstruction_errors(train_vertices, test_vertices, components: int) -> np.ndarray:
+    """``(M,)`` mean per-vertex error (mm) of a linear model of ``components`` principal components.
+
+    The model is the mean of ``train_vertices`` ``(N, V, 3)`` (metres) plus the span of their first
+    ``components`` principal directions; each of ``test_vertices`` ``(M, V, 3)`` is reconstructed as its
+    orthogonal projection onto that affine space (the least-squares fit of the model's coefficients),
+    and its error is the mean Euclidean distance over vertices. This is the role FLAME plays in the
+    paper's Table 3: a linear shape-and-expression model of a given size. The directions are the leading
+    right singular vectors of the centred training matrix, found by ARPACK (SciPy ``svds``) without
+    forming it centred, so memory stays that of the data.
+    """
+    from scipy.sparse.linalg import LinearOperator, svds
+
+    X = np.asarray(train_vertices, dtype=np.float64)
+    Y = np.asarray(test_vertices, dtype=np.float64)
+    if X.ndim != 3 or X.shape[2] != 3 or Y.ndim != 3 or Y.shape[1:] != X.shape[1:]:
+        raise ValueError(f"expected train (N, V, 3) and test (M, V, 3) meshes of one topology, got {X.shape} and "
+                         f"{Y.shape}")
+    n, d = len(X), X.shape[1] * 3
+    if not 1 <= components < min(n, d):
+        # n meshes span an affine space of n - 1 dimensions: more components would be that model, misnamed
+        raise ValueError(f"a PCA of {components} components needs more than {components} training meshes (and "
+                         f"vertex coordinates); got {n} meshes of {d // 3} vertices")
+    X = X.reshape(n, d)
+    mean = X.mean(axis=0)
+    if min(n, d) <= 4 * components:  # small: the dense SVD is cheap and exact
+        basis = np.linalg.svd(X - mean, full_matrices=False)[2][:components]
+    else:
+        ones = np.ones(n)
+        centred_op = LinearOperator((n, d), dtype=np.float64,
+                                    matvec=lambda v: X @ np.ravel(v) - mean @ np.ravel(v),
+                                    rmatvec=lambda u: X.T @ np.ravel(u) - mean * (ones @ np.ravel(u)))
+        # A fixed start vector: the same data always gives the same basis.
+        basis = svds(centred_op, k=components, v0=np.full(n, n ** -0.5), tol=1e-10)[2]  # (k, d) orthonormal rows
+    r = Y.reshape(len(Y), d) - mean
+    fit = mean + (r @ basis.T) @ basis
+    return 1000.0 * np.linalg.norm((fit - Y.reshape(len(Y), d)).reshape(Y.shape), axis=-1).mean(axis=-1)
+
+
 @torch.no_grad()
 def cross_reconstruction_errors(model, vertices, pairs: np.ndarray, batch_size: int = 64, device=None) -> np.ndarray:
     """``(M,)`` error (mm) of ``decode(beta_A, theta_B)`` against ``B`` for pairs of one subject.

@@ -324,7 +324,7 @@ def _fold(all_set, held_out: int):
 
 
 def extrapolation(args, all_set, info, schedule, model_config, device, log) -> dict:
-    from .evaluation import reconstruction_errors
+    from .evaluation import pca_reconstruction_errors, reconstruction_errors
     from .train.trainer import TrainConfig
 
     if all_set.expressions is None:
@@ -343,6 +343,8 @@ def extrapolation(args, all_set, info, schedule, model_config, device, log) -> d
                                 out=args.out / folder[c], config=config, model_config=model_config,
                                 info=fold_info[c], device=device, epochs=args.epochs_rule)
                            for c in classes], jobs)
+    # linear baselines of the model's code size and of twice it (4 + 4 dimensions: PCA-8 and PCA-16)
+    pca = (model_config.shape_dim + model_config.pose_dim, 2 * (model_config.shape_dim + model_config.pose_dim))
     results = {}
     for k, c in enumerate(classes):
         log(f"== fold {k + 1}/{len(classes)}: {name[c]} held out")
@@ -351,19 +353,34 @@ def extrapolation(args, all_set, info, schedule, model_config, device, log) -> d
                                 log, epochs=args.epochs_rule)
         err = reconstruction_errors(model, test_set.vertices, device=device)
         results[name[c]] = {"mean_mm": float(err.mean()), "median_mm": float(np.median(err)),
-                            "meshes": len(test_set)}
+                            "meshes": len(test_set),
+                            "pca_mean_mm": {str(k): float(pca_reconstruction_errors(train_set.vertices, test_set.vertices,
+                                                                                     k).mean())
+                                            if len(train_set) > k else None for k in pca}}
     mean = float(np.mean([r["mean_mm"] for r in results.values()]))
-    rows = ["| held-out expression | reconstruction (mm), mean | median | meshes |", "|---|---:|---:|---:|"]
-    rows += [f"| {k} | {r['mean_mm']:.2f} | {r['median_mm']:.2f} | {r['meshes']} |" for k, r in results.items()]
-    rows.append(f"| **average** | **{mean:.2f}** | | |")
+    # A fold with no more training meshes than components has no such PCA (n/a).
+    fitted = {k: [r["pca_mean_mm"][str(k)] for r in results.values()] for k in pca}
+    pca_mean = {str(k): float(np.mean(v)) if None not in v else None for k, v in fitted.items()}
+    cell = lambda x, bold="": "n/a" if x is None else f"{bold}{x:.2f}{bold}"  # noqa: E731
+    heads = "".join(f" PCA-{k} (mm) |" for k in pca)
+    rows = [f"| held-out expression | warpshape (mm), mean | median |{heads} meshes |",
+            "|---|---:|---:|" + "---:|" * len(pca) + "---:|"]
+    rows += [f"| {k} | {r['mean_mm']:.2f} | {r['median_mm']:.2f} |"
+             + "".join(f" {cell(r['pca_mean_mm'][str(n)])} |" for n in pca) + f" {r['meshes']} |"
+             for k, r in results.items()]
+    rows.append(f"| **average** | **{mean:.2f}** | |" + "".join(f" {cell(pca_mean[str(n)], '**')} |" for n in pca) + " |")
     paper = ", ".join(f"{k} {v:.2f}" for k, v in PAPER_TABLE3_MM.items())
     text = (f"# Table 3: expression extrapolation on {all_set.description}\n\n"
             f"{len(classes)} folds, each trained without one expression class and evaluated on it; latent "
-            f"{model_config.shape_dim} + {model_config.pose_dim}. Paper (COMA, average mm): {paper}.\n\n"
+            f"{model_config.shape_dim} + {model_config.pose_dim}. Beside it, in the role of the paper's FLAME "
+            f"row, linear models fitted to each fold's training meshes: their mean and first "
+            f"{' and '.join(str(k) for k in pca)} principal components (the model's code size, and twice it), "
+            f"each held-out mesh projected onto them. Paper (COMA, average mm): {paper}.\n\n"
             + "\n".join(rows) + "\n")
     _write(args.out / "extrapolation.md", text)
-    _write(args.out / "extrapolation.json", json.dumps({"dataset": info, "average_mm": mean, "folds": results}, indent=2))
-    return {"markdown": text, "average_mm": mean, "folds": results}
+    _write(args.out / "extrapolation.json", json.dumps({"dataset": info, "average_mm": mean, "pca_average_mm": pca_mean,
+                                                        "folds": results}, indent=2))
+    return {"markdown": text, "average_mm": mean, "pca_average_mm": pca_mean, "folds": results}
 
 
 def build_parser() -> argparse.ArgumentParser:
