@@ -303,6 +303,37 @@ def test_grid_captions_are_the_errors_warpshape_eval_reports(tmp_path, run, monk
     assert np.abs(truth.mean(axis=-2)).max() < 1e-6 and np.abs(np.asarray(args[2]).mean(axis=-2)).max() < 1e-6
 
 
+def test_cli_interpolation_strip_from_a_checkpoint(tmp_path, run, monkeypatch):
+    """``--strip S``: Fig. 6 between two held-out subjects: the shape row ends in the second subject's
+    shape in the first one's pose, the pose row in the reverse, and both start at the first mesh's
+    reconstruction."""
+    from warpshape.datasets import load
+    from warpshape.evaluation import centred
+    from warpshape.model import load_model
+    from warpshape.render import figures
+
+    seen = []
+    original = figures.interpolation_strip
+    monkeypatch.setattr(figures, "interpolation_strip", lambda *a, **k: seen.append((a, k)) or original(*a, **k))
+    out = tmp_path / "strip.png"
+    assert render.main(["--checkpoint", str(run[0]), "--strip", "4", "-o", str(out)]) == 0
+    _not_blank(_image(out))
+    (args, kwargs), = seen
+    rows = np.asarray(args[0])
+    assert rows.shape[:2] == (2, 4) and kwargs["view"] == render.dataset_view("smal")
+    test = load("smal", split="test", quiet=True, **TINY)
+    a, b = (torch.as_tensor(test.vertices[i][None]) for i in render.grid_indices(test, 2)[0])
+    model = load_model(run[0] / "checkpoint.pt")
+    with torch.no_grad():
+        np.testing.assert_allclose(rows[:, 0], centred(model(a)).expand(2, -1, -1).numpy(), atol=1e-5)
+        np.testing.assert_allclose(rows[0, -1], centred(model.transfer(b, a))[0].numpy(), atol=1e-5)
+        np.testing.assert_allclose(rows[1, -1], centred(model.transfer(a, b))[0].numpy(), atol=1e-5)
+    r = _cli("--strip", "1", "--checkpoint", run[0], "-o", tmp_path / "x.png")
+    assert r.returncode == 2 and "--strip must be between 2 and 12" in r.stderr
+    r = _cli("a.obj", "--strip", "3", "-o", tmp_path / "x.png")
+    assert r.returncode == 2 and "give --checkpoint" in r.stderr
+
+
 class _Oracle(torch.nn.Module):
     """Answers with the generator's truth for the nearest stored meshes, moved by a rigid offset."""
 

@@ -1,11 +1,13 @@
 """The ``warpshape-render`` command: a row of mesh files, a run's training curves, or a trained
-checkpoint's pose-transfer grid on its own dataset."""
+checkpoint's pose-transfer grid (Fig. 5) or interpolation strip (Fig. 6) on its own dataset."""
 
 from __future__ import annotations
 
 import argparse
 import sys
 from pathlib import Path
+
+import numpy as np
 
 from .._cli import ArgumentParser, check_writable, refuse_overwriting_inputs
 from .camera import VIEWS, View, dataset_view, resolve_view
@@ -17,6 +19,7 @@ _EPILOG = """examples:
   warpshape-render a.obj b.ply c.off -o row.png
   warpshape-render --curves runs/smal/metrics.jsonl -o curves.png
   warpshape-render --checkpoint runs/smal/checkpoint.pt --grid 4 -o grid.png
+  warpshape-render --checkpoint runs/smal/checkpoint.pt --strip 6 -o strip.png
 """
 
 
@@ -24,7 +27,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = ArgumentParser(
         prog="warpshape-render",
         description="Shaded PNG pictures of meshes (headless): a row of mesh files, a run's training "
-                    "curves, or a pose-transfer grid from a trained checkpoint. Give exactly one of "
+                    "curves, or a pose-transfer grid or interpolation strip from a trained checkpoint. Give exactly one of "
                     "MESH files, --curves or --checkpoint.",
         epilog=_EPILOG,
         formatter_class=argparse.RawDescriptionHelpFormatter,
@@ -37,6 +40,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="a warpshape-train checkpoint.pt (or its folder): draw a pose-transfer grid")
     p.add_argument("--grid", type=int, default=4, metavar="N",
                    help="with --checkpoint: N shape sources x N pose sources (default 4)")
+    p.add_argument("--strip", type=int, default=None, metavar="S",
+                   help="with --checkpoint: draw the paper's Fig. 6 instead of the grid: S meshes from one "
+                        "held-out subject to another, interpolating the shape code (pose kept) in one row and "
+                        "the pose code (shape kept) in the other")
     p.add_argument("--split", default="test", choices=("test", "train", "all"),
                    help="with --checkpoint: the split the grid's meshes come from (default test); shape "
                         "rows are topped up from the other split when it has fewer than N subjects")
@@ -81,6 +88,10 @@ def main(argv=None) -> int:
         parser.error(f"--output must end in .png, got {args.output!r}")
     if args.grid < 1 or args.grid > 12:
         parser.error(f"--grid must be between 1 and 12, got {args.grid}")
+    if args.strip is not None and not 2 <= args.strip <= 12:
+        parser.error(f"--strip must be between 2 and 12, got {args.strip}")
+    if args.strip is not None and args.checkpoint is None:
+        parser.error("--strip draws a checkpoint's interpolations: give --checkpoint CK")
     try:
         _view_from(args, "smal")  # a bad --view, axis or angle fails here, before any loading
         check_writable(args.output, "--output")
@@ -92,7 +103,7 @@ def main(argv=None) -> int:
         if args.curves is not None:
             out = training_curves(args.curves, args.output, title=args.title)
         elif args.checkpoint is not None:
-            out = _checkpoint_grid(args)
+            out = _checkpoint_grid(args) if args.strip is None else _checkpoint_strip(args)
         else:
             out = _mesh_files(args)
     except ValueError as exc:
@@ -112,8 +123,8 @@ def _mesh_files(args) -> Path:
     return mesh_row(meshes, args.output, titles, view=view, title=args.title, scale=args.scale)
 
 
-def _checkpoint_grid(args) -> Path:
-    """The pose-transfer grid of a checkpoint on the split ``--split`` of the dataset it was trained on."""
+def _checkpoint_data(args):
+    """``(path, info, model, dataset, view)`` of ``--checkpoint`` on the split ``--split`` of its dataset."""
     from ..checkpoint import load_data, read_checkpoint
     from ..model import load_model
 
@@ -121,12 +132,39 @@ def _checkpoint_grid(args) -> Path:
     info = read_checkpoint(path).get("dataset") or {}
     if "name" not in info:
         raise ValueError(f"{path}: the checkpoint does not say which dataset it was trained on")
-    name = info["name"]
-    view = _view_from(args, dataset_view(name))
+    view = _view_from(args, dataset_view(info["name"]))
     model = load_model(path)
     ds = load_data(info, args.split, path)
     if ds.num_vertices != model.num_vertices:
         raise ValueError(f"{path}: the model has {model.num_vertices} vertices, the dataset {ds.num_vertices}")
+    return path, info, model, ds, view
+
+
+def _checkpoint_strip(args) -> Path:
+    """Fig. 6 of a checkpoint: from the first mesh of one subject of ``--split`` to that of the next,
+    the shape code interpolated (pose kept) in one row, the pose code (shape kept) in the other."""
+    from ..apps import interpolate
+    from .figures import interpolation_strip
+
+    path, _, model, ds, view = _checkpoint_data(args)
+    first = grid_indices(ds, 2)[0]
+    if len(first) < 2:
+        raise ValueError(f"{path}: the {args.split} split has one subject; an interpolation needs two "
+                         "(pass --split all)")
+    a, b = (np.asarray(ds.vertices[i]) for i in first)
+    rows = np.stack([interpolate(model, a, b, what, args.strip) for what in ("shape", "pose")])
+    title = args.title or (f"{path.parent.name or path.name} ({ds.name}): subject {int(ds.subjects[first[0]])} "
+                           f"to subject {int(ds.subjects[first[1]])}")
+    return interpolation_strip(rows, model.faces.cpu().numpy(), args.output,
+                               label=["shape code (pose kept)", "pose code (shape kept)"], title=title, view=view,
+                               scale=args.scale)
+
+
+def _checkpoint_grid(args) -> Path:
+    """The pose-transfer grid of a checkpoint on the split ``--split`` of the dataset it was trained on."""
+    from ..checkpoint import load_data
+
+    path, info, model, ds, view = _checkpoint_data(args)
     n = args.grid
 
     # Shape rows: one mesh per subject; pose columns: meshes of the split spread over it.
