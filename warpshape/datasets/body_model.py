@@ -1,0 +1,311 @@
+"""SMPL-family body models (SMPL, SMPL+H, SMPL-X, MANO, SMAL) read from their own files and posed by the
+one linear blend skinning of :mod:`.lbs`.
+
+The files come in two forms, both read here without their authors' software:
+
+- ``.pkl``: Python-2 pickles of dicts whose arrays are partly ``chumpy`` objects and whose joint
+  regressor is a ``scipy.sparse`` matrix (SMPL, SMPL+H from the MANO site, MANO, SMAL).
+  :func:`read_model_file` unpickles them with a restricted ``pickle.Unpickler`` that maps every
+  ``chumpy`` class to a stub and every ``scipy.sparse`` matrix class to another stub, then turns the
+  stubs' pickled state into plain NumPy arrays. Only NumPy, the two stubs and a few harmless builtins
+  may be constructed, so a pickle cannot run arbitrary code through ``find_class``.
+- ``.npz``: the form AMASS ships SMPL+H in (``smplh/{male,female,neutral}/model.npz``) and SMPL-X's own.
+  Read with ``allow_pickle=False``; members that would need unpickling (SMPL+H's
+  ``pose_training_info`` dict) are skipped, since posing needs none of them.
+
+:class:`BodyModel` holds ``v_template + shapedirs @ beta``, joints from ``J_regressor``, pose
+corrective blend shapes ``posedirs`` on ``(R_j - I)`` of the non-root joints, the kinematic tree
+``kintree_table`` and skinning ``weights``, and poses them in NumPy (float64) or in torch on any device
+(:meth:`BodyModel.pose`).
+"""
+
+from __future__ import annotations
+
+import pickle
+import re
+import zipfile
+from pathlib import Path
+
+import numpy as np
+
+from .lbs import blend_and_skin
+
+REQUIRED_KEYS = ("v_template", "f", "weights", "kintree_table", "J_regressor", "shapedirs")
+# Which model a joint count is, and where its files are registered for (by the site's name).
+KINDS = {24: "smpl", 52: "smplh", 55: "smplx", 16: "mano"}
+KIND_NAMES = {"smpl": "SMPL", "smplh": "SMPL+H", "smplx": "SMPL-X", "mano": "MANO", "smal": "SMAL"}
+REGISTERED_AT = {
+    "smpl": "smpl.is.tue.mpg.de",
+    "smplh": "mano.is.tue.mpg.de (SMPL+H; AMASS's download page amass.is.tue.mpg.de has it as "
+             "smplh/{male,female,neutral}/model.npz)",
+    "smplx": "smpl-x.is.tue.mpg.de",
+    "mano": "mano.is.tue.mpg.de",
+    "smal": "smal.is.tue.mpg.de",
+}
+GENDERS = ("female", "male", "neutral")
+
+
+# --------------------------------------------------------------------------------------------------
+# reading the files
+# --------------------------------------------------------------------------------------------------
+class _ChumpyStub:
+    """Stands in for any chumpy class; keeps the pickled state (chumpy pickles its ``__dict__``)."""
+
+    def __init__(self, *args, **kwargs):
+        self._args = args
+
+    def __setstate__(self, state):
+        self._state = state
+
+
+class _SparseStub:
+    """Stands in for a ``scipy.sparse`` matrix class; keeps its pickled ``__dict__``."""
+
+    format = None
+
+    def __init__(self, *args, **kwargs):
+        pass
+
+    def __setstate__(self, state):
+        self._state = state
+
+
+_ALLOWED_BUILTINS = {
+    ("builtins", "object"), ("builtins", "set"), ("builtins", "frozenset"), ("builtins", "slice"),
+    ("builtins", "complex"), ("copyreg", "_reconstructor"), ("collections", "OrderedDict"),
+    ("_codecs", "encode"),  # how protocol-2 pickles written by Python 3 store bytes
+}
+
+
+class _SafeUnpickler(pickle.Unpickler):
+    def find_class(self, module, name):
+        if module == "chumpy" or module.startswith("chumpy."):
+            return type(name, (_ChumpyStub,), {})
+        if module.startswith("scipy.sparse"):
+            fmt = "csr" if name.startswith("csr") else "csc" if name.startswith("csc") else "coo" if name.startswith("coo") else None
+            return type(name, (_SparseStub,), {"format": fmt})
+        if module.startswith("numpy.core"):  # NumPy 1 pickles; NumPy 2 moved numpy.core to numpy._core
+            module = "numpy._core" + module[len("numpy.core") :]
+        if module == "numpy" or module.startswith("numpy.") or (module, name) in _ALLOWED_BUILTINS:
+            return super().find_class(module, name)
+        raise pickle.UnpicklingError(f"refusing to load {module}.{name} from a model pickle")
+
+
+def _to_numpy(obj, where: str):
+    """Replace stubs by arrays, recursively through dicts, lists and tuples."""
+    if isinstance(obj, _ChumpyStub):
+        state = getattr(obj, "_state", None)
+        if isinstance(state, dict) and "x" in state:
+            return np.asarray(_to_numpy(state["x"], where))
+        if obj._args:  # ch.array(values) pickled as a constructor call
+            return np.asarray(_to_numpy(obj._args[0], where))
+        keys = sorted(state) if isinstance(state, dict) else type(state).__name__
+        raise ValueError(f"{where}: a chumpy object without values (state {keys}); re-export the model as arrays")
+    if isinstance(obj, _SparseStub):
+        import scipy.sparse as sp
+
+        s = getattr(obj, "_state", {})
+        shape = tuple(int(n) for n in s.get("_shape", s.get("shape", ())))
+        if obj.format in ("csr", "csc"):
+            cls = sp.csr_matrix if obj.format == "csr" else sp.csc_matrix
+            m = cls((np.asarray(s["data"]), np.asarray(s["indices"]), np.asarray(s["indptr"])), shape=shape)
+        elif obj.format == "coo":
+            m = sp.coo_matrix((np.asarray(s["data"]), (np.asarray(s["row"]), np.asarray(s["col"]))), shape=shape)
+        else:
+            raise ValueError(f"{where}: unsupported sparse matrix type {type(obj).__name__}")
+        return m.toarray()
+    if isinstance(obj, dict):
+        return {k: _to_numpy(v, f"{where}[{k!r}]") for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return type(obj)(_to_numpy(v, where) for v in obj)
+    return obj
+
+
+def read_pickle(path) -> dict:
+    """A model pickle (``.pkl``) as a dict of NumPy arrays (and plain values), without chumpy.
+
+    Raises:
+        ValueError: naming the file, if it cannot be read or holds anything but arrays and plain values.
+    """
+    try:
+        with open(path, "rb") as fh:
+            data = _SafeUnpickler(fh, encoding="latin1").load()
+    except Exception as exc:  # pickle raises many types on a broken file
+        raise ValueError(f"{path}: cannot read the pickle ({type(exc).__name__}: {exc})") from exc
+    if not isinstance(data, dict):
+        raise ValueError(f"{path}: expected a dict, got {type(data).__name__}")
+    return _to_numpy(data, str(path))
+
+
+def read_npz(path) -> dict:
+    """A model ``.npz`` as a dict of NumPy arrays; members that would need unpickling are left out."""
+    out = {}
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            for key in z.files:
+                try:
+                    out[key] = z[key]
+                except ValueError:  # an object array (a pickled dict); no part of posing needs one
+                    continue
+    except (OSError, ValueError, zipfile.BadZipFile, EOFError) as exc:
+        raise ValueError(f"{path}: cannot read the .npz ({type(exc).__name__}: {exc})") from None
+    return out
+
+
+def read_model_file(path, kind: str | None = None) -> dict:
+    """A body-model file (``.pkl`` or ``.npz``) as a dict of NumPy arrays.
+
+    Args:
+        path: the file.
+        kind: which model is expected (``"smplh"``, ``"mano"``, ... or ``None``), only for the message
+            naming where a missing file is registered for.
+
+    Raises:
+        ValueError: one line naming the file: missing (and where it is registered for), unreadable, or
+            of another form.
+    """
+    path = Path(path).expanduser()
+    if not path.is_file():
+        where = REGISTERED_AT.get(kind or "", "its authors' registration site (smpl.is.tue.mpg.de, "
+                                  "mano.is.tue.mpg.de, smpl-x.is.tue.mpg.de, smal.is.tue.mpg.de)")
+        what = KIND_NAMES.get(kind or "", "body") + " model"
+        raise ValueError(f"{path}: no such file; the {what} is a registered download from {where}")
+    if path.suffix.lower() == ".pkl":
+        return read_pickle(path)
+    if path.suffix.lower() == ".npz":
+        return read_npz(path)
+    raise ValueError(f"{path}: a body model is a .pkl or an .npz file")
+
+
+def gender_of(path) -> str | None:
+    """The gender a model file's name or folder says (``"female"``, ``"male"``, ``"neutral"``), or ``None``.
+
+    Names as shipped: ``smplh/male/model.npz``, ``SMPLH_FEMALE.pkl``, ``SMPLX_NEUTRAL.npz``,
+    ``basicModel_f_lbs_10_207_0_v1.0.0.pkl``.
+    """
+    path = Path(path)
+    for text in (path.stem.lower(), path.parent.name.lower()):
+        tokens = re.split(r"[^a-z]+", text)
+        for gender in GENDERS:
+            if gender in tokens:
+                return gender
+        if tokens[0] == "basicmodel" and ("f" in tokens or "m" in tokens):
+            return "female" if "f" in tokens else "male"
+    return None
+
+
+# --------------------------------------------------------------------------------------------------
+# the model
+# --------------------------------------------------------------------------------------------------
+class BodyModel:
+    """An SMPL-family model, posed by linear blend skinning.
+
+    Args:
+        path: a ``.pkl`` or ``.npz`` model file.
+        kind: the model expected (``"smpl"``, ``"smplh"``, ``"smplx"``, ``"mano"``, ``"smal"``), or
+            ``None`` to take it from the joint count; only for messages and :attr:`kind`.
+        arrays: the file's arrays, if already read.
+
+    Attributes:
+        v_template ``(V, 3)``, faces ``(F, 3)`` int64, shapedirs ``(V, 3, B)``, posedirs ``(V, 3, 9 (J-1))``
+        or ``None``, J_regressor ``(J, V)``, weights ``(V, J)``, parents ``(J,)`` int64 (root ``-1``), all
+        float64 NumPy (metres for the SMPL family, SMAL's own units for SMAL); ``hands_components``,
+        ``hands_mean``, ``hands_coeffs`` (MANO's pose PCA: ``(45, 45)``, ``(45,)``, ``(K, 45)``) or
+        ``None``; kind; gender (from the file's name, or ``None``); path.
+
+    Raises:
+        ValueError: naming the file and what is wrong (a key missing, shapes that do not agree).
+    """
+
+    def __init__(self, path, kind: str | None = None, arrays: dict | None = None):
+        d = read_model_file(path, kind) if arrays is None else arrays
+        missing = [k for k in REQUIRED_KEYS if k not in d]
+        what = KIND_NAMES.get(kind or "", "body") + " model"
+        if missing:
+            raise ValueError(f"{path}: not a {what}, missing {missing} (has {sorted(d)})")
+        self.path = str(path)
+        self.gender = gender_of(path)
+        self.v_template = np.asarray(d["v_template"], dtype=np.float64)
+        num_vertices = len(self.v_template)
+        self.faces = np.asarray(d["f"], dtype=np.int64)
+        shapedirs = np.asarray(d["shapedirs"], dtype=np.float64)
+        self.shapedirs = shapedirs.reshape(num_vertices, 3, -1)
+        self.J_regressor = np.asarray(d["J_regressor"], dtype=np.float64)
+        self.weights = np.asarray(d["weights"], dtype=np.float64)
+        kintree = np.asarray(d["kintree_table"]).astype(np.int64)
+        num_joints = kintree.shape[1]
+        # kintree_table: row 0 parent ids (root: 2**32 - 1 or -1), row 1 joint ids; joints in column order
+        col_of = {int(j): c for c, j in enumerate(kintree[1])}
+        self.parents = np.array([col_of.get(int(p), -1) for p in kintree[0]], dtype=np.int64)
+        self.parents[0] = -1
+        if np.any(self.parents[1:] >= np.arange(1, num_joints)):
+            raise ValueError(f"{path}: kintree_table does not list parents before children")
+        posedirs = d.get("posedirs")
+        self.posedirs = None if posedirs is None else np.asarray(posedirs, dtype=np.float64).reshape(num_vertices, 3, -1)
+        if self.posedirs is not None and self.posedirs.shape[2] != 9 * (num_joints - 1):
+            raise ValueError(f"{path}: posedirs has {self.posedirs.shape[2]} columns, expected {9 * (num_joints - 1)}")
+        if self.weights.shape != (num_vertices, num_joints) or self.J_regressor.shape != (num_joints, num_vertices):
+            raise ValueError(f"{path}: weights {self.weights.shape} / J_regressor {self.J_regressor.shape} do not match "
+                             f"{num_vertices} vertices and {num_joints} joints")
+        self.kind = kind or KINDS.get(num_joints)
+        hand = {k: d.get(k) for k in ("hands_components", "hands_mean", "hands_coeffs")}
+        self.hands_components, self.hands_mean, self.hands_coeffs = (
+            None if v is None else np.asarray(v, dtype=np.float64) for v in hand.values())
+        self._tensors = {}
+
+    @property
+    def num_joints(self) -> int:
+        return len(self.parents)
+
+    @property
+    def num_betas(self) -> int:
+        return self.shapedirs.shape[2]
+
+    @property
+    def num_vertices(self) -> int:
+        return len(self.v_template)
+
+    @property
+    def name(self) -> str:
+        """``"SMPL+H (female)"`` and the like, for messages."""
+        kind = KIND_NAMES.get(self.kind or "", f"a {self.num_joints}-joint model")
+        return f"{kind} ({self.gender})" if self.gender else kind
+
+    def pose(self, betas, pose):
+        """Posed vertices, through :func:`~warpshape.datasets.lbs.blend_and_skin`.
+
+        Args:
+            betas: ``(M, B')`` shape coefficients (``B' <= num_betas``: the leading components).
+            pose: ``(M, 3 J)`` axis-angle per joint, radians, root first (SMPL+H: root, 21 body joints,
+                15 left-hand and 15 right-hand joints; absolute, no hand mean added).
+
+        Returns:
+            ``(M, V, 3)`` in the model's units, not centred, no translation: NumPy float64 for NumPy
+            input; for torch tensors, a tensor of their dtype on their device.
+        """
+        if isinstance(betas, np.ndarray) or not hasattr(betas, "device"):
+            betas = np.asarray(betas, dtype=np.float64)
+            pose = np.asarray(pose, dtype=np.float64)
+            return blend_and_skin(self.v_template, self.shapedirs, self.posedirs, self.J_regressor, self.weights,
+                                  self.parents, betas, pose)
+        t = self.tensors(betas.device, betas.dtype)
+        return blend_and_skin(t["v_template"], t["shapedirs"], t["posedirs"], t["J_regressor"], t["weights"],
+                              self.parents, betas, pose.to(betas.dtype))
+
+    def tensors(self, device, dtype) -> dict:
+        """The model's arrays as torch tensors on ``device`` in ``dtype`` (kept, one copy per pair)."""
+        import torch
+
+        key = (str(torch.device(device)), dtype)
+        if key not in self._tensors:
+            as_t = lambda a: None if a is None else torch.as_tensor(a, dtype=dtype, device=device)  # noqa: E731
+            self._tensors[key] = {k: as_t(getattr(self, k)) for k in
+                                  ("v_template", "shapedirs", "posedirs", "J_regressor", "weights")}
+        return self._tensors[key]
+
+    def generate(self, betas, pose) -> np.ndarray:
+        """Meshes for ``betas (M, B')`` and ``pose (M, 3 J)`` axis-angle (radians), NumPy float64 inside.
+        Returns ``(M, V, 3)`` float32, centred per mesh (the model's units)."""
+        out = self.pose(np.asarray(betas, dtype=np.float64), np.asarray(pose, dtype=np.float64))
+        out -= out.mean(axis=1, keepdims=True)
+        return out.astype(np.float32)
