@@ -24,6 +24,7 @@ from tqdm.auto import tqdm
 from warpshape.cache import atomic_write
 from warpshape.checkpoint import CHECKPOINT_FORMAT, READING_OPTIONS, check_data, jsonable, read_checkpoint
 from warpshape.datasets import TripletSampler
+from warpshape.datasets.parametric import on_device
 from warpshape.evaluation import pose_transfer_errors, pose_transfer_pairs, reconstruction_errors
 
 from .losses import ConsistencyLoss, augment, mesh_size
@@ -166,7 +167,8 @@ class Trainer:
         self.dataset_info = {**(dataset_info or {"name": train_set.name, "options": train_set.options}),
                              "resolved": jsonable(train_set.options)}
         self.sampler = TripletSampler(train_set.subjects, seed=config.seed)
-        self.data = torch.as_tensor(train_set.vertices, device=self.device)
+        # an array's meshes as one tensor; meshes kept as body-model parameters are made per batch there
+        self.data = on_device(train_set.vertices, self.device)
         # In slices: the whole set at once would take two more copies of it (paper-sized data on a GPU).
         self._sizes = (torch.cat([mesh_size(x) for x in self.data.split(1024)])
                        if config.scale_augmentation == "size" else None)

@@ -23,6 +23,7 @@ import torch
 
 from ._cli import ArgumentParser, check_writable, os_error_message, parse_device, refuse_overwriting_inputs
 from .cache import atomic_write
+from .datasets.cli import add_data_file_arguments
 from .mesh import MESH_SUFFIXES, list_mesh_files, load_mesh, save_mesh
 
 
@@ -161,10 +162,10 @@ def _check_outputs(files, inputs, folder=None) -> None:
 def _checkpoint_dataset(args, split: str):
     """The dataset named on the command line, else the one the checkpoint was trained on."""
     from .checkpoint import load_data, read_checkpoint
-    from .datasets import load
+    from .datasets import dataset_options, load
 
     if getattr(args, "dataset", None):
-        return load(args.dataset, split=split, quiet=True)
+        return load(args.dataset, split=split, quiet=True, **dataset_options(args))
     return load_data(read_checkpoint(args.checkpoint)["dataset"], split, args.checkpoint, quiet=True)
 
 
@@ -179,6 +180,7 @@ def eval_main(argv=None) -> int:
                 "reconstruction, retrieval).")
     p.add_argument("--dataset", default=None, help="dataset name or path (default: the checkpoint's)")
     p.add_argument("--split", default="test", choices=("train", "test", "all"), help="split (default test)")
+    add_data_file_arguments(p.add_argument_group("the paper's data files (with --dataset amass or mano)"))
     p.add_argument("--pairs", type=int, default=256, help="pose-transfer pairs, both directions (default 256)")
     p.add_argument("--seed", type=int, default=0, help="seed of the pair draw (default 0)")
     p.add_argument("--json", default=None, help="also write the report as JSON here")

@@ -236,15 +236,25 @@ class ShapePoseAutoencoder(nn.Module):
 
     @torch.no_grad()
     def set_normalization(self, vertices) -> None:
-        """Set the input/output normalisation from ``(N, V, 3)`` training meshes (metres).
+        """Set the input/output normalisation from ``(N, V, 3)`` training meshes (metres): an array, a
+        tensor, or meshes made on demand (:class:`~warpshape.datasets.parametric.ModelMeshes`).
 
         Mean is per vertex, std one number (the RMS deviation from that mean), so relative sizes and
         proportions between subjects stay intact for the encoders.
         """
-        x = torch.as_tensor(np.asarray(vertices), dtype=torch.float64)
-        self._check(x.float(), "vertices")
-        mean = x.mean(dim=0)
-        std = (x - mean).square().mean().sqrt().clamp_min(1e-8)
+        moments = getattr(vertices, "moments", None)  # meshes made on demand (ModelMeshes): in chunks
+        if moments is not None:
+            if tuple(vertices.shape[1:]) != (self.num_vertices, 3):
+                raise ValueError(f"vertices: expected meshes of the template's topology, shape (B, {self.num_vertices}, 3), "
+                                 f"got {tuple(vertices.shape)}")
+            mean, std = moments()
+            mean = torch.as_tensor(mean, dtype=torch.float64)
+            std = torch.tensor(std, dtype=torch.float64).clamp_min(1e-8)
+        else:
+            x = torch.as_tensor(np.asarray(vertices), dtype=torch.float64)
+            self._check(x.float(), "vertices")
+            mean = x.mean(dim=0)
+            std = (x - mean).square().mean().sqrt().clamp_min(1e-8)
         if not self.config.normalize:
             mean, std = torch.zeros_like(mean), torch.ones_like(std)
         self.data_mean.copy_(mean.to(self.data_mean))

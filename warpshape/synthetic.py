@@ -12,7 +12,8 @@ import math
 import numpy as np
 import torch
 
-__all__ = ["ANCHOR_FRACTION", "closed_mesh", "deformed_batch", "random_anchors", "synthetic_dataset"]
+__all__ = ["ANCHOR_FRACTION", "body_model_arrays", "closed_mesh", "deformed_batch", "random_anchors", "smpl_family_parents",
+           "synthetic_dataset", "write_amass_sequence", "write_body_model"]
 
 ANCHOR_FRACTION = 0.05  # share of anchors per sample in the ARAP inputs (training draws 1-10 %)
 
@@ -101,3 +102,131 @@ def synthetic_dataset(vertices: np.ndarray, faces: np.ndarray, subjects: int, po
         split="train",
         options={"subjects": subjects, "poses": poses, "vertices": len(vertices), "seed": seed},
     )
+
+
+# --------------------------------------------------------------------------------------------------
+# SMPL-family model files and AMASS sequences of the real structure, with made-up contents
+# --------------------------------------------------------------------------------------------------
+# SMPL's 24 joints; SMPL+H keeps its first 22 (to the wrists) and adds 15 per hand; SMPL-X puts the jaw
+# and eyes (children of the head, 15) before the hands.
+SMPL_PARENTS = (-1, 0, 0, 0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 9, 9, 12, 13, 14, 16, 17, 18, 19, 20, 21)
+REAL_VERTICES = {"smpl": 6890, "smplh": 6890, "smplx": 10475, "mano": 778}
+REAL_BETAS = {"smpl": 10, "smplh": 16, "smplx": 400, "mano": 10}
+
+
+def _hand(wrist: int, first: int) -> list[int]:
+    """Five fingers of three joints each, every finger's first joint a child of the wrist."""
+    return [p for f in range(5) for p in (wrist, first + 3 * f, first + 3 * f + 1)]
+
+
+def smpl_family_parents(kind: str) -> np.ndarray:
+    """``(J,)`` int64 parents of the real kinematic tree of ``kind`` (smpl, smplh, smplx, mano)."""
+    body = list(SMPL_PARENTS[:22])
+    parents = {
+        "smpl": list(SMPL_PARENTS),
+        "smplh": body + _hand(20, 22) + _hand(21, 37),
+        "smplx": body + [15, 15, 15] + _hand(20, 25) + _hand(21, 40),
+        "mano": [-1] + _hand(0, 1),
+    }[kind]
+    return np.array(parents, dtype=np.int64)
+
+
+def body_model_arrays(kind: str = "smplh", num_vertices: int | None = None, num_betas: int | None = None,
+                      seed: int = 0, hand_poses: int = 64) -> dict:
+    """The arrays of an SMPL-family model file of ``kind``, keys, shapes and dtypes as the real files
+    have them, with made-up contents: a closed ``num_vertices`` mesh (default the real count), joints
+    inside it along the real kinematic tree, skinning weights falling off with the distance to each
+    joint, a joint regressor over each joint's nearest vertices, smooth shape blend shapes and small
+    pose correctives, and (SMPL+H, MANO) a hand-pose PCA with ``hand_poses`` training coefficients.
+
+    Returns:
+        ``{name: array}`` (metres), ready for :func:`write_body_model`.
+    """
+    rng = np.random.default_rng([seed, 41])
+    v, f = closed_mesh(num_vertices or REAL_VERTICES[kind], seed=seed)
+    v = v * np.array([0.35, 0.85, 0.2])  # about a body's proportions, metres
+    parents = smpl_family_parents(kind)
+    J = len(parents)
+    num_betas = num_betas or REAL_BETAS[kind]
+    anchors = v[rng.choice(len(v), J, replace=False)]
+    joints = 0.6 * anchors
+    d2 = ((v[:, None] - joints[None]) ** 2).sum(-1)
+    weights = np.exp(-(d2 - d2.min(axis=1, keepdims=True)) / 0.01)
+    weights /= weights.sum(axis=1, keepdims=True)
+    near = np.argsort(((v[None] - anchors[:, None]) ** 2).sum(-1), axis=1)[:, :8]
+    J_regressor = np.zeros((J, len(v)))
+    np.put_along_axis(J_regressor, near, rng.random(near.shape) + 0.5, axis=1)
+    J_regressor /= J_regressor.sum(axis=1, keepdims=True)
+    fields = rng.standard_normal((num_betas, 4, 3))  # smooth: linear fields of the position, per component
+    shapedirs = 0.02 * np.einsum("bkc,vk->vcb", fields, np.concatenate([v, np.ones((len(v), 1))], axis=1))
+    posedirs = 2e-3 * rng.standard_normal((len(v), 3, 9 * (J - 1)))
+    kintree = np.stack([np.where(parents < 0, 2**32 - 1, parents), np.arange(J)]).astype(np.int64)
+    out = dict(v_template=v, f=f.astype(np.uint32), shapedirs=shapedirs, posedirs=posedirs, J_regressor=J_regressor,
+               weights=weights, kintree_table=kintree, J=J_regressor @ v, bs_style=np.array("lbs"),
+               bs_type=np.array("lrotmin"))
+
+    def pca():
+        components = np.linalg.qr(rng.standard_normal((45, 45)))[0].T
+        coeffs = rng.standard_normal((hand_poses, 45)) * np.linspace(0.8, 0.05, 45)
+        return components, 0.1 * rng.standard_normal(45), coeffs
+
+    if kind == "mano":
+        out["hands_components"], out["hands_mean"], out["hands_coeffs"] = pca()
+    elif kind in ("smplh", "smplx"):
+        for side in "lr":
+            out[f"hands_components{side}"], out[f"hands_mean{side}"], out[f"hands_coeffs{side}"] = pca()
+    return out
+
+
+def write_body_model(path, arrays: dict, chumpy=None) -> None:
+    """Write ``arrays`` as a model file: ``.npz`` (as AMASS ships SMPL+H) or a protocol-2 ``.pkl`` whose
+    ``J_regressor`` is a ``scipy.sparse`` matrix, as in the released pickles; ``chumpy``, a class, wraps
+    ``v_template``, ``shapedirs``, ``posedirs`` and ``weights`` in it (for the pickles that hold chumpy
+    objects)."""
+    import pickle
+    from pathlib import Path
+
+    import scipy.sparse as sp
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if path.suffix == ".npz":
+        np.savez(path, **arrays)
+        return
+    data = dict(arrays)
+    data["J_regressor"] = sp.csc_matrix(data["J_regressor"])
+    for k in ("bs_style", "bs_type"):
+        data[k] = str(data[k])
+    if chumpy is not None:
+        for k in ("v_template", "shapedirs", "posedirs", "weights"):
+            data[k] = chumpy(data[k])
+    path.write_bytes(pickle.dumps(data, protocol=2))
+
+
+def write_amass_sequence(path, num_frames: int, gender: str = "male", layout: str = "smplh", seed: int = 0,
+                         betas=None, pose_std: float = 0.3) -> dict:
+    """One AMASS sequence file with the keys of the ``layout`` release (``"smplh"``: ``*_poses.npz``
+    with ``poses (T, 156)``, ``dmpls``, ``mocap_framerate``; ``"smplx"``: ``*_stageii.npz`` with
+    ``poses (T, 165)``, ``surface_model_type``, ``mocap_frame_rate`` and the per-part poses), smooth
+    random motion of ``pose_std`` radians, a random root orientation and translation. Stored
+    uncompressed, as AMASS's are. Returns the arrays written."""
+    from pathlib import Path
+
+    rng = np.random.default_rng([seed, 43])
+    width = {"smplh": 156, "smplx": 165}[layout]
+    t = np.linspace(0, 2 * np.pi, num_frames)[:, None]
+    phase, speed = rng.uniform(0, 2 * np.pi, width), rng.uniform(0.5, 2, width)
+    poses = pose_std * np.sin(speed * t + phase) * rng.uniform(0.3, 1, width)
+    poses[:, :3] = rng.uniform(-np.pi, np.pi, 3)  # the global orientation, removed by the reader
+    betas = rng.standard_normal(16) if betas is None else np.asarray(betas, dtype=np.float64)
+    arrays = dict(poses=poses, betas=betas, trans=rng.standard_normal((num_frames, 3)), gender=np.array(gender))
+    if layout == "smplh":
+        arrays.update(mocap_framerate=np.array(120.0), dmpls=np.zeros((num_frames, 8)))
+    else:
+        arrays.update(surface_model_type=np.array("smplx"), mocap_frame_rate=np.array(120.0),
+                      root_orient=poses[:, :3], pose_body=poses[:, 3:66], pose_jaw=poses[:, 66:69],
+                      pose_eye=poses[:, 69:75], pose_hand=poses[:, 75:])
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    np.savez(path, **arrays)
+    return arrays

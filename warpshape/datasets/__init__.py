@@ -7,7 +7,11 @@
   ``smal-quadruped``). See :mod:`warpshape.datasets.smal`.
 - ``"humans"``, ``"hands"``, ``"faces"``: from the ``anny`` parametric human model (optional extra,
   ``pip install "warpshape[anny]"``). See :mod:`warpshape.datasets.anny_sets`.
-- a folder ``root/<subject>/.../*.ply|obj|off`` or an ``.npz`` file. See :mod:`warpshape.datasets.user`.
+- ``"amass"``: AMASS motion sequences posed with their SMPL+H (or SMPL-X) body model, at the paper's
+  protocol (``root=``, ``body_model=``; the user's registered downloads). See :mod:`warpshape.datasets.amass`.
+- ``"mano"``: MANO right hands and mirrored left hands (``model=``, ``left_model=``). See
+  :mod:`warpshape.datasets.mano`.
+- a folder ``root/<subject>/.../*.ply|obj|off`` (COMA's layout among them) or an ``.npz`` file. See :mod:`warpshape.datasets.user`.
 
 Splits are by subject: ``"test"`` holds ``max(1, round(test_fraction * S))`` subjects chosen by a seeded
 shuffle (``test_fraction`` 0.1 = the paper's 9:1), ``"train"`` the others, ``"all"`` everything.
@@ -24,7 +28,7 @@ from .base import SPLITS, MeshDataset, held_out_subjects, split_dataset
 from .cli import add_dataset_arguments, dataset_options
 from .sampling import TripletSampler, sample_triplets
 
-NAMES = ("smal", "humans", "hands", "faces")
+NAMES = ("smal", "humans", "hands", "faces", "amass", "mano")
 
 __all__ = [
     "NAMES", "SPLITS", "MeshDataset", "TripletSampler", "add_dataset_arguments", "dataset_options",
@@ -38,6 +42,14 @@ def _loader(name_or_path):
             from .smal import load_smal
 
             return load_smal
+        if name_or_path == "amass":
+            from .amass import load_amass
+
+            return load_amass
+        if name_or_path == "mano":
+            from .mano import load_mano
+
+            return load_mano
         from . import anny_sets
 
         return getattr(anny_sets, f"load_{name_or_path}")
@@ -59,14 +71,15 @@ def load(name_or_path, split: str = "train", **options) -> MeshDataset:
     """Load a dataset (see the module docstring).
 
     Args:
-        name_or_path: ``"smal"``, ``"humans"``, ``"hands"``, ``"faces"``, a folder or an ``.npz`` path.
-        split: ``"train"``, ``"test"`` or ``"all"``.
+        name_or_path: ``"smal"``, ``"humans"``, ``"hands"``, ``"faces"``, ``"amass"``, ``"mano"``, a folder
+            or an ``.npz`` path.
+        split: ``"train"``, ``"test"`` or ``"all"`` (``"amass"`` also ``"validation"``).
         **options: source options (see each loader); an option a source does not take is an error.
 
     Returns:
         a :class:`MeshDataset`.
     """
-    if split not in SPLITS:
+    if split not in SPLITS and not (split == "validation" and name_or_path == "amass"):
         raise ValueError(f"split must be one of {SPLITS}, got {split!r}")
     loader = _loader(name_or_path)
     try:

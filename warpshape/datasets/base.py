@@ -22,7 +22,9 @@ class MeshDataset:
     Attributes:
         name: short name of the source (``"smal-quadruped"``, ``"smal"``, ``"humans"``, a path, ...).
         description: what the data honestly is, for logs and docs.
-        vertices: ``(N, V, 3)`` float32, metres, centred per mesh (vertex mean subtracted).
+        vertices: ``(N, V, 3)`` float32, metres, centred per mesh (vertex mean subtracted): an array, or
+            for data kept as body-model parameters a :class:`~.parametric.ModelMeshes` that makes the
+            meshes when indexed (``len``, ``meshes[i]``, ``meshes[a:b]``, ``meshes[index_array]``).
         faces: ``(F, 3)`` int64 shared by all meshes.
         subjects: ``(N,)`` int64; equal ids = same subject (same shape / identity).
         split: ``"train"``, ``"test"`` or ``"all"``.
@@ -110,7 +112,7 @@ class MeshDataset:
         take = lambda a: None if a is None else a[idx]  # noqa: E731
         return dataclasses.replace(
             self,
-            vertices=self.vertices[idx],
+            vertices=self.vertices.rows(idx) if hasattr(self.vertices, "rows") else self.vertices[idx],
             subjects=self.subjects[idx],
             split=self.split if split is None else split,
             shape_params=take(self.shape_params),

@@ -11,6 +11,17 @@ import argparse
 
 from .._cli import int_at_least, positive_float
 
+
+def share(text: str) -> float:
+    """argparse type: a number in (0, 1]."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number in (0, 1], got {text!r}") from None
+    if not 0.0 < value <= 1.0:
+        raise argparse.ArgumentTypeError(f"expected a number in (0, 1], got {text!r}")
+    return value
+
 # argparse destination -> load() option; only options the user sets are passed on, so each source's
 # own defaults apply and an option that does not fit the source is reported by load()
 _OPTIONS = {
@@ -26,6 +37,13 @@ _OPTIONS = {
     "scale": "scale",
     "topology": "topology",
     "no_cache": "cache",
+    "amass_root": "root",
+    "body_model": "body_model",
+    "frame_step": "frame_step",
+    "middle": "middle",
+    "amass_split": "split_by",
+    "mano_model": "model",
+    "mano_left_model": "left_model",
 }
 
 
@@ -33,7 +51,8 @@ def add_dataset_arguments(parser: argparse.ArgumentParser) -> argparse._Argument
     """Add the dataset options to ``parser`` (in their own group) and return the group."""
     g = parser.add_argument_group("dataset")
     g.add_argument("--dataset", default="smal",
-                   help="smal (default), humans, hands, faces, a folder root/<subject>/.../*.ply|obj|off, or an .npz")
+                   help="smal (default), humans, hands, faces, amass, mano, a folder root/<subject>/.../*.ply|obj|off "
+                        "(COMA's layout among them), or an .npz")
     g.add_argument("--data-preset", choices=("small", "paper"), default=None,
                    help="smal sizes: small = 160 shapes x 24 poses at 2500 vertices (default); paper = 100 x 160")
     g.add_argument("--num-shapes", type=int_at_least(1), default=None, help="number of subjects (shapes / identities)")
@@ -50,7 +69,25 @@ def add_dataset_arguments(parser: argparse.ArgumentParser) -> argparse._Argument
     g.add_argument("--scale", type=positive_float, default=None, help="user data: factor to metres (e.g. 0.001 for mm)")
     g.add_argument("--topology", default=None, help="anny datasets: mesh topology (see warpshape.datasets.anny_sets)")
     g.add_argument("--no-cache", action="store_true", default=None, help="neither read nor write the dataset cache")
+    add_data_file_arguments(g)
     return g
+
+
+def add_data_file_arguments(g) -> None:
+    """Add the options naming the paper's data files (amass, mano) to the argument group ``g``."""
+    g.add_argument("--amass-root", default=None,
+                   help="amass: the AMASS folder, <sub-dataset>/<subject>/*.npz (amass.is.tue.mpg.de)")
+    g.add_argument("--body-model", default=None,
+                   help="amass: the SMPL+H (or SMPL-X) model file, or the folder of its genders, <gender>/model.npz")
+    g.add_argument("--frame-step", type=int_at_least(1), default=None,
+                   help="amass: every N-th frame of each sequence (default 100, the paper's)")
+    g.add_argument("--middle", type=share, default=None,
+                   help="amass: of the middle share of each sequence (default 0.9, the paper's)")
+    g.add_argument("--amass-split", choices=("amass", "subjects"), default=None,
+                   help="amass: AMASS's own split by sub-dataset (default), or held-out subjects (--test-fraction)")
+    g.add_argument("--mano-model", default=None, help="mano: MANO_RIGHT.pkl (mano.is.tue.mpg.de)")
+    g.add_argument("--mano-left-model", default=None,
+                   help="mano: MANO_LEFT.pkl, for mirrored left hands beside the right ones (default: right hands only)")
 
 
 def dataset_options(args: argparse.Namespace) -> dict:

@@ -1,0 +1,318 @@
+"""The ``amass`` dataset: AMASS motion sequences (Mahmood et al., ICCV 2019) posed with their body model,
+as the paper uses them.
+
+Files (both registered downloads, never shipped with warpshape): AMASS from amass.is.tue.mpg.de,
+``root/<sub-dataset>/<subject>/<sequence>.npz`` (the SMPL+H release's ``*_poses.npz`` with ``poses (T, 156)``,
+or the SMPL-X release's ``*_stageii.npz`` with ``poses (T, 165)``; ``betas``, ``gender``, ``trans``,
+``mocap_framerate`` / ``mocap_frame_rate`` beside them; a subject's ``shape.npz`` and the SMPL-X
+release's ``*_stagei.npz`` hold no motion and are skipped), and the body model of the same release:
+``body_model`` is one model file (used for every sequence) or the folder holding the genders
+(``<gender>/model.npz`` as AMASS ships SMPL+H, or ``SMPLH_<GENDER>.pkl|npz`` / ``SMPLX_<GENDER>.npz|pkl``).
+
+The paper's protocol: every ``frame_step``-th frame (100) of the middle ``middle`` share (90 %) of each
+sequence. Each AMASS subject (``<sub-dataset>/<subject>``) is one subject; a mesh is its sequence's
+``betas`` in the frame's ``poses``, posed by the model of the sequence's gender, with the global
+orientation (the first three pose numbers) and the translation removed, then centred. DMPL soft-tissue
+coefficients (``dmpls``) are not applied: the paper's meshes are the body model's.
+
+Only the parameters are kept (``shape_params (N, B + 1)``: the betas, then the gender's index in
+:data:`~.body_model.GENDERS`; ``pose_params (N, 3 J)``); :attr:`MeshDataset.vertices` is a
+:class:`~.parametric.ModelMeshes` that makes the meshes when read, and ``generate`` makes any shape in any
+pose with the shape's own gender's model (Table 1's pseudo ground truth).
+
+Splits (``split_by``): ``"amass"``, AMASS's own split by sub-dataset (validation: HumanEva, MPI_HDM05,
+SFU, MPI_mosh; test: Transitions_mocap, SSM_synced; training: the rest), where ``split="validation"``
+gives the validation sub-datasets; or ``"subjects"``, the subject split of every warpshape dataset
+(:func:`~.base.held_out_subjects`, ``test_fraction``, ``seed``). The parameters read from the sequences are
+cached, keyed by every file's path, modification time and size.
+"""
+
+from __future__ import annotations
+
+import math
+import numbers
+import zipfile
+from pathlib import Path
+
+import numpy as np
+from tqdm.auto import tqdm
+
+from .base import DEFAULT_TEST_FRACTION, MeshDataset, cached_arrays, split_dataset
+from .body_model import GENDERS, KIND_NAMES, REGISTERED_AT, BodyModel
+from .parametric import ModelMeshes
+
+AMASS_VERSION = 1  # bump when what is read from the sequences changes, so old caches are not reused
+FRAME_STEP = 100
+MIDDLE = 0.9
+# AMASS's recommended split by sub-dataset (its repository's amass_splits), with the names of the later
+# releases beside the paper-era ones; a sub-dataset in neither list is training data.
+AMASS_SPLIT = {
+    "validation": ("HumanEva", "MPI_HDM05", "HDM05", "SFU", "MPI_mosh", "MoSh"),
+    "test": ("Transitions_mocap", "Transitions", "SSM_synced", "SSM"),
+}
+SPLIT_BY = ("amass", "subjects")
+POSE_WIDTH = {156: "smplh", 165: "smplx", 72: "smpl"}
+SKIPPED = ("shape.npz",)
+
+
+def sequence_files(root: Path) -> list[Path]:
+    """The sequence files under ``root`` (sorted): every ``.npz`` but subjects' ``shape.npz`` and SMPL-X
+    ``*_stagei.npz``, each at least ``<sub-dataset>/<subject>/`` deep.
+
+    Raises:
+        ValueError: if ``root`` is not a folder, holds no sequence, or a sequence lies less deep.
+    """
+    if not root.is_dir():
+        raise ValueError(f"{root}: no such folder (--amass-root: the folder of AMASS's sub-datasets, a registered "
+                         f"download from amass.is.tue.mpg.de)")
+    files = sorted(p for p in root.rglob("*.npz")
+                   if p.is_file() and p.name not in SKIPPED and not p.name.endswith("_stagei.npz"))
+    if not files:
+        raise ValueError(f"{root}: no AMASS sequences (<sub-dataset>/<subject>/*.npz) found")
+    for f in files:
+        if len(f.relative_to(root).parts) < 3:
+            raise ValueError(f"{f}: AMASS sequences lie in <sub-dataset>/<subject>/ folders under the root")
+    return files
+
+
+def _read_poses(path: Path, z, frame_step: int, middle: float) -> tuple[tuple, np.ndarray, np.ndarray]:
+    """``(shape, frames, rows)``: the shape of the sequence's ``poses``, its selected frames and their rows.
+
+    Where the member is stored uncompressed (as AMASS's are), the rows are read from the file alone, so a
+    sequence's other frames are never read; else the whole array is.
+    """
+    with zipfile.ZipFile(path) as zf:
+        info = zf.getinfo("poses.npy")
+        with zf.open(info) as fh:
+            version = np.lib.format.read_magic(fh)
+            shape, fortran, dtype = np.lib.format._read_array_header(fh, version)
+            header = fh.tell()
+    if len(shape) != 2:
+        raise ValueError(f"{path}: 'poses' has shape {shape}, expected (frames, 3 x joints)")
+    frames = selected_frames(shape[0], frame_step, middle)
+    if info.compress_type == zipfile.ZIP_STORED and not fortran and not dtype.hasobject and len(frames):
+        with open(path, "rb") as fh:
+            fh.seek(info.header_offset)
+            local = fh.read(30)  # the local file header: its name and extra field lengths at 26 and 28
+        start = info.header_offset + 30 + int.from_bytes(local[26:28], "little") + int.from_bytes(local[28:30], "little")
+        rows = np.array(np.memmap(path, dtype=dtype, mode="r", offset=start + header, shape=shape)[frames])
+    else:
+        rows = np.asarray(z["poses"])[frames] if len(frames) else np.zeros((0, shape[1]))
+    return tuple(shape), frames, rows
+
+
+def selected_frames(num_frames: int, frame_step: int = FRAME_STEP, middle: float = MIDDLE) -> np.ndarray:
+    """The paper's frames of a sequence of ``num_frames``: every ``frame_step``-th of the middle
+    ``middle`` share, starting at its first frame ``floor(num_frames (1 - middle) / 2)``. ``(K,)`` int64."""
+    lo = int(math.floor(num_frames * (1.0 - middle) / 2.0))
+    return np.arange(lo, num_frames - lo, frame_step, dtype=np.int64)
+
+
+def _text(value) -> str:
+    a = np.asarray(value)
+    v = a.item() if a.size == 1 else a
+    return (v.decode("latin1") if isinstance(v, bytes) else str(v)).strip().lower()
+
+
+def _model_candidates(folder: Path, gender: str, kind: str) -> list[Path]:
+    prefix = {"smplh": "SMPLH", "smplx": "SMPLX", "smpl": "SMPL"}[kind]
+    g = gender.upper()
+    return [folder / gender / "model.npz", folder / gender / "model.pkl",
+            folder / f"{prefix}_{g}.npz", folder / f"{prefix}_{g}.pkl"]
+
+
+def _model_files(body_model: Path, kind: str, genders) -> dict[str, Path]:
+    """``{gender: file}`` of the body model for sequences of ``kind`` and ``genders``."""
+    if body_model.is_file():
+        return {g: body_model for g in genders}
+    if not body_model.is_dir():
+        raise ValueError(f"{body_model}: no such file or folder; the {KIND_NAMES[kind]} body model is a registered "
+                         f"download from {REGISTERED_AT[kind]}")
+    out = {}
+    for g in genders:
+        found = [p for p in _model_candidates(body_model, g, kind) if p.is_file()]
+        if not found:
+            tried = ", ".join(str(p.relative_to(body_model)) for p in _model_candidates(body_model, g, kind))
+            raise ValueError(f"{body_model}: no {g} {KIND_NAMES[kind]} model ({tried}) for the {g} sequences; "
+                             f"it is a registered download from {REGISTERED_AT[kind]}")
+        out[g] = found[0]
+    return out
+
+
+def _stamp(files) -> list:
+    return [(str(f), f.stat().st_mtime_ns, f.stat().st_size) for f in files]
+
+
+def _scan(files, root: Path, frame_step: int, middle: float, quiet) -> dict:
+    """The parameters of the selected frames of every sequence, as arrays (see :func:`load_amass`)."""
+    betas, poses, genders, kinds, seq_of, frames = [], [], [], [], [], []
+    with tqdm(total=len(files), desc="amass: reading sequences", disable=quiet) as bar:
+        for i, f in enumerate(files):
+            try:
+                z = np.load(f, allow_pickle=False)
+            except Exception as exc:
+                raise ValueError(f"{f}: not a readable .npz ({type(exc).__name__}: {exc})") from None
+            with z:
+                if "poses" not in z.files:
+                    raise ValueError(f"{f}: no 'poses' array (has {sorted(z.files)}); not an AMASS sequence")
+                for key in ("betas", "gender"):
+                    if key not in z.files:
+                        raise ValueError(f"{f}: no {key!r} array (has {sorted(z.files)}); not an AMASS sequence")
+                try:
+                    gender, b = _text(z["gender"]), np.asarray(z["betas"], dtype=np.float64).ravel()
+                    surface = _text(z["surface_model_type"]) if "surface_model_type" in z.files else None
+                except ValueError as exc:
+                    raise ValueError(f"{f}: unreadable 'gender', 'betas' or 'surface_model_type' ({exc})") from None
+                if gender not in GENDERS:
+                    raise ValueError(f"{f}: gender {gender!r}, expected one of {', '.join(GENDERS)}")
+                shape, rows, p = _read_poses(f, z, frame_step, middle)
+                kind = surface if surface is not None else POSE_WIDTH.get(shape[1])
+                if kind not in ("smpl", "smplh", "smplx"):
+                    raise ValueError(f"{f}: poses of {shape[1]} numbers a frame match no SMPL-family model "
+                                     "(SMPL+H 156, SMPL-X 165)")
+            betas.append(b)
+            poses.append(np.asarray(p, dtype=np.float64))
+            genders.append(gender)
+            kinds.append(kind)
+            seq_of.append(np.full(len(rows), i, dtype=np.int64))
+            frames.append(rows)
+            bar.update()
+    widths = {p.shape[1] for p in poses}
+    if len(widths) > 1 or len(set(kinds)) > 1:
+        by_kind = {k: files[kinds.index(k)] for k in sorted(set(kinds))}
+        raise ValueError(f"{root}: sequences of different body models ({', '.join(f'{KIND_NAMES[k]}: {p}' for k, p in by_kind.items())}); "
+                         "train on one release at a time")
+    seq_of, frames = np.concatenate(seq_of), np.concatenate(frames)
+    num_betas = max(len(b) for b in betas)
+    seq_betas = np.zeros((len(files), num_betas), dtype=np.float32)
+    for i, b in enumerate(betas):
+        seq_betas[i, : len(b)] = b
+    pose = np.concatenate(poses).astype(np.float32)
+    pose[:, :3] = 0.0  # global orientation removed (translation is never applied)
+    rel = [f.relative_to(root) for f in files]
+    subject_names = sorted({f"{r.parts[0]}/{r.parts[1]}" for r in rel})
+    seq_subject = np.array([subject_names.index(f"{r.parts[0]}/{r.parts[1]}") for r in rel], dtype=np.int64)
+    return dict(seq_betas=seq_betas, seq_gender=np.array([GENDERS.index(g) for g in genders], dtype=np.int64),
+                seq_subject=seq_subject, seq_files=np.array([r.as_posix() for r in rel]),
+                subject_names=np.array(subject_names), kind=np.array(kinds[0]),
+                sequence=seq_of, frame=frames, pose_params=pose)
+
+
+def load_amass(
+    split: str = "train",
+    *,
+    root: str | None = None,
+    body_model: str | None = None,
+    frame_step: int = FRAME_STEP,
+    middle: float = MIDDLE,
+    split_by: str = "amass",
+    seed: int = 0,
+    test_fraction: float = DEFAULT_TEST_FRACTION,
+    cache: bool = True,
+    quiet: bool | None = None,
+) -> MeshDataset:
+    """The ``amass`` dataset (see the module docstring).
+
+    Args:
+        split: ``"train"``, ``"test"``, ``"all"``, or (with ``split_by="amass"``) ``"validation"``.
+        root: the AMASS folder (``root/<sub-dataset>/<subject>/*.npz``).
+        body_model: a body-model file, or the folder holding one per gender.
+        frame_step: take every ``frame_step``-th frame (the paper: 100).
+        middle: of the middle share of each sequence (the paper: 0.9).
+        split_by: ``"amass"`` (AMASS's split by sub-dataset) or ``"subjects"`` (held-out subjects).
+        seed, test_fraction: the subject split's (``split_by="subjects"``).
+        cache: read and write the cache of the sequences' parameters.
+        quiet: progress bars: ``None`` = only on a terminal, ``True`` never, ``False`` always.
+
+    Raises:
+        ValueError: one line naming the problem and the file: the root or model missing, a root without
+            sequences, a sequence without ``poses`` (or ``betas``, ``gender``), a sequence whose body model
+            is not the one given, a gender without a model file.
+    """
+    if root is None or body_model is None:
+        raise ValueError("amass: needs root= (--amass-root: the folder of AMASS's sub-datasets) and body_model= "
+                         "(--body-model: the SMPL+H or SMPL-X model file, or the folder of its genders); both are "
+                         "registered downloads (amass.is.tue.mpg.de, mano.is.tue.mpg.de, smpl-x.is.tue.mpg.de)")
+    if isinstance(frame_step, bool) or not isinstance(frame_step, numbers.Integral) or frame_step < 1:
+        raise ValueError(f"amass: frame_step must be an integer >= 1, got {frame_step!r}")
+    if isinstance(middle, bool) or not isinstance(middle, numbers.Real) or not 0.0 < middle <= 1.0:
+        raise ValueError(f"amass: middle must be a share in (0, 1], got {middle!r}")
+    if split_by not in SPLIT_BY:
+        raise ValueError(f"amass: split_by must be one of {', '.join(SPLIT_BY)}, got {split_by!r}")
+    if split == "validation" and split_by != "amass":
+        raise ValueError("amass: the validation split is AMASS's own (split_by='amass')")
+    frame_step, middle = int(frame_step), float(middle)
+    root_path, model_path = Path(root).expanduser(), Path(body_model).expanduser()
+    if not model_path.exists():
+        raise ValueError(f"{model_path}: no such file or folder; the body model (SMPL+H for AMASS's SMPL+H release, "
+                         f"SMPL-X for its SMPL-X release) is a registered download from {REGISTERED_AT['smplh']} or "
+                         f"{REGISTERED_AT['smplx']}")
+    files = sequence_files(root_path)
+    key = (AMASS_VERSION, str(root_path.resolve()), _stamp(files), frame_step, middle)
+    a = cached_arrays("amass", key, lambda: _scan(files, root_path, frame_step, middle, quiet), use_cache=cache)
+    kind = str(a["kind"])
+    seq_gender = a["seq_gender"]
+    present = [GENDERS[g] for g in np.unique(seq_gender)]
+    model_files = _model_files(model_path, kind, present)
+    models: list[BodyModel | None] = [None] * len(GENDERS)
+    read: dict[Path, BodyModel] = {}
+    for g, f in model_files.items():
+        if f not in read:
+            read[f] = BodyModel(f, kind=None)
+        models[GENDERS.index(g)] = read[f]
+    width = a["pose_params"].shape[1]
+    for g, f in model_files.items():
+        m = read[f]
+        if 3 * m.num_joints != width or (m.kind is not None and m.kind != kind):
+            first = a["seq_files"][int(np.flatnonzero(seq_gender == GENDERS.index(g))[0])]
+            raise ValueError(f"{root_path / first}: a {KIND_NAMES.get(kind, kind)} sequence (poses of {width} numbers "
+                             f"a frame), but the body model {f} is {m.name} ({m.num_joints} joints); pass the "
+                             f"{KIND_NAMES.get(kind, kind)} model of this release ({REGISTERED_AT.get(kind, '')})")
+    first = next(iter(read.values()))
+    for m in read.values():
+        if m.num_vertices != first.num_vertices or not np.array_equal(m.faces, first.faces):
+            raise ValueError(f"{m.path}: its topology differs from {first.path}'s")
+    seq = a["sequence"]
+    if len(seq) == 0:
+        raise ValueError(f"{root_path}: no sequence has a frame in its middle {middle:.0%} at step {frame_step}")
+    num_betas = min(a["seq_betas"].shape[1], first.num_betas)
+    shape_params = np.concatenate([a["seq_betas"][seq, :num_betas],
+                                   seq_gender[seq, None].astype(np.float32)], axis=1).astype(np.float32)
+    subjects = a["seq_subject"][seq]
+    seq_files = [str(s) for s in a["seq_files"]]
+    sub_datasets = np.array([s.split("/")[0] for s in seq_files])[seq]
+    meshes = ModelMeshes(models, shape_params, a["pose_params"])
+    genders = ", ".join(f"{g}: {Path(f).name if model_path.is_dir() else f}" for g, f in model_files.items())
+    ds = MeshDataset(
+        name="amass",
+        description=(f"AMASS ({root_path}): {len(seq)} frames of {int(subjects.max()) + 1 if len(subjects) else 0} "
+                     f"subjects in {len(files)} sequences of {len(set(sub_datasets))} sub-datasets, every "
+                     f"{frame_step}th frame of the middle {middle:.0%}, posed with {KIND_NAMES[kind]} ({genders}), "
+                     "global orientation and translation removed"),
+        vertices=meshes, faces=first.faces, subjects=subjects,
+        shape_params=shape_params, pose_params=meshes.pose_params,
+        subject_names=tuple(str(s) for s in a["subject_names"]),
+        paths=tuple(f"{seq_files[s]}#{int(fr)}" for s, fr in zip(seq, a["frame"])),
+        options=dict(root=str(root_path), body_model=str(model_path), frame_step=frame_step, middle=middle,
+                     split_by=split_by, seed=seed, test_fraction=test_fraction),
+        generator=lambda b, t: meshes.make(b, t).numpy(),
+    )
+    if split_by == "subjects":
+        return split_dataset(ds, split, test_fraction, seed)
+    return amass_split(ds, sub_datasets, split)
+
+
+def amass_split(ds: MeshDataset, sub_datasets: np.ndarray, split: str) -> MeshDataset:
+    """The part of ``ds`` that AMASS's split puts in ``split`` (by each mesh's sub-dataset)."""
+    if split == "all":
+        return ds
+    lower = np.char.lower(sub_datasets.astype(str))
+    group = np.full(len(ds), "train", dtype=object)
+    for name, members in AMASS_SPLIT.items():
+        group[np.isin(lower, [m.lower() for m in members])] = name
+    keep = np.flatnonzero(group == split)
+    if len(keep) == 0:
+        have = ", ".join(sorted(set(sub_datasets.tolist())))
+        raise ValueError(f"amass: no sequence of AMASS's {split} sub-datasets "
+                         f"({', '.join(AMASS_SPLIT.get(split, ('all but the others',)))}) under the root (it has {have})")
+    return ds.subset(keep, split=split)

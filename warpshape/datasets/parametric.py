@@ -1,0 +1,198 @@
+"""Meshes kept as body-model parameters and made on demand: an ``(N, V, 3)`` array-like for data sets too
+large to hold as vertices (AMASS at the paper's protocol: 10^5 meshes of 6,890 vertices, 8 GB as float32).
+
+:class:`ModelMeshes` holds, per mesh, a row of shape parameters whose last column picks one of a few body
+models (AMASS: the gender's; MANO: the side's) and a row of pose parameters. Reading it
+(``meshes[i]``, ``meshes[a:b]``, ``meshes[index_array]``, ``np.asarray(meshes[...])``) poses those rows
+with torch on the CPU; :meth:`ModelMeshes.on` gives the same meshes on a training device, posed there
+batch by batch. Both go through :meth:`ModelMeshes.make`, so the trainer on the CPU sees exactly the
+arrays the evaluation reads. Every mesh is centred (vertex mean subtracted), float32, in metres.
+"""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import numpy as np
+
+CHUNK = 256  # meshes posed at once when reading many (bounds the temporaries)
+
+
+class ModelMeshes:
+    """``(N, V, 3)`` float32 meshes made from parameters by body models.
+
+    Args:
+        models: the body models (:class:`~.body_model.BodyModel`), all of one topology; an entry may be
+            ``None`` if no row uses it.
+        shape_params: ``(N, B + 1)`` float32: shape coefficients, then the index of the row's model.
+        pose_params: ``(N, 3 J)`` float32 axis-angle per joint (radians).
+        mirror: per model, whether its meshes are mirrored in x (MANO's left hands made right hands).
+    """
+
+    dtype = np.dtype(np.float32)
+    ndim = 3
+
+    def __init__(self, models: Sequence, shape_params: np.ndarray, pose_params: np.ndarray,
+                 mirror: Sequence[bool] | None = None):
+        self.models = list(models)
+        self.shape_params = np.asarray(shape_params, dtype=np.float32)
+        self.pose_params = np.asarray(pose_params, dtype=np.float32)
+        self.mirror = [False] * len(self.models) if mirror is None else [bool(m) for m in mirror]
+        first = next(m for m in self.models if m is not None)
+        self.num_vertices = first.num_vertices
+        if len(self.shape_params) != len(self.pose_params):
+            raise ValueError(f"{len(self.shape_params)} shape rows but {len(self.pose_params)} pose rows")
+        codes = np.unique(self.shape_params[:, -1]).astype(np.int64) if len(self.shape_params) else []
+        for c in codes:
+            if not 0 <= c < len(self.models) or self.models[c] is None:
+                raise ValueError(f"shape parameters name model {c}, which is not given")
+        self._moments = None
+
+    # ----------------------------------------------------------------------------------------------
+    @property
+    def shape(self) -> tuple[int, int, int]:
+        return (len(self.shape_params), self.num_vertices, 3)
+
+    def __len__(self) -> int:
+        return len(self.shape_params)
+
+    def __repr__(self) -> str:
+        return f"ModelMeshes(shape={self.shape}, made on demand)"
+
+    def make(self, shape_params, pose_params, device=None):
+        """Meshes for parameter rows, posed on ``device``.
+
+        Args:
+            shape_params: ``(M, B + 1)`` as :attr:`shape_params` (NumPy or a tensor).
+            pose_params: ``(M, 3 J)``.
+            device: torch device (default: the CPU, or the tensors' device).
+
+        Returns:
+            ``(M, V, 3)`` float32 torch tensor on ``device``, centred per mesh, metres.
+        """
+        import torch
+
+        b = torch.as_tensor(shape_params, dtype=torch.float32, device=device)
+        t = torch.as_tensor(pose_params, dtype=torch.float32, device=b.device)
+        if b.ndim != 2 or t.ndim != 2 or len(b) != len(t):
+            raise ValueError(f"expected (M, B + 1) and (M, P) parameters, got {tuple(b.shape)} and {tuple(t.shape)}")
+        codes = b[:, -1].round().long()
+        if len(codes) and (int(codes.min()) < 0 or int(codes.max()) >= len(self.models)):
+            raise ValueError(f"shape parameters' last column must name one of {len(self.models)} models")
+        out = torch.empty((len(b), self.num_vertices, 3), dtype=torch.float32, device=b.device)
+        for c, model in enumerate(self.models):
+            if model is None:
+                continue
+            rows = (codes == c).nonzero()[:, 0]
+            if len(rows) == 0:
+                continue
+            betas = b[rows, : min(b.shape[1] - 1, model.num_betas)]
+            if t.shape[1] != 3 * model.num_joints:
+                raise ValueError(f"{model.path}: {model.name} takes poses of {3 * model.num_joints} numbers, got {t.shape[1]}")
+            v = model.pose(betas, t[rows])
+            if self.mirror[c]:
+                v = v * torch.tensor([-1.0, 1.0, 1.0], dtype=v.dtype, device=v.device)
+            out[rows] = v
+        return out - out.mean(dim=1, keepdim=True)
+
+    def _rows(self, key) -> np.ndarray:
+        idx = np.arange(len(self))[key]
+        return np.atleast_1d(idx)
+
+    def __getitem__(self, key) -> np.ndarray:
+        """``meshes[i]`` ``(V, 3)``; ``meshes[slice | index array | bool mask]`` ``(M, V, 3)``: float32."""
+        if isinstance(key, tuple):  # meshes[i, ...]: the meshes first, then the rest of the key on them
+            first, rest = key[0], key[1:]
+            many = isinstance(first, slice) or np.ndim(first) > 0
+            return self[first][((slice(None),) if many else ()) + rest]
+        single = np.ndim(key) == 0 and not isinstance(key, slice)
+        if single:
+            key = int(key)
+            if not -len(self) <= key < len(self):
+                raise IndexError(f"mesh {key} out of range for {len(self)} meshes")
+        rows = self._rows(key)
+        out = np.empty((len(rows), self.num_vertices, 3), dtype=np.float32)
+        for s in range(0, len(rows), CHUNK):
+            r = rows[s : s + CHUNK]
+            out[s : s + len(r)] = self.make(self.shape_params[r], self.pose_params[r]).numpy()
+        return out[0] if single else out
+
+    def __array__(self, dtype=None, copy=None):
+        out = self[:]
+        return out if dtype is None else out.astype(dtype)
+
+    def __iter__(self):
+        for s in range(0, len(self), CHUNK):
+            yield from self[s : s + CHUNK]
+
+    def rows(self, indices) -> "ModelMeshes":
+        """The meshes at ``indices`` (index array or boolean mask), still made on demand."""
+        idx = self._rows(np.asarray(indices))
+        return ModelMeshes(self.models, self.shape_params[idx], self.pose_params[idx], self.mirror)
+
+    # ----------------------------------------------------------------------------------------------
+    def moments(self) -> tuple[np.ndarray, float]:
+        """``(mean (V, 3), rms)`` float64 over all meshes: the per-vertex mean, and the root mean square
+        of every coordinate's deviation from it (metres), in two passes of :data:`CHUNK` meshes (kept)."""
+        if self._moments is None:
+            mean = np.zeros((self.num_vertices, 3))
+            for s in range(0, len(self), CHUNK):
+                mean += self[s : s + CHUNK].astype(np.float64).sum(axis=0)
+            mean /= max(len(self), 1)
+            square = 0.0
+            for s in range(0, len(self), CHUNK):
+                square += float(np.square(self[s : s + CHUNK].astype(np.float64) - mean).sum())
+            self._moments = (mean, float(np.sqrt(square / max(len(self) * self.num_vertices * 3, 1))))
+        return self._moments
+
+    def mean(self, axis=0) -> np.ndarray:
+        """The mean mesh ``(V, 3)`` float64 (only ``axis=0``)."""
+        if axis != 0:
+            raise ValueError("meshes made on demand average over meshes only (axis=0)")
+        return self.moments()[0]
+
+    def on(self, device) -> "DeviceMeshes":
+        """These meshes, made on ``device`` when indexed (for the training loop)."""
+        return DeviceMeshes(self, device)
+
+
+class DeviceMeshes:
+    """:class:`ModelMeshes` on a torch device: ``meshes[index_tensor]`` poses the rows there.
+
+    Supports what the training loop needs of a tensor of all meshes: ``len``, indexing by an index
+    tensor (or array) giving ``(B, V, 3)`` float32 on the device, and ``split(n)``.
+    """
+
+    def __init__(self, meshes: ModelMeshes, device):
+        import torch
+
+        self.meshes = meshes
+        self.device = torch.device(device)
+        self.shape_params = torch.as_tensor(meshes.shape_params, device=self.device)
+        self.pose_params = torch.as_tensor(meshes.pose_params, device=self.device)
+        self.shape = meshes.shape
+
+    def __len__(self) -> int:
+        return len(self.meshes)
+
+    def __getitem__(self, index):
+        import torch
+
+        index = torch.as_tensor(index, device=self.device)
+        return self.meshes.make(self.shape_params[index], self.pose_params[index], self.device)
+
+    def split(self, size: int):
+        import torch
+
+        for s in range(0, len(self), size):
+            yield self[torch.arange(s, min(s + size, len(self)), device=self.device)]
+
+
+def on_device(vertices, device):
+    """``vertices`` for the training loop on ``device``: a tensor of an array's meshes (as before), or
+    the :class:`DeviceMeshes` of meshes made on demand."""
+    if isinstance(vertices, ModelMeshes):
+        return vertices.on(device)
+    import torch
+
+    return torch.as_tensor(vertices, device=device)
