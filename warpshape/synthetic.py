@@ -143,8 +143,8 @@ def body_model_arrays(kind: str = "smplh", num_vertices: int | None = None, num_
         ``{name: array}`` (metres), ready for :func:`write_body_model`.
     """
     rng = np.random.default_rng([seed, 41])
-    v, f = closed_mesh(num_vertices or REAL_VERTICES[kind], seed=seed)
-    v = v * np.array([0.35, 0.85, 0.2])  # about a body's proportions, metres
+    v, f = closed_mesh(num_vertices or REAL_VERTICES[kind])  # one topology for every seed (gender)
+    v = v * np.array([0.35, 0.85, 0.2]) * rng.uniform(0.95, 1.05, 3)  # about a body's proportions, metres
     parents = smpl_family_parents(kind)
     J = len(parents)
     num_betas = num_betas or REAL_BETAS[kind]

@@ -84,8 +84,9 @@ def _read_poses(path: Path, z, frame_step: int, middle: float) -> tuple[tuple, n
     with zipfile.ZipFile(path) as zf:
         info = zf.getinfo("poses.npy")
         with zf.open(info) as fh:
-            version = np.lib.format.read_magic(fh)
-            shape, fortran, dtype = np.lib.format._read_array_header(fh, version)
+            major, _ = np.lib.format.read_magic(fh)
+            read_header = np.lib.format.read_array_header_1_0 if major == 1 else np.lib.format.read_array_header_2_0
+            shape, fortran, dtype = read_header(fh, max_header_size=1 << 20)
             header = fh.tell()
     if len(shape) != 2:
         raise ValueError(f"{path}: 'poses' has shape {shape}, expected (frames, 3 x joints)")
@@ -282,7 +283,7 @@ def load_amass(
     seq_files = [str(s) for s in a["seq_files"]]
     sub_datasets = np.array([s.split("/")[0] for s in seq_files])[seq]
     meshes = ModelMeshes(models, shape_params, a["pose_params"])
-    genders = ", ".join(f"{g}: {Path(f).name if model_path.is_dir() else f}" for g, f in model_files.items())
+    genders = ", ".join(f"{g}: {Path(f).relative_to(model_path) if model_path.is_dir() else f}" for g, f in model_files.items())
     ds = MeshDataset(
         name="amass",
         description=(f"AMASS ({root_path}): {len(seq)} frames of {int(subjects.max()) + 1 if len(subjects) else 0} "

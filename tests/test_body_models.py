@@ -1,0 +1,181 @@
+"""The SMPL-family reader and its one LBS, checked against the field's reference implementation (smplx)
+on test-written files of the real structure (SMPL+H at 6,890 vertices, MANO at 778), in both forms
+(.npz, .pkl with and without chumpy objects), and against a per-vertex 4 x 4 reference."""
+
+from __future__ import annotations
+
+import sys
+import types
+
+import numpy as np
+import pytest
+import torch
+
+from warpshape.datasets.body_model import BodyModel, gender_of, read_model_file
+from warpshape.synthetic import body_model_arrays, smpl_family_parents, write_body_model
+
+smplx = pytest.importorskip("smplx")
+
+
+@pytest.fixture(scope="module")
+def smplh_files(tmp_path_factory):
+    d = tmp_path_factory.mktemp("smplh")
+    arrays = body_model_arrays("smplh", seed=1)
+    write_body_model(d / "male" / "model.npz", arrays)
+    write_body_model(d / "SMPLH_MALE.pkl", arrays)
+    return d, arrays
+
+
+@pytest.fixture(scope="module")
+def mano_files(tmp_path_factory):
+    d = tmp_path_factory.mktemp("mano")
+    arrays = body_model_arrays("mano", seed=2)
+    write_body_model(d / "MANO_RIGHT.pkl", arrays)
+    return d, arrays
+
+
+def _fake_chumpy(monkeypatch):
+    """A stand-in 'chumpy' whose Ch pickles as chumpy's does (its __dict__ without caches)."""
+    pkg, mod = types.ModuleType("chumpy"), types.ModuleType("chumpy.ch")
+
+    class Ch:
+        def __init__(self, x):
+            self.x = np.asarray(x)
+            self._cache = {}
+
+        def __getstate__(self):
+            return {k: v for k, v in self.__dict__.items() if k != "_cache"}
+
+    Ch.__module__, Ch.__qualname__ = "chumpy.ch", "Ch"
+    mod.Ch, pkg.ch = Ch, mod
+    monkeypatch.setitem(sys.modules, "chumpy", pkg)
+    monkeypatch.setitem(sys.modules, "chumpy.ch", mod)
+    return Ch
+
+
+def _naive(arrays, betas, pose):
+    """Per-joint 4 x 4 matrices and a loop over vertices: obviously-correct SMPL skinning (one mesh)."""
+    from scipy.spatial.transform import Rotation
+
+    parents = smpl_family_parents("smplh")
+    v = arrays["v_template"] + arrays["shapedirs"][:, :, : len(betas)] @ betas
+    J = arrays["J_regressor"] @ v
+    R = Rotation.from_rotvec(pose.reshape(-1, 3)).as_matrix()
+    v = v + arrays["posedirs"] @ np.concatenate([(R[j] - np.eye(3)).ravel() for j in range(1, len(R))])
+    G = []
+    for j in range(len(R)):
+        local = np.eye(4)
+        local[:3, :3] = R[j]
+        local[:3, 3] = J[j] - (J[parents[j]] if j else 0)
+        G.append(local if j == 0 else G[parents[j]] @ local)
+    out = np.zeros_like(v)
+    for i in range(0, len(v), 97):  # every 97th vertex is plenty for a reference
+        for j in range(len(R)):
+            out[i] += arrays["weights"][i, j] * (G[j] @ np.append(v[i] - J[j], 1.0))[:3]
+    return out[::97]
+
+
+def _smplx_smplh(path, ext, betas, pose):
+    ref = smplx.SMPLH(str(path), ext=ext, use_pca=False, flat_hand_mean=True, num_betas=16, batch_size=len(pose))
+    assert ref.num_betas == 10  # this smplx keeps 10 of SMPL+H's 16 shape coefficients
+    p = torch.as_tensor(pose, dtype=torch.float32)
+    with torch.no_grad():
+        out = ref(betas=torch.as_tensor(betas[:, :10], dtype=torch.float32), global_orient=p[:, :3],
+                  body_pose=p[:, 3:66], left_hand_pose=p[:, 66:111], right_hand_pose=p[:, 111:])
+    return out.vertices.numpy().astype(np.float64)
+
+
+@pytest.mark.parametrize("form", ["npz", "pkl"])
+def test_smplh_agrees_with_smplx(smplh_files, form):
+    d, arrays = smplh_files
+    path = d / "male" / "model.npz" if form == "npz" else d / "SMPLH_MALE.pkl"
+    model = BodyModel(path)
+    assert (model.kind, model.gender, model.num_joints, model.num_betas, model.num_vertices) == ("smplh", "male", 52, 16, 6890)
+    rng = np.random.default_rng(3)
+    betas = np.zeros((3, 16))
+    betas[:, :10] = 2 * rng.standard_normal((3, 10))
+    pose = 0.6 * rng.standard_normal((3, 156))
+    ref = _smplx_smplh(path, form, betas, pose)
+    assert np.abs(ref - ref.mean(axis=1, keepdims=True)).max() > 0.1  # the comparison is of real bodies
+    np.testing.assert_allclose(model.pose(betas, pose), ref, atol=1e-5)  # NumPy, float64
+    mine = model.pose(torch.as_tensor(betas, dtype=torch.float32), torch.as_tensor(pose, dtype=torch.float32))
+    assert mine.dtype == torch.float32
+    np.testing.assert_allclose(mine.numpy(), ref, atol=1e-5)  # torch, float32: the training path
+    # the correctives count: without them the two would part by more than the tolerance
+    no_correctives = BodyModel(path)
+    no_correctives.posedirs = None
+    assert np.abs(no_correctives.pose(betas, pose) - ref).max() > 1e-3
+
+
+def test_all_sixteen_shape_coefficients_against_the_reference(smplh_files):
+    d, arrays = smplh_files
+    model = BodyModel(d / "male" / "model.npz")
+    rng = np.random.default_rng(4)
+    betas, pose = 2 * rng.standard_normal(16), 0.6 * rng.standard_normal(156)
+    np.testing.assert_allclose(model.pose(betas[None], pose[None])[0, ::97], _naive(arrays, betas, pose), atol=1e-10)
+    ten = betas.copy()
+    ten[10:] = 0
+    assert np.abs(model.pose(betas[None], pose[None]) - model.pose(ten[None], pose[None])).max() > 1e-3
+
+
+def test_mano_agrees_with_smplx(mano_files):
+    d, arrays = mano_files
+    model = BodyModel(d / "MANO_RIGHT.pkl")
+    assert (model.kind, model.num_joints, model.num_vertices) == ("mano", 16, 778)
+    assert model.hands_components.shape == (45, 45) and model.hands_coeffs.shape[1] == 45
+    rng = np.random.default_rng(5)
+    betas, pose = 2 * rng.standard_normal((4, 10)), 0.6 * rng.standard_normal((4, 48))
+    ref = smplx.MANO(str(d / "MANO_RIGHT.pkl"), use_pca=False, flat_hand_mean=True, batch_size=4)
+    p = torch.as_tensor(pose, dtype=torch.float32)
+    with torch.no_grad():
+        out = ref(betas=torch.as_tensor(betas, dtype=torch.float32), global_orient=p[:, :3], hand_pose=p[:, 3:])
+    np.testing.assert_allclose(model.pose(betas, pose), out.vertices.numpy(), atol=1e-5)
+
+
+def test_pickles_with_chumpy_objects_read_without_chumpy(tmp_path, monkeypatch):
+    arrays = body_model_arrays("mano", num_vertices=200, seed=6)
+    Ch = _fake_chumpy(monkeypatch)
+    write_body_model(tmp_path / "MANO_RIGHT.pkl", arrays, chumpy=Ch)
+    monkeypatch.delitem(sys.modules, "chumpy.ch")
+    monkeypatch.delitem(sys.modules, "chumpy")
+    d = read_model_file(tmp_path / "MANO_RIGHT.pkl")
+    assert "chumpy" not in sys.modules
+    for k in ("v_template", "shapedirs", "posedirs", "weights", "J_regressor", "hands_components"):
+        np.testing.assert_array_equal(d[k], arrays[k])
+    # the npz form of the same model poses identically
+    write_body_model(tmp_path / "model.npz", arrays)
+    rng = np.random.default_rng(7)
+    b, t = rng.standard_normal((2, 10)), 0.5 * rng.standard_normal((2, 48))
+    np.testing.assert_array_equal(BodyModel(tmp_path / "MANO_RIGHT.pkl").pose(b, t), BodyModel(tmp_path / "model.npz").pose(b, t))
+
+
+def test_npz_members_that_need_unpickling_are_skipped(tmp_path):
+    arrays = body_model_arrays("smplh", num_vertices=120, seed=8)
+    info = np.empty((), dtype=object)
+    info[()] = {"not": "arrays"}  # as SMPL+H's pose_training_info
+    np.savez(tmp_path / "model.npz", pose_training_info=info, **arrays)
+    d = read_model_file(tmp_path / "model.npz")
+    assert "pose_training_info" not in d and "posedirs" in d
+
+
+def test_reader_errors_name_the_file_and_the_registration_site(tmp_path):
+    with pytest.raises(ValueError, match=r"missing\.npz: no such file; the SMPL\+H model is a registered download from mano\.is\.tue\.mpg\.de"):
+        read_model_file(tmp_path / "missing.npz", "smplh")
+    with pytest.raises(ValueError, match="smpl-x.is.tue.mpg.de"):
+        read_model_file(tmp_path / "SMPLX_MALE.npz", "smplx")
+    (tmp_path / "bad.npz").write_bytes(b"not a zip")
+    with pytest.raises(ValueError, match="bad.npz: cannot read"):
+        read_model_file(tmp_path / "bad.npz")
+    arrays = body_model_arrays("mano", num_vertices=100)
+    del arrays["weights"]
+    np.savez(tmp_path / "partial.npz", **arrays)
+    with pytest.raises(ValueError, match=r"partial.npz: not a body model, missing \['weights'\]"):
+        BodyModel(tmp_path / "partial.npz")
+
+
+def test_gender_from_the_names_files_ship_under():
+    assert gender_of("smplh/female/model.npz") == "female"
+    assert gender_of("SMPLH_MALE.pkl") == "male"
+    assert gender_of("SMPLX_NEUTRAL.npz") == "neutral"
+    assert gender_of("basicModel_f_lbs_10_207_0_v1.0.0.pkl") == "female"
+    assert gender_of("MANO_RIGHT.pkl") is None
