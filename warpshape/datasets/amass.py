@@ -105,7 +105,7 @@ def _read_poses(path: Path, z, frame_step: int, middle: float) -> tuple[tuple, n
 def selected_frames(num_frames: int, frame_step: int = FRAME_STEP, middle: float = MIDDLE) -> np.ndarray:
     """The paper's frames of a sequence of ``num_frames``: every ``frame_step``-th of the middle
     ``middle`` share, starting at its first frame ``floor(num_frames (1 - middle) / 2)``. ``(K,)`` int64."""
-    lo = int(math.floor(num_frames * (1.0 - middle) / 2.0))
+    lo = int(math.floor(num_frames * (1.0 - middle) / 2.0 + 1e-9))  # 1000 frames at 0.9: 50, not 49.999
     return np.arange(lo, num_frames - lo, frame_step, dtype=np.int64)
 
 

@@ -1,0 +1,341 @@
+"""The paper's own data sets from files of their real structure that the tests write: an AMASS tree (both
+releases' layouts) posed with SMPL+H / SMPL-X models, MANO right and mirrored left hands, a COMA-layout
+folder of FLAME's size; the meshes made on demand, through the trainer and the evaluation."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from warpshape.datasets import load
+from warpshape.datasets.amass import selected_frames
+from warpshape.datasets.body_model import BodyModel
+from warpshape.datasets.lbs import rodrigues
+from warpshape.datasets.parametric import ModelMeshes
+from warpshape.synthetic import body_model_arrays, write_amass_sequence, write_body_model
+
+V = 300  # a small body model of the real structure: the tree, keys and shapes but for the vertex count
+SUBJECTS = {"CMU": "train", "ACCAD": "train", "HumanEva": "validation", "Transitions_mocap": "test"}
+
+
+def _tree(root, layout="smplh", step=37):
+    """Two subjects (male, female) per sub-dataset, two sequences each, plus the files that hold no motion."""
+    written, i = {}, 0
+    suffix = "_poses.npz" if layout == "smplh" else "_stageii.npz"
+    for sub in SUBJECTS:
+        for s, gender in enumerate(("male", "female")):
+            betas = np.random.default_rng([len(sub), s]).standard_normal(16)
+            for q in range(2):
+                i += 1
+                path = root / sub / f"{sub.lower()}_{s}" / f"{q:02d}{suffix}"
+                written[path] = write_amass_sequence(path, 120 + step * i, gender, layout, seed=i, betas=betas)
+            np.savez(root / sub / f"{sub.lower()}_{s}" / "shape.npz", betas=betas, gender=np.array(gender))
+            if layout == "smplx":
+                np.savez(root / sub / f"{sub.lower()}_{s}" / f"{sub}_stagei.npz", betas=betas)
+    return written
+
+
+@pytest.fixture(scope="module")
+def amass(tmp_path_factory):
+    d = tmp_path_factory.mktemp("amass")
+    for k, g in enumerate(("male", "female", "neutral")):
+        write_body_model(d / "smplh" / g / "model.npz", body_model_arrays("smplh", V, seed=10 + k))
+        write_body_model(d / "smplx" / f"SMPLX_{g.upper()}.npz", body_model_arrays("smplx", V, num_betas=20, seed=20 + k))
+    return d, _tree(d / "smplh_release"), _tree(d / "smplx_release", "smplx")
+
+
+def _opts(d, release="smplh", model="smplh", **kw):
+    return {**dict(root=str(d / f"{release}_release"), body_model=str(d / model), frame_step=10, quiet=True), **kw}
+
+
+def test_frames_subjects_and_parameters(amass):
+    d, written, _ = amass
+    assert list(selected_frames(1000)) == list(range(50, 950, 100))  # the paper's: every 100th, middle 90 %
+    assert list(selected_frames(21, 10, 0.9)) == [1, 11]
+    ds = load("amass", split="all", **_opts(d))
+    assert ds.name == "amass" and ds.num_subjects == 8 and ds.num_vertices == V
+    assert ds.subject_names[:2] == ("ACCAD/accad_0", "ACCAD/accad_1")
+    assert isinstance(ds.vertices, ModelMeshes) and ds.vertices.shape == (len(ds), V, 3)
+    assert ds.shape_params.shape == (len(ds), 17) and ds.pose_params.shape == (len(ds), 156)
+    expected = 0
+    for path, arrays in written.items():
+        rel = path.relative_to(d / "smplh_release").as_posix()
+        frames = selected_frames(len(arrays["poses"]), 10, 0.9)
+        rows = [i for i, p in enumerate(ds.paths) if p.startswith(rel + "#")]
+        assert [int(ds.paths[i].split("#")[1]) for i in rows] == list(frames)
+        want = arrays["poses"][frames].astype(np.float32)
+        want[:, :3] = 0  # global orientation removed
+        np.testing.assert_array_equal(ds.pose_params[rows], want)
+        np.testing.assert_array_equal(ds.shape_params[rows, :16], np.broadcast_to(arrays["betas"].astype(np.float32), (len(rows), 16)))
+        assert set(ds.shape_params[rows, 16]) == {("female", "male", "neutral").index(str(arrays["gender"]))}
+        assert len({int(ds.subjects[i]) for i in rows}) == 1
+        expected += len(frames)
+    assert len(ds) == expected
+
+
+def test_meshes_are_the_gender_model_posed_without_orientation(amass):
+    d, written, _ = amass
+    ds = load("amass", split="all", **_opts(d))
+    i = len(ds) // 3
+    path, frame = ds.paths[i].split("#")
+    arrays = written[d / "smplh_release" / path]
+    model = BodyModel(d / "smplh" / str(arrays["gender"]) / "model.npz")
+    pose = arrays["poses"][int(frame)][None].astype(np.float32).astype(np.float64)
+    betas = arrays["betas"][None].astype(np.float32).astype(np.float64)
+    with_root = model.pose(betas, pose)[0]
+    pose[:, :3] = 0
+    without = model.pose(betas, pose)[0]
+    centred = lambda x: x - x.mean(axis=0)  # noqa: E731
+    np.testing.assert_allclose(ds.vertices[i], centred(without), atol=1e-5)
+    # the orientation removed is the root rotation: rotating the mesh by it gives the sequence's mesh
+    R0 = rodrigues(arrays["poses"][int(frame), :3].astype(np.float32).astype(np.float64))
+    np.testing.assert_allclose(centred(without) @ R0.T, centred(with_root), atol=1e-5)
+    assert np.abs(centred(with_root) - centred(without)).max() > 0.05
+    # reading: one mesh, a slice, an index array, a mask; the same meshes on a training device
+    np.testing.assert_array_equal(ds.vertices[[i, i + 1]], ds.vertices[i : i + 2])
+    np.testing.assert_array_equal(np.asarray(ds.vertices[i : i + 1])[0], ds.vertices[i])
+    mask = np.zeros(len(ds), bool)
+    mask[[2, 5]] = True
+    np.testing.assert_array_equal(ds.vertices[mask], ds.vertices[[2, 5]])
+    np.testing.assert_array_equal(ds.vertices.on("cpu")[torch.tensor([i, 3])].numpy(), ds.vertices[[i, 3]])
+    assert ds.vertices[i, 0].shape == (3,) and ds.vertices[2:4, 0].shape == (2, 3)
+
+
+def test_generate_poses_each_shape_with_its_own_gender(amass):
+    d, written, _ = amass
+    ds = load("amass", split="all", **_opts(d))
+    female = int(np.flatnonzero(ds.shape_params[:, 16] == 0)[0])
+    male = int(np.flatnonzero(ds.shape_params[:, 16] == 1)[-1])
+    out = ds.generate(ds.shape_params[[female, male]], ds.pose_params[[male, female]])
+    for row, (s, p) in enumerate(((female, male), (male, female))):
+        gender = ("female", "male")[int(ds.shape_params[s, 16])]
+        ref = BodyModel(d / "smplh" / gender / "model.npz").pose(ds.shape_params[s : s + 1, :16], ds.pose_params[p : p + 1])[0]
+        np.testing.assert_allclose(out[row], ref - ref.mean(axis=0), atol=1e-5)
+    np.testing.assert_array_equal(ds.generate(ds.shape_params[:3], ds.pose_params[:3]), ds.vertices[:3])
+
+
+def test_splits(amass):
+    d, _, _ = amass
+    parts = {s: load("amass", split=s, **_opts(d)) for s in ("train", "validation", "test", "all")}
+    for split, ds in parts.items():
+        subs = {p.split("/")[0] for p in ds.paths}
+        assert subs == ({k for k, v in SUBJECTS.items() if v == split} if split != "all" else set(SUBJECTS)), split
+        assert isinstance(ds.vertices, ModelMeshes)
+    assert sum(len(parts[s]) for s in ("train", "validation", "test")) == len(parts["all"])
+    by_subject = {s: load("amass", split=s, split_by="subjects", test_fraction=0.25, **_opts(d)) for s in ("train", "test")}
+    names = [{ds.subject_names[i] for i in np.unique(ds.subjects)} for ds in by_subject.values()]
+    assert not names[0] & names[1] and len(names[1]) == 2 and len(names[0]) == 6
+
+
+def test_the_smplx_release_with_its_model(amass):
+    d, _, written = amass
+    ds = load("amass", split="test", **_opts(d, "smplx", "smplx"))
+    assert ds.pose_params.shape[1] == 165 and "SMPL-X" in ds.description and ds.num_vertices == V
+    assert all(p.endswith(("_stageii.npz#" + p.split("#")[1])) for p in ds.paths)
+    path, frame = ds.paths[0].split("#")
+    arrays = written[d / "smplx_release" / path]
+    pose = arrays["poses"][int(frame)][None].astype(np.float32).astype(np.float64)
+    pose[:, :3] = 0
+    ref = BodyModel(d / "smplx" / f"SMPLX_{str(arrays['gender']).upper()}.npz").pose(
+        arrays["betas"][None].astype(np.float32).astype(np.float64), pose)[0]
+    np.testing.assert_allclose(ds.vertices[0], ref - ref.mean(axis=0), atol=1e-5)
+
+
+def _train_main(capsys, *args):
+    from warpshape.train.cli import main
+
+    try:
+        code = main(list(args))
+    except SystemExit as exc:
+        code = exc.code
+    return code, capsys.readouterr()
+
+
+def test_bad_input_is_one_line_and_exit_2(amass, tmp_path, capsys):
+    d, _, _ = amass
+    root, model = d / "smplh_release", d / "smplh"
+    bad = tmp_path / "bad"
+    (bad / "CMU" / "01").mkdir(parents=True)
+    np.savez(bad / "CMU" / "01" / "01_poses.npz", betas=np.zeros(16), gender=np.array("male"), trans=np.zeros((5, 3)))
+    empty = tmp_path / "empty"
+    (empty / "CMU").mkdir(parents=True)
+    only_male = tmp_path / "only_male"
+    write_body_model(only_male / "male" / "model.npz", body_model_arrays("smplh", V, seed=10))
+    mano = tmp_path / "MANO_RIGHT.pkl"
+    arrays = body_model_arrays("mano", 100)
+    del arrays["hands_components"]
+    write_body_model(mano, arrays)
+    out = tmp_path / "run"
+    cases = [
+        (["--dataset", "amass", "--amass-root", str(root), "--body-model", str(tmp_path / "nowhere")],
+         "nowhere: no such file or folder; the body model", "mano.is.tue.mpg.de"),
+        (["--dataset", "amass", "--amass-root", str(d / "smplx_release"), "--body-model", str(model)],
+         "a SMPL-X sequence (poses of 165 numbers a frame), but the body model", "SMPL+H"),
+        (["--dataset", "amass", "--amass-root", str(bad), "--body-model", str(model)], "01_poses.npz: no 'poses' array", ""),
+        (["--dataset", "amass", "--amass-root", str(empty), "--body-model", str(model)], "empty: no AMASS sequences", ""),
+        (["--dataset", "amass", "--amass-root", str(root), "--body-model", str(only_male)],
+         "no female SMPL+H model (female/model.npz", "for the female sequences"),
+        (["--dataset", "mano", "--mano-model", str(mano)], "MANO_RIGHT.pkl: no 'hands_components'", "mano.is.tue.mpg.de"),
+        (["--dataset", "mano", "--mano-model", str(tmp_path / "MANO_RIGHT_missing.pkl")],
+         "no such file; MANO (MANO_RIGHT.pkl, MANO_LEFT.pkl) is a registered download from mano.is.tue.mpg.de", ""),
+    ]
+    for args, message, also in cases:
+        code, cap = _train_main(capsys, *args, "--quiet", "--out", str(out))
+        assert code == 2, (args, cap.err)
+        lines = cap.err.strip().splitlines()
+        assert len(lines) == 1 and "Traceback" not in cap.err, cap.err
+        assert message in lines[0] and also in lines[0], (message, lines[0])
+        assert not out.exists()  # refused before any work
+
+
+def test_train_and_eval_on_amass(amass, tmp_path, capsys):
+    from warpshape.apps import eval_main
+    from warpshape.checkpoint import read_checkpoint
+
+    d, _, _ = amass
+    out = tmp_path / "run"
+    code, cap = _train_main(capsys, "--dataset", "amass", "--amass-root", str(d / "smplh_release"), "--body-model",
+                            str(d / "smplh"), "--frame-step", "25", "--epochs", "1", "--batch-size", "8",
+                            "--shape-dim", "4", "--pose-dim", "8", "--val-pairs", "8", "--quiet", "--out", str(out))
+    assert code == 0, cap.err
+    assert "AMASS" in cap.out and "epoch 1" in cap.out and "val pose transfer" in cap.out
+    info = read_checkpoint(out)["dataset"]
+    assert info["name"] == "amass" and info["options"]["root"] == str(d / "smplh_release")
+    code = eval_main(["--checkpoint", str(out), "--pairs", "8", "--json", str(tmp_path / "r.json")])
+    report = json.loads((tmp_path / "r.json").read_text())
+    assert code == 0 and report["dataset"] == "amass" and report["split"] == "test"
+    assert report["meshes"] == len(load("amass", split="test", **_opts(d, frame_step=25)))
+    assert 0 < report["pose_transfer_mm"]["mean"] < 1e4 and "retrieval" in report
+
+
+def test_trainer_on_meshes_made_per_batch_equals_it_on_their_array(amass, tmp_path):
+    """The trainer's one change: the same meshes, made per batch or held as one array, train alike."""
+    import copy
+    import dataclasses
+
+    from warpshape.model import ModelConfig
+    from warpshape.train.trainer import TrainConfig, Trainer, build_model
+
+    d, _, _ = amass
+    lazy = load("amass", split="train", **_opts(d, frame_step=40))
+    array = dataclasses.replace(lazy, vertices=np.asarray(lazy.vertices))
+    model = build_model(array, ModelConfig(shape_dim=4, pose_dim=8, min_coarse_vertices=30, hops=(1, 1, 1, 1)))
+    lazy_model = build_model(lazy, ModelConfig(shape_dim=4, pose_dim=8, min_coarse_vertices=30, hops=(1, 1, 1, 1)))
+    np.testing.assert_allclose(lazy_model.data_mean.numpy(), model.data_mean.numpy(), atol=1e-6)
+    np.testing.assert_allclose(float(lazy_model.data_std), float(model.data_std), rtol=1e-6)
+    config = dict(epochs=1, batch_size=8, val_pairs=0, scale_augmentation="size")
+    histories = []
+    for data, m in ((array, model), (lazy, copy.deepcopy(model))):
+        t = Trainer(m, data, None, TrainConfig(**config), tmp_path / str(len(histories)), quiet=True)
+        histories.append([t.train_epoch()[k] for k in ("loss", "loss_cross", "loss_self")])
+    np.testing.assert_allclose(histories[1], histories[0], rtol=1e-5)
+
+
+# --------------------------------------------------------------------------------------------------
+# MANO
+# --------------------------------------------------------------------------------------------------
+def _mirrored(arrays, release_bug=False):
+    """A left hand that is the exact mirror of the right (x negated), with no pose correctives (they have no
+    simple mirror); ``release_bug``: its x shape directions left unmirrored, as MANO_LEFT.pkl's are."""
+    left = dict(arrays)
+    flip = np.array([-1.0, 1.0, 1.0])
+    left["v_template"] = arrays["v_template"] * flip
+    left["shapedirs"] = arrays["shapedirs"] * (flip[:, None] if not release_bug else 1.0)
+    left["posedirs"] = np.zeros_like(arrays["posedirs"])
+    return left
+
+
+@pytest.mark.parametrize("release_bug", [False, True])
+def test_mano_right_and_mirrored_left_hands(tmp_path, release_bug):
+    right = body_model_arrays("mano", 200, seed=3)
+    right["posedirs"] = np.zeros_like(right["posedirs"])
+    write_body_model(tmp_path / "MANO_RIGHT.pkl", right)
+    write_body_model(tmp_path / "MANO_LEFT.pkl", _mirrored(right, release_bug))
+    ds = load("mano", split="all", model=str(tmp_path / "MANO_RIGHT.pkl"), left_model=str(tmp_path / "MANO_LEFT.pkl"),
+              num_shapes=4, num_poses=6)
+    assert len(ds) == 24 and ds.num_subjects == 4 and ds.pose_params.shape == (24, 48)
+    assert list(ds.shape_params[::6, 10]) == [0, 1, 0, 1] and list(ds.families[::6]) == [0, 1, 0, 1]
+    # even poses are the model's training poses: hands_mean + coeffs @ components
+    hand = ds.pose_params[0::2, 3:].astype(np.float64)
+    coeffs = (hand - right["hands_mean"]) @ np.linalg.inv(right["hands_components"])
+    dist = np.abs(coeffs[:, None, :] - right["hands_coeffs"][None]).max(-1).min(-1)
+    assert dist.max() < 1e-4 and np.all(ds.pose_params[:, :3] == 0)
+    # a mirrored left hand of a shape, in the mirrored pose, is that shape's right hand
+    rng = np.random.default_rng(4)
+    beta, pose = rng.standard_normal(10), np.zeros(48)
+    pose[3:] = 0.5 * rng.standard_normal(45)
+    mirror_pose = (pose.reshape(16, 3) * [1, -1, -1]).ravel()
+    r = ds.generate(np.append(beta, 0)[None], pose[None])
+    left = ds.generate(np.append(beta, 1)[None], mirror_pose[None])
+    np.testing.assert_allclose(left, r, atol=1e-5)
+    assert np.abs(r).max() > 0.05
+
+
+# --------------------------------------------------------------------------------------------------
+# COMA's layout at FLAME's size
+# --------------------------------------------------------------------------------------------------
+def _flame_like(holes=4, faces_removed=66):
+    """5,023 vertices and 9,976 faces as FLAME: a closed mesh of 5,023 with four disc-shaped holes (eyes,
+    mouth, neck), each grown face by face so that no vertex loses all its faces."""
+    from warpshape.synthetic import closed_mesh
+
+    v, f = closed_mesh(5023)
+    touched = np.zeros(len(v), bool)
+    removed = np.zeros(len(f), bool)
+    edges = {}
+    for i, tri in enumerate(f):
+        for a, b in ((0, 1), (1, 2), (2, 0)):
+            edges.setdefault(frozenset((tri[a], tri[b])), []).append(i)
+    seeds = np.linspace(0, len(f) - 1, holes).astype(int)
+    for h, seed in enumerate(seeds):
+        want = faces_removed // holes + (h < faces_removed % holes)
+        while touched[f[seed]].any():
+            seed += 1
+        hole = [seed]
+        removed[seed] = True
+        touched[f[seed]] = True
+        while len(hole) < want:
+            for i in hole:
+                grown = False
+                for a, b in ((0, 1), (1, 2), (2, 0)):
+                    for j in edges[frozenset((f[i][a], f[i][b]))]:
+                        third = [x for x in f[j] if x not in (f[i][a], f[i][b])][0]
+                        if not removed[j] and not touched[third]:
+                            removed[j], touched[third] = True, True
+                            hole.append(j)
+                            grown = True
+                            break
+                    if grown:
+                        break
+                if grown:
+                    break
+            else:
+                raise AssertionError("the hole cannot grow")
+    return v * 0.1, f[~removed]  # FLAME is about 0.2 m across
+
+
+def test_coma_layout_at_flame_size_builds_a_hierarchy_and_trains(tmp_path):
+    from warpshape.mesh import save_mesh
+    from warpshape.model import ModelConfig
+    from warpshape.train.trainer import PRESET_MODELS, TrainConfig, Trainer, build_model
+
+    v, f = _flame_like()
+    assert (len(v), len(f)) == (5023, 9976)
+    rng = np.random.default_rng(0)
+    for s in ("FaceTalk_170725_00137_TA", "FaceTalk_170728_03272_TA", "FaceTalk_170731_00024_TA"):
+        shape = v * rng.uniform(0.9, 1.1, 3)
+        for e in ("bareteeth", "high_smile"):
+            for k in range(3):
+                bend = 0.02 * (k + 1) * np.sin(3 * shape[:, 1:2] / 0.1)
+                save_mesh(tmp_path / "coma" / s / e / f"{e}.{k:06d}.ply", shape + bend * [1, 0, 0], f)
+    train = load(str(tmp_path / "coma"), split="train", test_fraction=0.34)
+    assert train.num_vertices == 5023 and train.expression_names == ("bareteeth", "high_smile")
+    model = build_model(train, ModelConfig(**PRESET_MODELS["quick"], shape_dim=4, pose_dim=4))
+    sizes = [lv.num_vertices for lv in model.hierarchy]
+    assert sizes[0] == 5023 and len(sizes) >= 3 and sizes[-1] >= 100
+    t = Trainer(model, train, None, TrainConfig(epochs=1, batch_size=4, val_pairs=0), tmp_path / "run", quiet=True)
+    record = t.train_epoch()
+    assert np.isfinite(record["loss"]) and record["steps"] == 3
