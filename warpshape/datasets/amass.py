@@ -75,28 +75,27 @@ def sequence_files(root: Path) -> list[Path]:
     return files
 
 
-def _read_poses(path: Path, z, frame_step: int, middle: float) -> tuple[tuple, np.ndarray, np.ndarray]:
-    """``(shape, frames, rows)``: the shape of the sequence's ``poses``, its selected frames and their rows.
+def _read_poses(path: Path, fh, z, frame_step: int, middle: float) -> tuple[tuple, np.ndarray, np.ndarray]:
+    """``(shape, frames, rows)``: the shape of the sequence's ``poses``, its selected frames and their rows
+    (``fh``: the open file, ``z``: :func:`numpy.load` of it).
 
     Where the member is stored uncompressed (as AMASS's are), the rows are read from the file alone, so a
     sequence's other frames are never read; else the whole array is.
     """
-    with zipfile.ZipFile(path) as zf:
-        info = zf.getinfo("poses.npy")
-        with zf.open(info) as fh:
-            major, _ = np.lib.format.read_magic(fh)
-            read_header = np.lib.format.read_array_header_1_0 if major == 1 else np.lib.format.read_array_header_2_0
-            shape, fortran, dtype = read_header(fh, max_header_size=1 << 20)
-            header = fh.tell()
+    info = z.zip.getinfo("poses.npy")
+    with z.zip.open(info) as member:
+        major, _ = np.lib.format.read_magic(member)
+        read_header = np.lib.format.read_array_header_1_0 if major == 1 else np.lib.format.read_array_header_2_0
+        shape, fortran, dtype = read_header(member, max_header_size=1 << 20)
+        header = member.tell()
     if len(shape) != 2:
         raise ValueError(f"{path}: 'poses' has shape {shape}, expected (frames, 3 x joints)")
     frames = selected_frames(shape[0], frame_step, middle)
     if info.compress_type == zipfile.ZIP_STORED and not fortran and not dtype.hasobject and len(frames):
-        with open(path, "rb") as fh:
-            fh.seek(info.header_offset)
-            local = fh.read(30)  # the local file header: its name and extra field lengths at 26 and 28
+        fh.seek(info.header_offset)
+        local = fh.read(30)  # the local file header: its name and extra field lengths at 26 and 28
         start = info.header_offset + 30 + int.from_bytes(local[26:28], "little") + int.from_bytes(local[28:30], "little")
-        rows = np.array(np.memmap(path, dtype=dtype, mode="r", offset=start + header, shape=shape)[frames])
+        rows = np.array(np.memmap(fh, dtype=dtype, mode="r", offset=start + header, shape=shape)[frames])
     else:
         rows = np.asarray(z["poses"])[frames] if len(frames) else np.zeros((0, shape[1]))
     return tuple(shape), frames, rows
@@ -149,11 +148,15 @@ def _scan(files, root: Path, frame_step: int, middle: float, quiet) -> dict:
     betas, poses, genders, kinds, seq_of, frames = [], [], [], [], [], []
     with tqdm(total=len(files), desc="amass: reading sequences", disable=quiet) as bar:
         for i, f in enumerate(files):
+            fh = open(f, "rb")
             try:
-                z = np.load(f, allow_pickle=False)
+                z = np.load(fh, allow_pickle=False)
+                if not hasattr(z, "zip"):
+                    raise ValueError("a single array, not an archive")
             except Exception as exc:
+                fh.close()
                 raise ValueError(f"{f}: not a readable .npz ({type(exc).__name__}: {exc})") from None
-            with z:
+            with fh, z:
                 if "poses" not in z.files:
                     raise ValueError(f"{f}: no 'poses' array (has {sorted(z.files)}); not an AMASS sequence")
                 for key in ("betas", "gender"):
@@ -166,7 +169,7 @@ def _scan(files, root: Path, frame_step: int, middle: float, quiet) -> dict:
                     raise ValueError(f"{f}: unreadable 'gender', 'betas' or 'surface_model_type' ({exc})") from None
                 if gender not in GENDERS:
                     raise ValueError(f"{f}: gender {gender!r}, expected one of {', '.join(GENDERS)}")
-                shape, rows, p = _read_poses(f, z, frame_step, middle)
+                shape, rows, p = _read_poses(f, fh, z, frame_step, middle)
                 kind = surface if surface is not None else POSE_WIDTH.get(shape[1])
                 if kind not in ("smpl", "smplh", "smplx"):
                     raise ValueError(f"{f}: poses of {shape[1]} numbers a frame match no SMPL-family model "

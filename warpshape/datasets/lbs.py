@@ -106,7 +106,9 @@ def linear_blend_skinning(vertices, joints, rotations, parents, weights):
     if _is_torch(vertices):
         m, j = A.shape[:2]
         T = (weights @ A.reshape(m, j, 12)).reshape(m, -1, 3, 4)  # (M, V, 3, 4): one matmul per mesh
-        return (T[..., :3] * vertices[:, :, None, :]).sum(-1) + T[..., 3]
+        out = T[..., 3] + T[..., 0] * vertices[..., :1]  # column by column: no (M, V, 3, 3) temporary
+        out = out + T[..., 1] * vertices[..., 1:2]
+        return out + T[..., 2] * vertices[..., 2:3]
     T = np.einsum("vj,mjab->mvab", weights, A)  # (M, V, 3, 4) blended per vertex
     return np.einsum("mvab,mvb->mva", T[..., :3], vertices) + T[..., 3]
 
