@@ -118,7 +118,8 @@ def _model_candidates(folder: Path, gender: str, kind: str) -> list[Path]:
     prefix = {"smplh": "SMPLH", "smplx": "SMPLX", "smpl": "SMPL"}[kind]
     g = gender.upper()
     return [folder / gender / "model.npz", folder / gender / "model.pkl",
-            folder / f"{prefix}_{g}.npz", folder / f"{prefix}_{g}.pkl"]
+            folder / f"{prefix}_{g}.npz", folder / f"{prefix}_{g}.pkl",
+            folder / kind / gender / "model.npz", folder / kind / f"{prefix}_{g}.npz", folder / kind / f"{prefix}_{g}.pkl"]
 
 
 def _model_files(body_model: Path, kind: str, genders) -> dict[str, Path]:
