@@ -20,7 +20,9 @@ their rest orientation.
   ``topology="anny"`` is the full 13718-vertex mesh (any anny topology name works).
 - ``hands``: the right hand (1609 vertices). A grasp level ``g ~ U(0, 1)`` per mesh, each finger's flexion
   ``lo + (hi - lo) * clip(g + 0.2 N(0, 1), 0, 1)`` on all its joints (fingers curl together, as real
-  hands do), spread at the knuckles Beta(2, 2) over its limits.
+  hands do), spread at the knuckles Beta(2, 2) over its limits. Closed hands are not redrawn: skinned
+  fingers curled into a fist pass into the palm (about half the hands, by :func:`interpenetrating`), and
+  redrawing them would leave open hands only.
 - ``faces``: the head (``head-noeyes-notongue``, 4200 vertices, one component) x 12 expression classes
   (:data:`EXPRESSIONS`, named after COMA's), each a named set of anny's 52 facial action units ramping
   from neutral to a per-(identity, class) peak ``U(0.7, 1)`` over ``num_poses`` frames, as COMA's
@@ -97,9 +99,10 @@ PEAK_RANGE = (0.7, 1.0)
 
 _SOURCES = {
     # name: (anny rig, default topology, default sizes, description)
-    # humans: 160 subjects, as smal's default (there 144 training subjects were 2-4 mm better than 36)
+    # humans and hands: 160 subjects, as smal's default (there 144 training subjects were 2-4 mm better
+    # than 36), so a preset costs about what it costs on smal
     "humans": ("anny", "notoes_collapse10pc", dict(num_shapes=160, num_poses=24), "anny full body"),
-    "hands": ("anny-hand.R", "hand.R", dict(num_shapes=40, num_poses=24), "anny right hand"),
+    "hands": ("anny-hand.R", "hand.R", dict(num_shapes=160, num_poses=24), "anny right hand"),
     "faces": ("makehuman-head", "head-noeyes-notongue", dict(num_shapes=12, num_poses=10), "anny head"),
 }
 CHUNK = 64
