@@ -192,7 +192,7 @@ def test_paper_preset_and_options():
     assert PRESETS["paper"]["num_shapes"] == 100 and PRESETS["paper"]["num_poses"] == 160
     with pytest.raises(ValueError, match="preset"):
         load("smal", preset="huge")
-    with pytest.raises(ValueError, match="unexpected keyword|got an unexpected"):
+    with pytest.raises(ValueError, match=r"smal: option colour does not apply to this dataset \(it takes preset, "):
         load("smal", colour="red")
     with pytest.raises(ValueError, match="not a dataset name"):
         load("no-such-dataset")
@@ -391,6 +391,21 @@ def test_folder_bad_input(tmp_path, sphere, capsule):
     with pytest.warns(UserWarning, match=r"'dora'.*dora/e/000\.ply"):
         ds = load(root, split="all")
     assert "dora" not in {ds.subject_names[s] for s in ds.subjects} and len(ds) == 6
+
+
+def test_hidden_files_in_a_folder_are_skipped_with_a_warning(tmp_path, sphere, capsule):
+    """macOS copies leave ``._name.ply`` beside every file; a dot-folder may hold stray valid meshes.
+    Neither is read (one would stop the load, the other be trained on); one warning counts them."""
+    root = tmp_path / "coma"
+    _write_folder(root, sphere)
+    expected = load(root, split="all", cache=False)
+    (root / "anna" / "smile" / "._000.ply").write_bytes(b"\x00\x05\x16\x07\x00\x02\x00\x00Mac OS X        ")
+    save_mesh(root / "bob" / ".ipynb_checkpoints" / "000.ply", *sphere)  # a valid mesh of the same topology
+    save_mesh(root / ".trash" / "zed" / "e" / "000.ply", *capsule)  # another topology
+    with pytest.warns(UserWarning, match=r"skipped 3 hidden files \(a name starting with '\.'\), not read as meshes: "):
+        ds = load(root, split="all", cache=False)
+    assert ds.paths == expected.paths and ds.subject_names == ("anna", "bob", "carl")
+    np.testing.assert_array_equal(ds.vertices, expected.vertices)
 
 
 def test_npz(tmp_path, sphere):

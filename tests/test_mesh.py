@@ -92,3 +92,18 @@ def test_template_topology(sphere):
         t.check(np.full((len(v), 3), np.nan))
     with pytest.raises(ValueError, match="out of range"):
         Template.from_faces(f, len(v) - 5)
+
+
+def test_a_header_claiming_a_billion_vertices_is_refused_at_once(tmp_path):
+    """A hostile or broken header must not make the reader allocate what it claims (12 GB here)."""
+    import resource
+
+    head = ("ply\nformat {} 1.0\nelement vertex 1000000000\nproperty float x\nproperty float y\nproperty float z\n"
+            "element face 1\nproperty list uchar int vertex_indices\nend_header\n")
+    (tmp_path / "big.ply").write_bytes(head.format("binary_little_endian").encode() + b"\x00" * 16)
+    (tmp_path / "text.ply").write_text(head.format("ascii") + "0 0 0\n1 0 0\n")
+    for name in ("big.ply", "text.ply"):
+        with pytest.raises(ValueError, match=name):
+            load_mesh(tmp_path / name)
+    # ru_maxrss is the peak of the whole test process (kB): far below the 12 GB the header declares.
+    assert resource.getrusage(resource.RUSAGE_SELF).ru_maxrss < 4_000_000

@@ -24,7 +24,7 @@ from warpshape.mesh import save_mesh
 from warpshape.model import load_model
 from warpshape.train import cli as train_cli
 from warpshape.train.rundir import LOCK_NAME, RunLock
-from warpshape.train.trainer import Trainer
+from warpshape.train.trainer import Trainer, read_checkpoint
 
 
 def write_npz(path, subdivisions=2, collapse=False):
@@ -326,3 +326,211 @@ def test_written_files_follow_the_umask(run, tmp_path):
         assert mode(tmp_path / "m.obj") == 0o640
     finally:
         os.umask(old)
+
+
+# --------------------------------------------------------------------------------------------------
+# careless and hostile input: refused before any data is made, skipped, bounded or warned about
+# --------------------------------------------------------------------------------------------------
+@pytest.fixture()
+def no_data(monkeypatch):
+    """Makes the tools' data loading fail the test: a refusal must come before any data is made."""
+    import warpshape.datasets
+    import warpshape.datasets.smal
+
+    def made(*args, **kwargs):
+        raise AssertionError(f"data was made ({args}, {kwargs}) before the refusal")
+
+    monkeypatch.setattr(warpshape.datasets, "load", made)
+    monkeypatch.setattr(warpshape.datasets.smal, "_quadruped", made)
+
+
+def test_careless_arguments_are_refused_before_any_data_is_made(npz, run, meshes, tmp_path, capsys, monkeypatch,
+                                                                 no_data):
+    a, b = meshes
+    out = tmp_path / "r"
+    transfer = ["--checkpoint", str(run), "--shape", str(a), "--pose", str(b), "-o", str(tmp_path / "o.obj")]
+    cases = [
+        (train_cli.main, train_args(npz, out, "--seed", "-1"), "argument --seed: must be >= 0, got -1"),
+        (train_cli.main, ["--dataset-seed", "-3", "--out", str(out)], "argument --dataset-seed: must be >= 0, got -3"),
+        (experiments.main, ["table1", "--seed", "-1", "--out", str(out)], "argument --seed: must be >= 0"),
+        (apps.eval_main, ["--checkpoint", str(run), "--seed", "-1"], "argument --seed: must be >= 0, got -1"),
+        (train_cli.main, train_args(npz, out, "--lr", "inf"), "argument --lr: must be a finite number > 0, got inf"),
+        (train_cli.main, train_args(npz, out, "--lr", "nan"), "must be a finite number > 0, got nan"),
+        (apps.transfer_main, [*transfer, "--scale", "0"], "argument --scale: must be a finite number > 0, got 0"),
+        (apps.transfer_main, [*transfer, "--scale", "-0.001"], "must be a finite number > 0, got -0.001"),
+        (apps.interpolate_main, ["--checkpoint", str(run), "--from", str(a), "--to", str(b), "--what", "pose",
+                                 "-o", str(out), "--scale", "-1"], "argument --scale: must be a finite number > 0"),
+        (train_cli.main, train_args(npz, out, "--num-shapes", "3", "--vertices", "900"),
+         f"--num-shapes --vertices do not apply to --dataset {npz} (it takes --dataset-seed, --test-fraction, "
+         "--scale, --no-cache)"),
+        (train_cli.main, ["--scale", "0.5", "--out", str(out)], "--scale does not apply to --dataset smal"),
+    ]
+    for main, argv, message in cases:
+        refused(main, argv, capsys, message)
+    assert not out.exists() and not (tmp_path / "o.obj").exists()
+
+
+def test_an_unusable_cache_folder_is_refused_in_one_line(npz, tmp_path, capsys, monkeypatch, no_data):
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    for cache in (blocker, blocker / "sub"):
+        monkeypatch.setenv("WARPSHAPE_CACHE", str(cache))
+        for main, argv in ((train_cli.main, train_args(npz, tmp_path / "r")),
+                           (experiments.main, ["table1", "--out", str(tmp_path / "e")])):
+            refused(main, argv, capsys, f"WARPSHAPE_CACHE {cache}: cannot be used as the cache ({blocker} is a file, "
+                    "not a folder); set WARPSHAPE_CACHE to a folder that can be written")
+    monkeypatch.undo()
+    from warpshape.cache import cache_dir
+
+    monkeypatch.setenv("WARPSHAPE_CACHE", str(blocker))
+    with pytest.raises(ValueError, match="is a file, not a folder"):  # the library says the same, in one line
+        cache_dir("datasets")
+    assert blocker.read_text() == "x" and not (tmp_path / "r").exists()
+
+
+def test_a_global_batch_is_shared_equally_among_processes(npz, tmp_path, capsys, monkeypatch, no_data):
+    monkeypatch.setenv("WORLD_SIZE", "3")  # as torchrun sets it; refused before the process group starts
+    refused(train_cli.main, train_args(npz, tmp_path / "r", "--batch-size", "4"), capsys,
+            "--batch-size 4 does not divide among 3 processes (each trains on an equal share of the global batch)")
+    refused(train_cli.main, [*train_args(npz, tmp_path / "r")[:-6], "--quiet", "--out", str(tmp_path / "r")], capsys,
+            "the quick preset's batch size 8 does not divide among 3 processes")
+    assert not (tmp_path / "r").exists()
+
+
+def test_each_rank_trains_on_an_equal_share_of_every_batch():
+    """The last, smaller batch of an epoch too: DDP weighs every rank's gradient alike, so 4 meshes
+    over 3 ranks would weigh one rank's 2 half as much as the others' 1."""
+    from warpshape.datasets import load
+    from warpshape.train.trainer import TrainConfig, build_model
+
+    train = load("smal", split="train", quiet=True, num_shapes=6, num_poses=4, vertices=500, test_fraction=0.34)
+    trainer = Trainer(build_model(train), train, None, TrainConfig(batch_size=6, val_pairs=0), "unused", quiet=True)
+    assert len(train) == 16  # batches of 6, 6 and 4
+    shares = []
+    for rank in range(3):
+        trainer.rank, trainer.world = rank, 3
+        shares.append(list(trainer._batches(1)))
+    for step in zip(*shares):
+        assert len({len(s) for s in step}) == 1, [len(s) for s in step]
+    assert [len(s) for s in shares[0]] == [2, 2, 1] and len(shares[0]) == trainer.steps_per_epoch
+    whole = np.concatenate([np.concatenate(s) for s in shares])
+    assert len(np.unique(whole, axis=0)) == 15  # every mesh of the epoch but one of the last batch's
+    with pytest.raises(ValueError, match="does not divide evenly among 3 processes"):
+        _trainer_of_world(train, 3, 4)
+
+
+def _trainer_of_world(train, world, batch):
+    """A Trainer built as under ``torchrun`` with ``world`` processes (without starting them)."""
+    import torch.distributed as dist
+
+    from warpshape.train.trainer import TrainConfig, build_model
+
+    with pytest.MonkeyPatch.context() as m:
+        m.setattr(dist, "is_initialized", lambda: True)
+        m.setattr(dist, "get_rank", lambda: 0)
+        m.setattr(dist, "get_world_size", lambda: world)
+        return Trainer(build_model(train), train, None, TrainConfig(batch_size=batch, val_pairs=0), "unused",
+                       device="cpu", quiet=True)
+
+
+def test_meshes_orders_of_magnitude_from_the_training_size_are_warned_about(run, npz, tmp_path):
+    data = np.load(npz)
+    mm = [tmp_path / "A_mm.obj", tmp_path / "B_mm.obj"]
+    for path, i in zip(mm, (0, 4)):
+        save_mesh(path, data["vertices"][i] * 1000, data["faces"])  # the same meshes, in millimetres
+    args = ["--checkpoint", str(run), "--shape", str(mm[0]), "--pose", str(mm[1])]
+    with pytest.warns(UserWarning, match=r"A_mm\.obj \(and 1 more\): \d+x the size of the meshes the model was "
+                                         r"trained on .* pass --scale 0\.001"):
+        assert apps.transfer_main([*args, "-o", str(tmp_path / "giant.obj")]) == 0
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # at the right scale: no warning
+        assert apps.transfer_main([*args, "-o", str(tmp_path / "ok.obj"), "--scale", "0.001"]) == 0
+    with pytest.warns(UserWarning, match=r"pass --scale 0\.001"):
+        apps.retrieve_main(["--checkpoint", str(run), "--query", str(mm[0]), "--by", "pose", "--k", "1",
+                            "--dataset", str(npz)])
+
+
+def test_an_option_whose_cost_explodes_is_bounded(npz, tmp_path, capsys, monkeypatch):
+    import warpshape.resources
+    from warpshape.datasets import load
+
+    # A code larger than the meshes it encodes is refused before a weight is allocated.
+    refused(train_cli.main, train_args(npz, tmp_path / "r", "--pose-dim", "100000"), capsys,
+            "cannot build the model: pose_dim 100000 is larger than the 486 coordinates of the 162-vertex meshes")
+    # What the code layers need in training is checked against the device's memory.
+    monkeypatch.setattr(warpshape.resources, "memory_bytes", lambda device=None: 5_000_000)
+    refused(train_cli.main, train_args(npz, tmp_path / "r", "--pose-dim", "400"), capsys,
+            "would need 8.1 MB for its code layers alone (weights, gradients, AdamW state), more than this "
+            "machine's memory (5.0 MB)")
+    # A generated dataset is sized before it is made.
+    with pytest.raises(ValueError, match=r"smal: 100000 shapes x 1000 poses of 2500 vertices would need 6.0 TB to "
+                                         r"make, more than this machine's memory \(5.0 MB\)"):
+        load("smal", num_shapes=100_000, num_poses=1000, quiet=True)
+    assert not (tmp_path / "r").exists()
+
+
+class _Payload:
+    """Unpickling this object would run ``touch marker`` in a shell."""
+
+    def __init__(self, marker):
+        self.marker = str(marker)
+
+    def __reduce__(self):
+        return (os.system, (f"touch {self.marker}",))
+
+
+def test_unreadable_checkpoints_get_one_line_and_nothing_in_them_runs(run, tmp_path, capsys):
+    marker = tmp_path / "payload-ran"
+    ckpt = torch.load(run / "checkpoint.pt", weights_only=True)
+    ckpt["history"].append(_Payload(marker))
+    torch.save(ckpt, tmp_path / "hostile.pt")
+    torch.save({"weights": np.zeros(3)}, tmp_path / "numpy.pt")
+    whole = (run / "checkpoint.pt").read_bytes()
+    (tmp_path / "cut.pt").write_bytes(whole[: len(whole) // 2])
+    (tmp_path / "notes.pt").write_text("these are my notes, not a checkpoint\n")
+    cases = [
+        ("hostile.pt", "not a readable checkpoint: it holds Python objects (posix.system) besides tensors and "
+                       "plain values, which warpshape does not load (nothing in the file was run)"),
+        ("numpy.pt", "it holds Python objects (numpy"),
+        ("cut.pt", "not a readable checkpoint: truncated or damaged (its zip archive has no end"),
+        ("notes.pt", "not a readable checkpoint: not a checkpoint file at all"),
+    ]
+    for name, message in cases:
+        err = refused(apps.eval_main, ["--checkpoint", str(tmp_path / name)], capsys, message)
+        assert "weights_only" not in err
+    assert not marker.exists()
+
+
+def test_a_full_disk_stops_with_one_line_and_the_last_checkpoint_resumes(npz, tmp_path, capsys, monkeypatch):
+    import errno
+
+    reference = tmp_path / "reference"
+    assert train_cli.main(train_args(npz, reference, "--epochs", "2")) == 0
+    out = tmp_path / "run"
+    saves, save = [], torch.save
+
+    def filling(obj, fh, *args, **kwargs):
+        saves.append(obj["epoch"])
+        if len(saves) == 2:
+            fh.write(b"PK\x03\x04 the first blocks")
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(out / "checkpoint.pt"))
+        return save(obj, fh, *args, **kwargs)
+
+    monkeypatch.setattr(torch, "save", filling)
+    capsys.readouterr()
+    assert train_cli.main(train_args(npz, out, "--epochs", "2")) == 1
+    err = capsys.readouterr().err
+    assert err.strip() == (f"warpshape-train: {out / 'checkpoint.pt'}: No space left on device; the checkpoint of "
+                           f"epoch 1 is kept ({out / 'checkpoint.pt'})")
+    monkeypatch.undo()
+    assert read_checkpoint(out)["epoch"] == 1 and not list(out.glob(".*.tmp"))
+    assert train_cli.main(train_args(npz, out, "--epochs", "2", "--resume")) == 0
+    assert _losses(out) == _losses(reference)
+
+
+def _losses(out):
+    return [{k: r[k] for k in ("epoch", "loss", "loss_cross", "loss_self")}
+            for r in map(json.loads, (out / "metrics.jsonl").read_text().splitlines())]
+

@@ -44,7 +44,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="global batch size (default: the preset's)")
     t.add_argument("--lr", type=positive_float, default=None, help="AdamW learning rate (default 1e-3)")
     t.add_argument("--device", default=None, help="cpu, cuda, cuda:1 ... (default: cuda if available)")
-    t.add_argument("--seed", type=int, default=0, help="seed of triplets, augmentation, anchors, weights")
+    t.add_argument("--seed", type=int_at_least(0), default=0, help="seed of triplets, augmentation, anchors, weights")
     run = t.add_mutually_exclusive_group()
     run.add_argument("--resume", action="store_true",
                      help="continue the run in OUT from its checkpoint to the epochs it was started with (same "
@@ -113,6 +113,24 @@ def _agree(ok: bool) -> bool:
     return bool(flag.item())
 
 
+def _check_up_front(args, parser, world: int) -> None:
+    """What can be refused before any data is made: dataset options the data does not take, an unusable
+    cache folder, a global batch that ``world`` processes cannot share equally."""
+    from warpshape.cache import cache_dir
+    from warpshape.datasets import check_dataset_arguments
+
+    try:
+        check_dataset_arguments(args)
+        cache_dir()
+    except ValueError as exc:
+        parser.error(str(exc))
+    batch = args.batch_size or PRESETS[args.preset]["batch_size"]
+    if world > 1 and batch % world:
+        given = "--batch-size" if args.batch_size else f"the {args.preset} preset's batch size"
+        parser.error(f"{given} {batch} does not divide among {world} processes (each trains on an equal share "
+                     f"of the global batch); pass a --batch-size that is a multiple of {world}")
+
+
 def _run(args, parser) -> int:
     import torch
     import torch.distributed as dist
@@ -124,6 +142,7 @@ def _run(args, parser) -> int:
         parser.error(str(exc))
     out = _out_dir(args, parser)
     world = int(os.environ.get("WORLD_SIZE", "1"))
+    _check_up_front(args, parser, world)
     if world > 1 and not dist.is_initialized():
         use_cuda = device.type == "cuda" if device is not None else torch.cuda.is_available()
         dist.init_process_group("nccl" if use_cuda else "gloo")
@@ -136,7 +155,7 @@ def _run(args, parser) -> int:
                 device = parse_device(f"cuda:{int(os.environ.get('LOCAL_RANK', 0))}", "--device (per process)")
             except ValueError as exc:
                 parser.error(str(exc))
-        train_set, val_set, config, model, options = _prepare(args, parser, rank)
+        train_set, val_set, config, model, options = _prepare(args, parser, rank, device)
         # Only process 0 writes, so only it locks the folder; the others learn whether it could.
         lock, problem = None, None
         try:
@@ -172,10 +191,12 @@ def _run(args, parser) -> int:
             dist.destroy_process_group()
 
 
-def _prepare(args, parser, rank: int):
-    """The data, schedule and fresh model the arguments ask for (each refused in one line)."""
+def _prepare(args, parser, rank: int, device):
+    """The data, schedule and fresh model the arguments ask for (each refused in one line; a model too
+    large for the device's memory before it is allocated)."""
     from warpshape.datasets import dataset_options, load
-    from warpshape.model import ModelConfig, default_code_sizes
+    from warpshape.model import ModelConfig, default_code_sizes, training_bytes
+    from warpshape.resources import format_bytes, memory_bytes, where
 
     options = dataset_options(args)
     # The paper schedule trains on the paper's 100 x 160 animals unless --data-preset says otherwise.
@@ -200,6 +221,12 @@ def _prepare(args, parser, rank: int):
     shape_dim, pose_dim = default_code_sizes(train_set)
     model_config = ModelConfig(**PRESET_MODELS[args.preset], shape_dim=args.shape_dim or shape_dim,
                                pose_dim=args.pose_dim or pose_dim, kernels=args.kernels)
+    need, have = training_bytes(model_config, train_set.num_vertices), memory_bytes(device)
+    if have is not None and need > have:
+        parser.error(f"a model with codes of {model_config.shape_dim} + {model_config.pose_dim} on "
+                     f"{train_set.num_vertices} vertices would need {format_bytes(need)} for its code layers alone "
+                     f"(weights, gradients, AdamW state), more than {where(device)} ({format_bytes(have)}); "
+                     "pass a smaller --pose-dim or --shape-dim")
     try:
         model = build_model(train_set, model_config, args.seed)
     except ValueError as exc:

@@ -115,8 +115,10 @@ class TrainConfig:
                              f"{' or '.join(SCALE_AUGMENTATIONS)}")
         if self.arap_backend not in ("warp", "torch", "numpy"):
             raise ValueError(f"unknown ARAP backend {self.arap_backend!r}; expected warp, torch or numpy")
-        if self.epochs < 1 or self.batch_size < 1 or not self.lr > 0:
-            raise ValueError("epochs and batch size must be >= 1 and the learning rate > 0")
+        if self.epochs < 1 or self.batch_size < 1 or not 0 < self.lr < float("inf"):
+            raise ValueError("epochs and batch size must be >= 1 and the learning rate a finite number > 0")
+        if self.seed < 0:
+            raise ValueError(f"seed must be >= 0, got {self.seed}")
         self.anchor_fraction = tuple(float(x) for x in self.anchor_fraction)
         lo, hi = self.anchor_fraction
         if not 0 < lo <= hi <= 1:
@@ -157,6 +159,8 @@ class Trainer:
             raise ValueError(f"batch size {config.batch_size} is larger than the training set ({len(train_set)} meshes)")
         if config.batch_size < self.world:
             raise ValueError(f"batch size {config.batch_size} is smaller than the number of processes ({self.world})")
+        if config.batch_size % self.world:
+            raise ValueError(f"batch size {config.batch_size} does not divide evenly among {self.world} processes")
         self.model = model.to(self.device)
         if self.device.type == "cpu":
             _warn_if_torch_threads_spin()
@@ -204,7 +208,9 @@ class Trainer:
     def _batches(self, epoch: int):
         for batch in self.sampler.batches(epoch, self.config.batch_size):
             if len(batch) >= self.world:  # a last batch too small to give every rank a mesh is dropped
-                yield batch[self.rank :: self.world]
+                # Equal shares: DDP averages the ranks' gradients with equal weights, so a rank with
+                # fewer meshes would weigh each of them more (the rest of a last batch is dropped).
+                yield batch[: len(batch) - len(batch) % self.world][self.rank :: self.world]
 
     def _anchors(self, batch: int, generator: torch.Generator) -> torch.Tensor:
         """``(B, K)`` per-sample random anchors, ``K`` a share in ``anchor_fraction`` drawn per batch."""

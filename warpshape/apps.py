@@ -15,13 +15,16 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
+import warnings
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from ._cli import ArgumentParser, check_writable, os_error_message, parse_device, refuse_overwriting_inputs
+from ._cli import (ArgumentParser, check_writable, int_at_least, os_error_message, parse_device, positive_float,
+                   refuse_overwriting_inputs)
 from .cache import atomic_write
 from .mesh import MESH_SUFFIXES, list_mesh_files, load_mesh, save_mesh
 
@@ -50,6 +53,35 @@ def read_template_mesh(path, model, scale: float = 1.0) -> np.ndarray:
                          "meshes must be registered to the template")
     v = v * np.float32(scale)
     return v - v.mean(axis=0, keepdims=True)
+
+
+# Inputs this many times larger or smaller than the model's training meshes are warned about: the
+# training sets span a few times in size (the quadrupeds about 10x smallest to largest, around the
+# mean mesh), while a file in other units is off by a power of ten (millimetres: 1000x).
+SIZE_WARNING_RATIO = 10.0
+
+
+def warn_if_out_of_scale(model, meshes: np.ndarray, names, scale: float = 1.0) -> None:
+    """Warn once if meshes ``(N, V, 3)`` (after ``scale``) are over :data:`SIZE_WARNING_RATIO` times
+    larger or smaller than ``model``'s training meshes (its template, their mean), naming the first
+    such file and the ``scale`` that would bring it to the model's size: a model trained in metres
+    reads millimetres as a giant and answers nonsense without complaint."""
+    def size(v):
+        v = np.asarray(v, dtype=np.float64)
+        return np.sqrt(((v - v.mean(axis=-2, keepdims=True)) ** 2).sum(-1).mean(-1))
+
+    reference = float(size(model.template.detach().cpu().numpy()))
+    sizes = size(meshes)
+    off = np.flatnonzero((sizes > SIZE_WARNING_RATIO * reference) | (sizes < reference / SIZE_WARNING_RATIO))
+    if not off.size or not reference > 0:
+        return
+    i = int(off[0])
+    ratio = sizes[i] / reference
+    suggest = scale * 10.0 ** -round(math.log10(ratio))
+    more = f" (and {off.size - 1} more)" if off.size > 1 else ""
+    warnings.warn(f"{names[i]}{more}: {ratio:.3g}x the size of the meshes the model was trained on (RMS radius "
+                  f"{sizes[i]:.4g} against {reference:.4g} m); the model works in metres: if the file is in other "
+                  f"units, pass --scale {suggest:g}", stacklevel=2)
 
 
 def _device(model):
@@ -179,15 +211,13 @@ def eval_main(argv=None) -> int:
                 "reconstruction, retrieval).")
     p.add_argument("--dataset", default=None, help="dataset name or path (default: the checkpoint's)")
     p.add_argument("--split", default="test", choices=("train", "test", "all"), help="split (default test)")
-    p.add_argument("--pairs", type=int, default=256, help="pose-transfer pairs, both directions (default 256)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the pair draw (default 0)")
+    p.add_argument("--pairs", type=int_at_least(2), default=256, help="pose-transfer pairs, both directions (default 256)")
+    p.add_argument("--seed", type=int_at_least(0), default=0, help="seed of the pair draw (default 0)")
     p.add_argument("--json", default=None, help="also write the report as JSON here")
 
     def body(args):
         from .evaluation import evaluate, format_report
 
-        if args.pairs < 2:
-            raise UsageError("--pairs must be >= 2")
         _check_outputs([("--json", args.json)], _checkpoint_files(args))
         model = _model(args)
         ds = _checkpoint_dataset(args, args.split)
@@ -232,7 +262,7 @@ def transfer_main(argv=None) -> int:
     p.add_argument("--shape", required=True, help="mesh giving the shape (template topology)")
     p.add_argument("--pose", required=True, nargs="+", help="mesh(es) or folder(s) giving the pose(s)")
     p.add_argument("-o", "--output", required=True, help="output mesh (.obj, .ply or .off)")
-    p.add_argument("--scale", type=float, default=1.0, help="factor from the files' units to metres (default 1)")
+    p.add_argument("--scale", type=positive_float, default=1.0, help="factor from the files' units to metres (default 1)")
     p.add_argument("--png", default=None, help="also draw shape, poses and results to this PNG")
 
     def body(args):
@@ -245,6 +275,7 @@ def transfer_main(argv=None) -> int:
         model = _model(args)
         shape = read_template_mesh(args.shape, model, args.scale)
         poses = np.stack([read_template_mesh(q, model, args.scale) for q in pose_paths])
+        warn_if_out_of_scale(model, np.concatenate([shape[None], poses]), [args.shape, *pose_paths], args.scale)
         results = transfer(model, shape, poses)
         faces = model.faces.cpu().numpy()
         for path, mesh in zip(_numbered(out, len(results)), results):
@@ -267,15 +298,13 @@ def interpolate_main(argv=None) -> int:
     p.add_argument("--from", dest="start", required=True, help="start mesh (template topology)")
     p.add_argument("--to", dest="end", required=True, help="end mesh (template topology)")
     p.add_argument("--what", required=True, choices=("shape", "pose"), help="which code to interpolate")
-    p.add_argument("--steps", type=int, default=8, help="meshes including both ends (default 8)")
+    p.add_argument("--steps", type=int_at_least(2), default=8, help="meshes including both ends (default 8)")
     p.add_argument("-o", "--output", required=True, help="output folder")
     p.add_argument("--format", default="obj", choices=("obj", "ply", "off"), help="mesh format (default obj)")
-    p.add_argument("--scale", type=float, default=1.0, help="factor from the files' units to metres (default 1)")
+    p.add_argument("--scale", type=positive_float, default=1.0, help="factor from the files' units to metres (default 1)")
     p.add_argument("--png", default=None, help="also draw the strip to this PNG")
 
     def body(args):
-        if args.steps < 2:
-            raise UsageError("--steps must be >= 2")
         out = Path(args.output)
         steps = [("-o", out / f"step_{i:03d}.{args.format}") for i in range(args.steps)]
         _check_outputs([*steps, ("--png", args.png)], [args.start, args.end, *_checkpoint_files(args)],
@@ -283,6 +312,7 @@ def interpolate_main(argv=None) -> int:
         model = _model(args)
         a = read_template_mesh(args.start, model, args.scale)
         b = read_template_mesh(args.end, model, args.scale)
+        warn_if_out_of_scale(model, np.stack([a, b]), [args.start, args.end], args.scale)
         meshes = interpolate(model, a, b, args.what, args.steps)
         faces = model.faces.cpu().numpy()
         for i, mesh in enumerate(meshes):
@@ -302,22 +332,22 @@ def retrieve_main(argv=None) -> int:
                 "dataset split (default: the checkpoint's dataset, test split) or a folder of meshes.")
     p.add_argument("--query", required=True, help="query mesh (template topology)")
     p.add_argument("--by", required=True, choices=("shape", "pose"), help="which code to compare")
-    p.add_argument("--k", type=int, default=5, help="how many neighbours (default 5)")
+    p.add_argument("--k", type=int_at_least(1), default=5, help="how many neighbours (default 5)")
     p.add_argument("--dataset", default=None, help="dataset name or path to search (default: the checkpoint's)")
     p.add_argument("--split", default="test", choices=("train", "test", "all"), help="dataset split (default test)")
     p.add_argument("--folder", default=None, help="search the meshes of this folder instead of a dataset")
-    p.add_argument("--scale", type=float, default=1.0, help="factor from the files' units to metres (default 1)")
+    p.add_argument("--scale", type=positive_float, default=1.0, help="factor from the files' units to metres (default 1)")
     p.add_argument("--png", default=None, help="also draw the query and its neighbours to this PNG")
 
     def body(args):
-        if args.k < 1:
-            raise UsageError("--k must be >= 1")
         _check_outputs([("--png", args.png)], [args.query, *_checkpoint_files(args)])
         model = _model(args)
         query = read_template_mesh(args.query, model, args.scale)
+        warn_if_out_of_scale(model, query[None], [args.query], args.scale)
         if args.folder:
             paths = _mesh_inputs([args.folder])
             gallery = np.stack([read_template_mesh(q, model, args.scale) for q in paths])
+            warn_if_out_of_scale(model, gallery, paths, args.scale)
             names = [str(q) for q in paths]
         else:
             ds = _checkpoint_dataset(args, args.split)

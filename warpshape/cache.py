@@ -18,16 +18,42 @@ from pathlib import Path
 import numpy as np
 
 
-def cache_dir(*parts: str) -> Path:
-    """The cache folder (created), or a sub-folder of it."""
+def cache_root() -> Path:
+    """The cache folder as the environment names it (not created)."""
     root = os.environ.get("WARPSHAPE_CACHE")
     if root:
-        base = Path(root).expanduser()
-    else:
-        base = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")).expanduser() / "warpshape"
+        return Path(root).expanduser()
+    return Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")).expanduser() / "warpshape"
+
+
+def cache_dir(*parts: str) -> Path:
+    """The cache folder (created), or a sub-folder of it.
+
+    Raises:
+        ValueError: in one line, naming the folder and where it comes from, if it cannot be created
+            or is not a folder (``WARPSHAPE_CACHE`` naming a file, a path under a file, no permission).
+    """
+    base = cache_root()
     path = base.joinpath(*parts)
-    path.mkdir(parents=True, exist_ok=True)
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        if not os.access(path, os.W_OK | os.X_OK):
+            raise PermissionError(13, "not writable", str(path))
+    except OSError as exc:
+        source = "WARPSHAPE_CACHE" if os.environ.get("WARPSHAPE_CACHE") else "the cache folder"
+        raise ValueError(f"{source} {base}: cannot be used as the cache ({_unusable(path, exc)}); set "
+                         "WARPSHAPE_CACHE to a folder that can be written") from None
     return path
+
+
+def _unusable(path: Path, exc: OSError) -> str:
+    """Why ``path`` cannot be made a folder, in words: the file in its way, or the system's reason."""
+    for p in (path, *path.parents):
+        if p.exists():
+            if not p.is_dir():
+                return f"{p} is a file, not a folder"
+            break
+    return exc.strerror or str(exc)
 
 
 def hash_key(*items) -> str:

@@ -7,6 +7,9 @@ with ``torch.load(weights_only=True)``: opening one never runs code from the fil
 from __future__ import annotations
 
 import json
+import pickle
+import re
+import zipfile
 from pathlib import Path
 
 import torch
@@ -18,7 +21,9 @@ def read_checkpoint(path) -> dict:
     """Load a training checkpoint (a ``checkpoint.pt`` file, or the run folder holding one) on the CPU.
 
     Raises:
-        ValueError: if it is missing, unreadable (truncated, corrupt) or not a warpshape checkpoint.
+        ValueError: in one line, if it is missing, unreadable (truncated, corrupt), holds Python objects
+            other than tensors and plain values (refused unread: nothing in the file runs), or is not a
+            warpshape checkpoint.
     """
     path = Path(path)
     if path.is_dir():
@@ -27,11 +32,34 @@ def read_checkpoint(path) -> dict:
         raise ValueError(f"{path}: no such checkpoint")
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as exc:
+        # torch's own text advises weights_only=False, which would run whatever the file names.
+        found = re.search(r"GLOBAL ([\w.]+)", str(exc))
+        what = f" ({found.group(1)})" if found else ""
+        raise ValueError(f"{path}: not a readable checkpoint: it holds Python objects{what} besides tensors and plain "
+                         "values, which warpshape does not load (nothing in the file was run)") from None
     except Exception as exc:
-        raise ValueError(f"{path}: not a readable checkpoint ({type(exc).__name__}: {exc})") from exc
+        raise ValueError(f"{path}: not a readable checkpoint: {_unreadable(path, exc)}") from None
     if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
         raise ValueError(f"{path}: not a warpshape training checkpoint")
     return ckpt
+
+
+def _unreadable(path: Path, exc: Exception) -> str:
+    """Why ``torch.load`` could not read ``path``, in a few words on one line."""
+    if isinstance(exc, OSError):
+        return exc.strerror or type(exc).__name__
+    try:
+        with open(path, "rb") as fh:
+            head = fh.read(4)
+    except OSError as err:
+        return err.strerror or type(err).__name__
+    if head != b"PK\x03\x04":
+        return "not a checkpoint file at all (torch.save writes a zip archive; this is not one)"
+    if not zipfile.is_zipfile(path):
+        return ("truncated or damaged (its zip archive has no end: a copy cut short, or a write that was "
+                "killed or ran out of disk space)")
+    return f"a zip archive, but not one torch.save wrote ({' '.join(str(exc).split())[:160]})"
 
 
 # Dataset options that change how data is read, not which data it is.

@@ -378,7 +378,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "paper-sized data unless --data-preset says otherwise)")
     p.add_argument("--epochs", type=int_at_least(1), default=None, help="epochs per run (default: the preset's)")
     p.add_argument("--batch-size", type=int_at_least(1), default=None, help="batch size (default: the preset's)")
-    p.add_argument("--seed", type=int, default=0, help="one seed for every run (default 0)")
+    p.add_argument("--seed", type=int_at_least(0), default=0, help="one seed for every run (default 0)")
     p.add_argument("--out", default=None,
                    help=f"folder of the runs and tables, shared by the experiments (default {DEFAULT_OUT}/<dataset>)")
     p.add_argument("--device", default=None, help="cpu, cuda ... (default: cuda if available)")
@@ -396,7 +396,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
-    from .datasets import dataset_options, load
+    from .cache import cache_dir
+    from .datasets import check_dataset_arguments, dataset_options, load
     from .model import ModelConfig, default_code_sizes
     from .train.trainer import PRESET_MODELS, PRESETS, TrainingDiverged, default_device
 
@@ -419,6 +420,8 @@ def main(argv=None) -> int:
     try:
         device = parse_device(args.device) if args.device else default_device()
         check_writable(args.out, "--out", folder=True)
+        check_dataset_arguments(args)
+        cache_dir()  # made now: an unusable cache folder is refused before any data is made
     except ValueError as exc:
         parser.error(str(exc))
     info = {"name": str(args.dataset), "options": {k: v for k, v in options.items() if k != "cache"}}

@@ -98,9 +98,8 @@ def build_hierarchy(vertices, faces, factors=(4, 4, 4, 4), use_cache: bool = Tru
     if sizes[-1] < 4:
         raise ValueError(f"a mesh of {len(v)} vertices is too small for factors {factors} (levels {sizes})")
 
-    key = hash_key(_CACHE_VERSION, v, f, list(factors))
-    path = cache_dir("hierarchy") / f"{key}.npz"
     if use_cache:
+        path = cache_dir("hierarchy") / f"{hash_key(_CACHE_VERSION, v, f, list(factors))}.npz"
         cached = load_npz(path)
         if cached is not None:
             try:

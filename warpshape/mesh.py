@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import functools
 import hashlib
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -187,9 +188,23 @@ def save_mesh(path, vertices, faces) -> None:
 
 
 def list_mesh_files(root) -> list[Path]:
-    """All mesh files under ``root`` (recursively), in sorted path order."""
+    """All mesh files under ``root`` (recursively), in sorted path order.
+
+    Hidden files and folders (a name starting with ``.``, as the ``._name.ply`` files that macOS copies
+    leave beside each file, or ``.ipynb_checkpoints``) are skipped with one warning that counts them and
+    names the first: they are never the user's meshes, and read as meshes they would stop the load or,
+    worse, be trained on.
+    """
     root = Path(root)
-    return sorted(p for p in root.rglob("*") if p.suffix.lower() in MESH_SUFFIXES and p.is_file())
+    found = sorted(p for p in root.rglob("*") if p.suffix.lower() in MESH_SUFFIXES and p.is_file())
+    hidden = [p for p in found if any(part.startswith(".") for part in p.relative_to(root).parts)]
+    if hidden:
+        plural = "s" if len(hidden) > 1 else ""
+        warnings.warn(f"{root}: skipped {len(hidden)} hidden file{plural} (a name starting with '.'), not read as "
+                      f"meshes: {hidden[0]}" + (" ..." if len(hidden) > 1 else ""), stacklevel=2)
+        skip = set(hidden)
+        found = [p for p in found if p not in skip]
+    return found
 
 
 # --------------------------------------------------------------------------------------------------

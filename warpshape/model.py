@@ -119,6 +119,23 @@ def default_code_sizes(dataset) -> tuple[int, int]:
     return (4, 4) if getattr(dataset, "expressions", None) is not None else (16, 112)
 
 
+def training_bytes(config: ModelConfig, num_vertices: int) -> int:
+    """Bytes that training a model of ``config`` on a ``num_vertices`` template holds for its three code
+    layers (the encoders' Linear maps from the coarsest level to the codes and the decoder's back),
+    counted without building it: float32 weights, their gradients and AdamW's two moments.
+
+    These are the layers that grow with the code sizes and the vertex count; the convolutions (the
+    widths times the spiral lengths, per level) are left out.
+    """
+    c = config.fitted_to(int(num_vertices))
+    n = len(c.factors)
+    coarse = level_sizes(int(num_vertices), c.factors)[-1]
+    codes = c.shape_dim + c.pose_dim
+    encoders = coarse * (c.shape_channels[n - 1] * c.shape_dim + c.pose_channels[n - 1] * c.pose_dim) + codes
+    decoder = (codes + 1) * coarse * c.decoder_channels[-n]
+    return 4 * 4 * (encoders + decoder)
+
+
 def _act() -> nn.Module:
     return nn.LeakyReLU(NEGATIVE_SLOPE)
 
@@ -201,6 +218,10 @@ class ShapePoseAutoencoder(nn.Module):
         check_vertices(v, name="template_vertices")
         f = check_faces(faces, len(v))
         config = (config or ModelConfig()).fitted_to(len(v))
+        for name in ("shape_dim", "pose_dim"):
+            if getattr(config, name) > 3 * len(v):
+                raise ValueError(f"{name} {getattr(config, name)} is larger than the {3 * len(v)} coordinates of the "
+                                 f"{len(v)}-vertex meshes it encodes; a code cannot hold more than its input")
         self.config = config
         if hierarchy is None:
             hierarchy = build_hierarchy(v, f, config.factors)

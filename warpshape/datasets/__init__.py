@@ -21,14 +21,15 @@ import inspect
 from pathlib import Path
 
 from .base import SPLITS, MeshDataset, held_out_subjects, split_dataset
-from .cli import add_dataset_arguments, dataset_options
+from .cli import add_dataset_arguments, check_dataset_arguments, dataset_options
 from .sampling import TripletSampler, sample_triplets
 
 NAMES = ("smal", "humans", "hands", "faces")
 
 __all__ = [
-    "NAMES", "SPLITS", "MeshDataset", "TripletSampler", "add_dataset_arguments", "dataset_options",
-    "held_out_subjects", "load", "sample_triplets", "split_dataset",
+    "NAMES", "SPLITS", "MeshDataset", "TripletSampler", "add_dataset_arguments", "check_dataset_arguments",
+    "check_options", "dataset_options",
+    "held_out_subjects", "load", "options_of", "sample_triplets", "split_dataset",
 ]
 
 
@@ -55,6 +56,27 @@ def _loader(name_or_path):
     raise ValueError(f"{name_or_path!r}: not a dataset name ({', '.join(NAMES)}), a folder or an .npz file")
 
 
+def options_of(name_or_path) -> tuple[str, ...]:
+    """The options :func:`load` takes for ``name_or_path`` (a name, folder or ``.npz`` as for :func:`load`).
+
+    Raises:
+        ValueError: if ``name_or_path`` is not a dataset name, a folder or an ``.npz`` file.
+    """
+    params = inspect.signature(_loader(name_or_path)).parameters.values()
+    return tuple(p.name for p in params if p.kind is inspect.Parameter.KEYWORD_ONLY)
+
+
+def check_options(name_or_path, options) -> None:
+    """Raise ``ValueError`` naming the ``options`` (names) that ``name_or_path``'s source does not take,
+    and the ones it does; nothing is read or made."""
+    takes = options_of(name_or_path)
+    other = [k for k in options if k not in takes]
+    if other:
+        verb = "does" if len(other) == 1 else "do"
+        raise ValueError(f"{name_or_path}: option {', '.join(other)} {verb} not apply to this dataset "
+                         f"(it takes {', '.join(takes)})")
+
+
 def load(name_or_path, split: str = "train", **options) -> MeshDataset:
     """Load a dataset (see the module docstring).
 
@@ -68,9 +90,5 @@ def load(name_or_path, split: str = "train", **options) -> MeshDataset:
     """
     if split not in SPLITS:
         raise ValueError(f"split must be one of {SPLITS}, got {split!r}")
-    loader = _loader(name_or_path)
-    try:
-        inspect.signature(loader).bind(split, **options)
-    except TypeError as exc:
-        raise ValueError(f"{name_or_path}: {exc}") from None
-    return loader(split, **options)
+    check_options(name_or_path, options)
+    return _loader(name_or_path)(split, **options)

@@ -157,14 +157,14 @@ def cached_arrays(kind: str, key_items: tuple, build: Callable[[], dict], use_ca
     The entry is written atomically (a reader never sees half a file) and an unreadable one is deleted
     by :func:`warpshape.cache.load_npz` and rebuilt here.
     """
+    if not use_cache:
+        return build()
     path = cache_dir("datasets") / f"{kind}-{hash_key(kind, *key_items)}.npz"
-    if use_cache:
-        arrays = load_npz(path)
-        if arrays is not None:
-            return arrays
+    arrays = load_npz(path)
+    if arrays is not None:
+        return arrays
     arrays = build()
-    if use_cache:
-        save_npz(path, **arrays)
+    save_npz(path, **arrays)
     return arrays
 
 

@@ -40,7 +40,7 @@ def add_dataset_arguments(parser: argparse.ArgumentParser) -> argparse._Argument
     g.add_argument("--num-poses", type=int_at_least(1), default=None, help="poses (or expression frames) per subject")
     g.add_argument("--vertices", type=int_at_least(4, " (the fewest a closed surface has)"), default=None,
                    help="template vertex count (warpshape's quadruped)")
-    g.add_argument("--dataset-seed", type=int, default=None, help="seed of the shapes, poses and split (default 0)")
+    g.add_argument("--dataset-seed", type=int_at_least(0), default=None, help="seed of the shapes, poses and split (default 0)")
     g.add_argument("--pose-std", type=positive_float, default=None,
                    help="smal: std of the random joint angles, radians (default 0.2, 3D-CODED's recipe)")
     g.add_argument("--test-fraction", type=float, default=None, help="share of subjects held out (default 0.1)")
@@ -51,6 +51,25 @@ def add_dataset_arguments(parser: argparse.ArgumentParser) -> argparse._Argument
     g.add_argument("--topology", default=None, help="anny datasets: mesh topology (see warpshape.datasets.anny_sets)")
     g.add_argument("--no-cache", action="store_true", default=None, help="neither read nor write the dataset cache")
     return g
+
+
+def _flag(dest: str) -> str:
+    return "--" + dest.replace("_", "-")
+
+
+def check_dataset_arguments(args: argparse.Namespace) -> None:
+    """Raise ``ValueError`` (one line, naming the command-line options) if an option given does not
+    apply to ``args.dataset``, or the dataset is not a name, folder or ``.npz``; nothing is read or made."""
+    from . import options_of
+
+    takes = options_of(args.dataset)
+    given = dataset_options(args)
+    other = [_flag(dest) for dest, option in _OPTIONS.items() if option in given and option not in takes]
+    if other:
+        verb = "does" if len(other) == 1 else "do"
+        its = [_flag(dest) for dest, option in _OPTIONS.items() if option in takes]
+        raise ValueError(f"{' '.join(other)} {verb} not apply to --dataset {args.dataset} (it takes "
+                         f"{', '.join(its) or 'none of the dataset options'})")
 
 
 def dataset_options(args: argparse.Namespace) -> dict:

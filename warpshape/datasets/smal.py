@@ -112,8 +112,22 @@ def load_smal(
     return split_dataset(ds, split, test_fraction, seed)
 
 
+def _check_size(num_shapes: int, num_poses: int, num_vertices: int) -> None:
+    """Refuse, before anything is made, data that would not fit in memory (float32 meshes, made and kept)."""
+    from ..resources import format_bytes, memory_bytes
+
+    need = 2 * num_shapes * num_poses * num_vertices * 3 * 4
+    have = memory_bytes()
+    if have is not None and need > have:
+        raise ValueError(f"smal: {num_shapes} shapes x {num_poses} poses of {num_vertices} vertices would need "
+                         f"{format_bytes(need)} to make, more than this machine's memory ({format_bytes(have)}); "
+                         "ask for fewer shapes, poses or vertices")
+
+
 def _quadruped(num_shapes, num_poses, vertices, seed, pose_std, cache, quiet) -> MeshDataset:
     from .quadruped import FAMILIES
+
+    _check_size(num_shapes, num_poses, vertices)
 
     def build():
         with tqdm(total=1, desc="smal-quadruped: template", disable=quiet) as bar:
@@ -164,6 +178,7 @@ def _real_smal(num_shapes, num_poses, seed, pose_std, model_path, data_path, cac
                 "WARPSHAPE_SMAL_MODEL to use warpshape's own quadruped instead."
             )
     model = SMALModel(model_path)
+    _check_size(num_shapes, num_poses, len(model.v_template))
     stamp = [(str(f.resolve()), f.stat().st_mtime_ns, f.stat().st_size) for f in files]
 
     def build():
