@@ -534,3 +534,79 @@ def _losses(out):
     return [{k: r[k] for k in ("epoch", "loss", "loss_cross", "loss_self")}
             for r in map(json.loads, (out / "metrics.jsonl").read_text().splitlines())]
 
+
+# --------------------------------------------------------------------------------------------------
+# preemption: a stop at a step boundary, and kill -9 at any moment
+# --------------------------------------------------------------------------------------------------
+def _signal_at(monkeypatch, signals: dict):
+    """``Trainer.step`` sends this process ``signals[n]`` during the run's ``n``-th step (from 1)."""
+    import signal
+
+    step, count = Trainer.step, [0]
+
+    def stepping(self, *args):
+        out = step(self, *args)
+        count[0] += 1
+        for _ in range(signals.get(count[0], (None, 0))[1]):
+            os.kill(os.getpid(), signals[count[0]][0])
+        return out
+
+    monkeypatch.setattr(Trainer, "step", stepping)
+    return signal
+
+
+def test_sigterm_and_ctrl_c_stop_at_the_next_step_and_resume_exactly(npz, tmp_path, capsys, monkeypatch):
+    import signal
+
+    more = ("--epochs", "2", "--batch-size", "2")  # 5 steps an epoch (9 meshes)
+    reference = tmp_path / "reference"
+    assert train_cli.main(train_args(npz, reference, *more)) == 0
+    out = tmp_path / "run"
+    ckpt = out / "checkpoint.pt"
+    capsys.readouterr()
+    with monkeypatch.context() as m:
+        _signal_at(m, {3: (signal.SIGINT, 1)})
+        assert train_cli.main(train_args(npz, out, *more)) == 130
+    assert capsys.readouterr().err.strip() == (
+        f"warpshape-train: stopped by SIGINT at epoch 1, step 3 of 5; the checkpoint at epoch 1, step 3 of 5 is kept "
+        f"({ckpt}); --resume continues from there")
+    with monkeypatch.context() as m:
+        _signal_at(m, {4: (signal.SIGTERM, 1)})  # the 4th step of this run, the 7th of the training
+        assert train_cli.main(train_args(npz, out, *more, "--resume")) == 143
+    captured = capsys.readouterr()
+    assert "resuming at epoch 1, step 3 of 5" in captured.out
+    assert "stopped by SIGTERM at epoch 2, step 2 of 5" in captured.err
+    assert read_checkpoint(ckpt)["position"]["step"] == 2
+    assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL  # the handlers last as long as training
+    with monkeypatch.context() as m:
+        _signal_at(m, {1: (signal.SIGINT, 2)})  # a second Ctrl-C stops at once, writing nothing more
+        assert train_cli.main(train_args(npz, out, *more, "--resume")) == 130
+    assert capsys.readouterr().err.strip().endswith("interrupted; the checkpoint at epoch 2, step 2 of 5 is kept "
+                                                    f"({ckpt})")
+    assert train_cli.main(train_args(npz, out, *more, "--resume")) == 0
+    assert _losses(out) == _losses(reference)
+
+
+def test_kill_9_at_any_moment_loses_nothing_but_the_steps_since_the_checkpoint(npz, tmp_path):
+    """A real ``kill -9`` of a training process as soon as its first checkpoint is on disk; the resumed
+    run ends with the uninterrupted one's losses, bit for bit."""
+    import signal
+    import time
+
+    more = ("--epochs", "12", "--batch-size", "2", "--checkpoint-every", "1")
+    reference = tmp_path / "reference"
+    assert train_cli.main(train_args(npz, reference, *more)) == 0
+    out = tmp_path / "run"
+    proc = subprocess.Popen([sys.executable, "-m", "warpshape.train", *train_args(npz, out, *more)],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 300
+        while not (out / "checkpoint.pt").exists() and proc.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.005)
+        proc.send_signal(signal.SIGKILL)
+    finally:
+        proc.kill()
+        err = proc.communicate()[1]
+    assert proc.returncode == -signal.SIGKILL, err  # killed, not finished: 48 steps take seconds
+    assert train_cli.main(train_args(npz, out, *more, "--resume")) == 0
+    assert _losses(out) == _losses(reference)

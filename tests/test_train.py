@@ -14,7 +14,7 @@ import torch
 from warpshape.datasets import load
 from warpshape.model import ModelConfig, ShapePoseAutoencoder, load_model
 from warpshape.train.losses import ConsistencyLoss, augment, mesh_size
-from warpshape.train.trainer import TrainConfig, Trainer, TrainingDiverged, read_checkpoint
+from warpshape.train.trainer import TrainConfig, Trainer, TrainingDiverged, TrainingStopped, read_checkpoint
 
 TINY = dict(num_shapes=6, num_poses=4, vertices=500, test_fraction=0.34)
 SMALL_MODEL = ModelConfig(shape_dim=4, pose_dim=8, shape_channels=(4, 8, 8), pose_channels=(8, 8, 16),
@@ -86,6 +86,60 @@ def test_resume_reproduces_losses(data, tmp_path):
     other = make_trainer(data, tmp_path / "part", epochs=4, lr=5e-4)
     with pytest.raises(ValueError, match="lr"):
         other.resume()
+
+
+def test_a_stop_within_an_epoch_and_step_checkpoints_resume_exactly(data, tmp_path):
+    """A stop asked for between two steps writes the exact state there (the epoch's position, every
+    generator, the loss sums), and so does every ``checkpoint_every``-th step; resumed from either,
+    the run repeats the uninterrupted one's losses bit for bit."""
+    import shutil
+    import signal
+
+    keys = ("loss", "loss_cross", "loss_self", "val_pose_transfer_mm")
+    full = make_trainer(data, tmp_path / "full", epochs=2).fit(log=lambda s: None)
+    part = make_trainer(data, tmp_path / "part", epochs=2)
+    assert part.steps_per_epoch == 4
+    part.checkpoint_every = 3
+    saved, run_step = [], part.step
+
+    def save(position=None):
+        path = Trainer.save(part, position)
+        saved.append(None if position is None else (part.epoch, position["step"]))
+        if len(saved) == 1:
+            shutil.copy(path, tmp_path / "step3.pt")
+        return path
+
+    def step(*args):
+        out = run_step(*args)
+        if part.scheduler.last_epoch == 7:  # within the 7th step: a signal handler sets this
+            part.stop_requested = signal.SIGTERM
+        return out
+
+    part.save, part.step = save, step
+    with pytest.raises(TrainingStopped, match=r"stopped by SIGTERM at epoch 2, step 3 of 4; the checkpoint at "
+                                              r"epoch 2, step 3 of 4 is kept") as stop:
+        part.fit(log=lambda s: None)
+    assert stop.value.signum == signal.SIGTERM
+    # steps 3 and 6 of the run, the end of epoch 1 (step 4), and the stop after step 7
+    assert saved == [(0, 3), None, (1, 2), (1, 3)]
+    position = read_checkpoint(tmp_path / "part" / "checkpoint.pt")["position"]
+    assert position["step"] == 3 and len(position["generators"]) == 1
+    for source in (tmp_path / "part" / "checkpoint.pt", tmp_path / "step3.pt"):
+        resumed = make_trainer(data, tmp_path / "part", epochs=2)
+        resumed.resume(source)
+        assert resumed.saved_step == 3
+        history = resumed.fit(log=lambda s: None)
+        assert [r["epoch"] for r in history] == [1, 2]
+        for a, b in zip(full, history):
+            for key in keys:
+                assert a[key] == b[key], (source.name, key, a[key], b[key])
+    # A position needs the generators of as many processes as wrote it.
+    ckpt = torch.load(tmp_path / "step3.pt", weights_only=True)
+    for key in ("generators", "sums"):
+        ckpt["position"][key].append(ckpt["position"][key][0])
+    torch.save(ckpt, tmp_path / "two.pt")
+    with pytest.raises(ValueError, match=r"written within an epoch by 2 process\(es\).*resume it with 2"):
+        make_trainer(data, tmp_path / "part", epochs=2).resume(tmp_path / "two.pt")
 
 
 def test_checkpoint_survives_a_kill_mid_write(data, tmp_path, monkeypatch):
@@ -303,15 +357,72 @@ def test_cli_trains_and_resumes(tmp_path):
         assert img.shape[0] > 100 and img[..., :3].std() > 0.05, name
 
 
-def test_torchrun_two_cpu_processes(tmp_path):
-    args = ["--dataset", "smal", "--num-shapes", "6", "--num-poses", "4", "--vertices", "500",
-            "--test-fraction", "0.34", "--batch-size", "8", "--quiet", "--out", str(tmp_path),
-            "--epochs", "1", "--device", "cpu"]
-    r = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", "2",
-                        "-m", "warpshape.train", *args], capture_output=True, text=True, timeout=600)
+def _torchrun(*args):
+    return [sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", "2", "-m", "warpshape.train", *args]
+
+
+def _worker_of_rank(parent: int, rank: int) -> int | None:
+    """The PID of the torchrun worker (a child of ``parent``) whose environment says ``RANK=rank``."""
+    for entry in os.listdir("/proc"):
+        try:
+            with open(f"/proc/{entry}/stat") as fh:
+                ppid = int(fh.read().rsplit(")", 1)[1].split()[1])
+            with open(f"/proc/{entry}/environ", "rb") as fh:
+                env = fh.read().split(b"\0")
+        except (OSError, ValueError, IndexError):
+            continue
+        if ppid == parent and f"RANK={rank}".encode() in env:
+            return int(entry)
+    return None
+
+
+def _epoch_losses(out):
+    return [{k: r[k] for k in ("epoch", "loss", "loss_cross", "loss_self", "val_pose_transfer_mm")}
+            for r in map(json.loads, (out / "metrics.jsonl").read_text().splitlines())]
+
+
+@pytest.mark.skipif(not os.path.isdir("/proc"), reason="finds the ranks' processes through /proc")
+def test_torchrun_two_cpu_processes_stop_together_and_resume_exactly(tmp_path):
+    """Two ranks under the real torchrun: SIGTERM to one rank alone stops both at the same step
+    boundary with one checkpoint (rank 0's), and ``--resume`` repeats the uninterrupted run's losses."""
+    import signal
+    import time
+
+    def args(out, *more):
+        return ["--dataset", "smal", "--num-shapes", "6", "--num-poses", "4", "--vertices", "500",
+                "--test-fraction", "0.34", "--batch-size", "2", "--quiet", "--out", str(out), "--epochs", "3",
+                "--device", "cpu", "--checkpoint-every", "3", *more]
+
+    reference = tmp_path / "reference"
+    r = subprocess.run(_torchrun(*args(reference)), capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr[-3000:]
-    assert "x 2 processes" in r.stdout
-    assert read_checkpoint(tmp_path / "checkpoint.pt")["epoch"] == 1
+    assert "batch 2 x 2 processes" in r.stdout
+    assert read_checkpoint(reference / "checkpoint.pt")["epoch"] == 3
+
+    out = tmp_path / "run"
+    proc = subprocess.Popen(_torchrun(*args(out)), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 300
+        while not (out / "checkpoint.pt").exists() and proc.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.005)
+        rank1 = _worker_of_rank(proc.pid, 1)
+        assert rank1 is not None, "no rank 1 worker found"
+        os.kill(rank1, signal.SIGTERM)
+        stdout, stderr = proc.communicate(timeout=300)
+    finally:
+        proc.kill()
+    stops = [line for line in stderr.splitlines() if "warpshape-train: stopped by SIGTERM" in line]
+    assert proc.returncode != 0 and len(stops) == 1, stderr[-3000:]  # both ranks stopped; rank 0 said so
+    assert "exitcode  : 143" in stderr, stderr[-3000:]
+    ckpt = read_checkpoint(out / "checkpoint.pt")
+    assert ckpt["epoch"] < 3
+    if ckpt["position"] is not None:  # within an epoch: both ranks' streams, in rank 0's one file
+        assert len(ckpt["position"]["generators"]) == len(ckpt["position"]["sums"]) == 2
+    assert {p.name for p in out.iterdir()} <= {"checkpoint.pt", "metrics.jsonl", "tensorboard"}
+    r = subprocess.run(_torchrun(*args(out, "--resume")), capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert "resuming " in r.stdout
+    assert _epoch_losses(out) == _epoch_losses(reference)
 
 
 def test_resume_treats_settings_newer_than_the_checkpoint_as_their_defaults(tmp_path):

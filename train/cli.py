@@ -2,22 +2,30 @@
 ``torchrun --nproc-per-node N -m warpshape.train ...`` for DistributedDataParallel).
 
 Every refusal (a bad argument, a device this machine lacks, an output folder that cannot be written or
-already holds a run, another process training into it) is one line on stderr and exit code 2, decided
-before any data is made or any training starts. A folder that holds a run is continued with
-``--resume`` or replaced with ``--overwrite``; see :mod:`warpshape.train.rundir`.
+already holds a run, another process training into it, an unusable cache folder, a dataset option the
+data does not take, a global batch that the processes cannot share equally) is one line on stderr and
+exit code 2, decided before any data is made or any training starts. A folder that holds a run is
+continued with ``--resume`` or replaced with ``--overwrite``; see :mod:`warpshape.train.rundir`.
+
+SIGTERM or SIGINT (Ctrl-C) while training stops the run at the next step boundary, after writing the
+checkpoint of its exact state, with exit code 143 or 130 (a second Ctrl-C stops at once, keeping the
+last checkpoint); ``--resume`` then goes on from that step as if the run had not stopped.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
+import signal
 import sys
 from pathlib import Path
 
 from warpshape._cli import ArgumentParser, check_writable, int_at_least, os_error_message, parse_device, positive_float
 
 from .rundir import RunLock, RunLocked, clear_run, holds_run
-from .trainer import PRESET_MODELS, PRESETS, VARIANTS, TrainConfig, Trainer, TrainingDiverged, build_model, default_device
+from .trainer import (PRESET_MODELS, PRESETS, VARIANTS, TrainConfig, Trainer, TrainingDiverged, TrainingStopped,
+                      build_model, default_device)
 
 DEFAULT_OUT = "runs"
 
@@ -63,6 +71,9 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--pose-dim", type=int_at_least(1), default=None,
                    help="pose code size (default 112; 4 for data with expression classes, e.g. faces)")
     t.add_argument("--val-pairs", type=int_at_least(0), default=64, help="held-out pose-transfer pairs per epoch")
+    t.add_argument("--checkpoint-every", type=int_at_least(1), default=None, metavar="STEPS",
+                   help="also write the checkpoint every STEPS training steps, within epochs (default: at the "
+                        "end of each epoch only; SIGTERM and Ctrl-C write one at the next step either way)")
     t.add_argument("--quiet", action="store_true", help="no progress bar")
     return p
 
@@ -176,6 +187,7 @@ def _run(args, parser) -> int:
             try:
                 trainer = Trainer(model, train_set, val_set, config, out, device=device, dataset_info=info,
                                   quiet=args.quiet)
+                trainer.checkpoint_every = args.checkpoint_every
                 if args.resume:
                     # Without --epochs a run ends as it was started: a preset that trains longer now
                     # would extend it with a restarted cosine, which no fresh run of the preset has.
@@ -246,12 +258,17 @@ def _fit(trainer: Trainer, parser, rank: int, world: int) -> int:
         f"{len(trainer.val_set)} held out; levels {[lv.num_vertices for lv in trainer.model.hierarchy]}; "
         f"device {trainer.device}; variant {config.variant}; {config.epochs} epochs, batch {config.batch_size}"
         + (f" x {world} processes" if world > 1 else "")
-        + (f"; resuming after epoch {trainer.epoch}" if trainer.epoch else ""))
+        + _resuming(trainer))
     try:
-        trainer.fit(log=say)
+        with _stop_at_a_step_boundary(trainer):
+            trainer.fit(log=say)
     except TrainingDiverged as exc:
         print(f"{parser.prog}: {exc}", file=sys.stderr)
         return 1
+    except TrainingStopped as exc:
+        if rank == 0:
+            print(f"{parser.prog}: {exc}; --resume continues from there", file=sys.stderr)
+        return 128 + exc.signum if exc.signum else 1
     except KeyboardInterrupt:
         print(f"{parser.prog}: interrupted; {trainer.kept()}", file=sys.stderr)
         return 130
@@ -260,3 +277,27 @@ def _fit(trainer: Trainer, parser, rank: int, world: int) -> int:
         return 1
     say(f"warpshape-train: done; checkpoint {out / 'checkpoint.pt'}, metrics {out / 'metrics.jsonl'}")
     return 0
+
+
+def _resuming(trainer: Trainer) -> str:
+    if trainer.saved_step is not None:
+        return f"; resuming at epoch {trainer.epoch + 1}, step {trainer.saved_step} of {trainer.steps_per_epoch}"
+    return f"; resuming after epoch {trainer.epoch}" if trainer.epoch else ""
+
+
+@contextlib.contextmanager
+def _stop_at_a_step_boundary(trainer: Trainer):
+    """While training: SIGTERM and SIGINT ask ``trainer`` to stop at its next step boundary (after its
+    checkpoint); a second SIGINT raises ``KeyboardInterrupt`` at once."""
+
+    def ask(signum, frame):
+        if signum == signal.SIGINT and trainer.stop_requested:
+            raise KeyboardInterrupt
+        trainer.stop_requested = signum
+
+    previous = {s: signal.signal(s, ask) for s in (signal.SIGTERM, signal.SIGINT)}
+    try:
+        yield
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler)

@@ -4,13 +4,20 @@
 augmentation noise and ARAP anchors all come from generators seeded by ``(seed, epoch, rank)``, so a run
 resumed from an epoch's checkpoint repeats the uninterrupted run exactly on CPU. Under ``torchrun`` the
 loss module runs in DistributedDataParallel and every rank trains on its share of each global batch.
+
+A run can also stop between two steps of an epoch (:attr:`Trainer.checkpoint_every`, or a stop asked
+for by a signal handler through :attr:`Trainer.stop_requested`): the checkpoint then also holds the
+epoch's position (steps done, every rank's generator state, the loss sums so far), and a resumed run
+repeats the uninterrupted one exactly on CPU from there too.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import json
 import os
+import signal
 import time
 import warnings
 from dataclasses import dataclass
@@ -66,6 +73,15 @@ PRESET_MODELS = {"quick": _CPU_MODEL, "long": _CPU_MODEL, "paper": {}}
 class TrainingDiverged(RuntimeError):
     """The loss became NaN or inf; the run stops, and the checkpoint of its last finished epoch (if it
     wrote one) stays as it was."""
+
+
+class TrainingStopped(RuntimeError):
+    """A stop was asked for (:attr:`Trainer.stop_requested`); the run stopped at a step boundary after
+    writing the checkpoint of its exact state. ``signum`` is the signal that asked, if one did."""
+
+    def __init__(self, message: str, signum: int | None = None):
+        super().__init__(message)
+        self.signum = signum
 
 
 @dataclass
@@ -141,7 +157,20 @@ class Trainer:
         device: torch device (default: CUDA if torch sees one, else CPU; per rank under torchrun).
         dataset_info: ``{"name": ..., "options": ...}`` saved with checkpoints, checked on resume.
         quiet: no progress bar.
+
+    Attributes (besides the arguments):
+        checkpoint_every: also write the checkpoint after every this many steps of the run (counted
+            over all epochs), between the end-of-epoch ones (``None``: at epoch ends only).
+        stop_requested: set it (to the number of the signal that asks, or ``True``) from a signal handler
+            or another thread: the run writes the checkpoint of its exact state at the next step boundary and
+            raises :class:`TrainingStopped`. Under ``torchrun`` the ranks agree at every step boundary,
+            so all stop at the same step when any one is asked to.
     """
+
+    checkpoint_every: int | None = None
+    stop_requested: int | None = None
+    _position: dict | None = None  # where a resumed run stands within its epoch (None: at its start)
+    saved_step: int | None = None  # step within the epoch of the checkpoint on disk (None: an epoch end)
 
     def __init__(self, model, train_set, val_set, config: TrainConfig, out_dir, device=None,
                  dataset_info: dict | None = None, quiet: bool = False):
@@ -300,10 +329,17 @@ class Trainer:
         sums = dict.fromkeys(("loss", "loss_cross", "loss_self"), 0.0)
         steps = 0
         start = time.perf_counter()
-        bar = tqdm(total=self.steps_per_epoch, desc=f"epoch {epoch}/{self.config.epochs}",
+        position, self._position = self._position, None
+        if position is not None:  # resumed within this epoch: go on from its step with its state
+            generator.set_state(position["generators"][self.rank])
+            steps = int(position["step"])
+            sums.update(position["sums"][self.rank])
+            timings.update(position["timings"])
+            start -= float(position["seconds"])
+        bar = tqdm(total=self.steps_per_epoch, initial=steps, desc=f"epoch {epoch}/{self.config.epochs}",
                    disable=True if (self.quiet or self.rank) else None)
         with bar:
-            for idx in self._batches(epoch):
+            for idx in itertools.islice(self._batches(epoch), steps, None):
                 t = time.perf_counter()
                 losses = self.step(idx, generator, timings)
                 for k in sums:
@@ -312,6 +348,8 @@ class Trainer:
                 bar.set_postfix_str(f"loss {sums['loss'] / steps:.4f} {time.perf_counter() - t:.2f}s/step",
                                     refresh=False)
                 bar.update()
+                if steps < self.steps_per_epoch:  # the epoch's end has its own checkpoint (fit)
+                    self._step_boundary(epoch, steps, generator, sums, timings, start)
         seconds = time.perf_counter() - start
         means = torch.tensor([sums[k] / max(steps, 1) for k in sums], dtype=torch.float64)
         if self.world > 1:
@@ -360,6 +398,8 @@ class Trainer:
                 log(_summary(record))
             if self.world > 1:
                 dist.barrier()
+            if self.epoch < last:  # (a finished run is not stopped: only its pictures are left to draw)
+                self._stop_if_asked()
         if self.rank == 0 and self.epoch >= self.config.epochs:
             self.draw()
         return self.history
@@ -384,11 +424,55 @@ class Trainer:
             title=f"pose transfer on held-out subjects after {self.epoch} epochs"))
         return written
 
+    def _stop_asked(self) -> int | None:
+        """``stop_requested`` as every rank agrees on it (any rank's, under ``torchrun``)."""
+        asked = self.stop_requested
+        asked = 0 if not asked else _NO_SIGNAL if asked is True else int(asked)
+        if self.world > 1:
+            flag = torch.tensor([asked], device=self.device if dist.get_backend() == "nccl" else "cpu")
+            dist.all_reduce(flag, op=dist.ReduceOp.MAX)
+            asked = int(flag.item())
+        return asked or None
+
+    def _stop_if_asked(self) -> None:
+        """At an epoch boundary (its checkpoint, if any, written): stop if a stop was asked for."""
+        asked = self._stop_asked()
+        if asked is not None:
+            raise TrainingStopped(f"stopped {_by(asked)}after epoch {self.epoch}; {self.kept()}", _signum(asked))
+
+    def _step_boundary(self, epoch: int, steps: int, generator, sums: dict, timings: dict, start: float) -> None:
+        """Between two steps of ``epoch`` (``steps`` of it done): the checkpoint of the exact state every
+        ``checkpoint_every`` steps of the run, or now and a stop if one was asked for."""
+        asked = self._stop_asked()
+        every = self.checkpoint_every
+        due = every is not None and ((epoch - 1) * self.steps_per_epoch + steps) % every == 0
+        if asked is None and not due:
+            return
+        # Every rank's generator and loss sums (its own share of each batch), so each takes up its own.
+        states, losses = [generator.get_state()], [dict(sums)]
+        if self.world > 1:
+            states = [t.cpu() for t in _gathered(states[0], self.device)]
+            local = torch.tensor([sums[k] for k in sums], dtype=torch.float64)
+            losses = [dict(zip(sums, t.cpu().tolist())) for t in _gathered(local, self.device)]
+        if self.rank == 0:
+            self.save(position={"step": steps, "generators": states, "sums": losses, "timings": dict(timings),
+                                "seconds": time.perf_counter() - start})
+        else:
+            self.saved_epoch, self.saved_step = self.epoch, steps
+        if self.world > 1:
+            dist.barrier()  # the checkpoint is on disk before any rank reports it
+        if asked is not None:
+            raise TrainingStopped(f"stopped {_by(asked)}at epoch {epoch}, step {steps} of {self.steps_per_epoch}; "
+                                  f"{self.kept()}", _signum(asked))
+
     # ------------------------------------------------------------------------------------------
-    def checkpoint(self) -> dict:
+    def checkpoint(self, position: dict | None = None) -> dict:
+        """Everything a resumed run needs; ``position`` (from a step boundary) says where it stands
+        within the epoch after ``epoch``, ``None`` at an epoch's end."""
         return {
             "format": CHECKPOINT_FORMAT,
             "epoch": self.epoch,
+            "position": position,
             "model": self.model.state_dict(),
             "model_export": _tensors(self.model.export()),
             "optimizer": self.optimizer.state_dict(),
@@ -399,18 +483,23 @@ class Trainer:
             "rng": {"torch": torch.get_rng_state()},
         }
 
-    def save(self) -> Path:
-        """Write ``checkpoint.pt`` atomically (temporary file, fsync, rename)."""
+    def save(self, position: dict | None = None) -> Path:
+        """Write ``checkpoint.pt`` atomically (temporary file, fsync, rename); ``position`` as in
+        :meth:`checkpoint`."""
         path = self.out_dir / "checkpoint.pt"
         with atomic_write(path) as fh:
-            torch.save(self.checkpoint(), fh)
+            torch.save(self.checkpoint(position), fh)
         self.saved_epoch = self.epoch
+        self.saved_step = None if position is None else int(position["step"])
         return path
 
     def kept(self) -> str:
         """What a run stopped now leaves behind, in words (for its last message)."""
         if self.saved_epoch is None:
             return "no checkpoint was written"
+        if self.saved_step is not None:
+            return (f"the checkpoint at epoch {self.saved_epoch + 1}, step {self.saved_step} of {self.steps_per_epoch} "
+                    f"is kept ({self.out_dir / 'checkpoint.pt'})")
         return f"the checkpoint of epoch {self.saved_epoch} is kept ({self.out_dir / 'checkpoint.pt'})"
 
     def resume(self, path=None, epochs: str = "given", new_run: str = "another --out or --overwrite") -> None:
@@ -448,10 +537,15 @@ class Trainer:
             torch.set_rng_state(ckpt["rng"]["torch"])
         except (KeyError, RuntimeError, TypeError, ValueError) as exc:
             raise ValueError(f"{path}: unusable optimiser or RNG state ({type(exc).__name__}: {exc})") from None
+        position = ckpt.get("position")
+        if position is not None:
+            _check_position(path, position, self.world, self.steps_per_epoch, self.device)
         if epochs == "saved":
             self.config.epochs = int(ckpt["train_config"]["epochs"])
         self.epoch = int(ckpt["epoch"])
         self.saved_epoch = self.epoch
+        self._position = position
+        self.saved_step = None if position is None else int(position["step"])
         self.history = list(ckpt["history"])
         if self.rank == 0:
             # metrics.jsonl holds exactly the checkpoint's epochs (a kill may have left a later line).
@@ -485,6 +579,55 @@ def check_resumable(path, saved_config: dict, config: TrainConfig, epochs: str =
         raise ValueError(f"{path}: settings differ from the checkpoint's ({', '.join(diff)}); "
                          "resume with the same settings (a run of an older warpshape whose preset had "
                          f"other settings cannot be resumed with that preset: train a new one, with {new_run})")
+
+
+def _check_position(path, position: dict, world: int, steps_per_epoch: int, device) -> None:
+    """Refuse a position within an epoch that this run cannot take up (``ValueError``)."""
+    try:
+        step, states, sums = int(position["step"]), list(position["generators"]), list(position["sums"])
+        for key in ("timings", "seconds"):
+            position[key]
+    except (KeyError, TypeError, ValueError):
+        raise ValueError(f"{path}: its position within the epoch is unreadable") from None
+    if len(sums) != len(states):
+        raise ValueError(f"{path}: its position within the epoch is unreadable (the ranks' records disagree)")
+    if len(states) != world:
+        raise ValueError(f"{path}: was written within an epoch by {len(states)} process(es), whose random streams "
+                         f"it holds; resume it with {len(states)} (this run has {world})")
+    if not 0 < step < steps_per_epoch:
+        raise ValueError(f"{path}: was written at step {step} of an epoch, which has {steps_per_epoch} steps here")
+    probe = torch.Generator(device=device)
+    try:
+        for state in states:
+            probe.set_state(state)
+    except (RuntimeError, TypeError) as exc:
+        raise ValueError(f"{path}: its random streams do not fit a {device} generator (it was written on another "
+                         f"kind of device; {type(exc).__name__})") from None
+
+
+def _gathered(tensor: torch.Tensor, device) -> list[torch.Tensor]:
+    """``tensor`` of every rank, in rank order (on ``device`` under NCCL, which needs it there, else on
+    the CPU)."""
+    tensor = tensor.to(device if dist.get_backend() == "nccl" else "cpu")
+    out = [torch.empty_like(tensor) for _ in range(dist.get_world_size())]
+    dist.all_gather(out, tensor)
+    return out
+
+
+_NO_SIGNAL = 1 << 16  # a stop asked for without a signal, in the number the ranks agree on
+
+
+def _by(asked: int) -> str:
+    """``"by SIGTERM "`` for a stop asked for by a signal, else ``""``."""
+    signum = _signum(asked)
+    return f"by {signal.Signals(signum).name} " if signum is not None else ""
+
+
+def _signum(asked: int) -> int | None:
+    try:
+        return int(signal.Signals(asked))
+    except ValueError:
+        return None
 
 
 def build_model(train_set, model_config=None, seed: int = 0):
@@ -589,5 +732,5 @@ def _tensorboard(out_dir: Path):
     return SummaryWriter(str(out_dir / "tensorboard"))
 
 
-__all__ = ["PRESETS", "PRESET_MODELS", "VARIANTS", "TrainConfig", "Trainer", "TrainingDiverged", "build_model",
-           "check_resumable", "read_checkpoint"]
+__all__ = ["PRESETS", "PRESET_MODELS", "VARIANTS", "TrainConfig", "Trainer", "TrainingDiverged", "TrainingStopped",
+           "build_model", "check_resumable", "read_checkpoint"]
