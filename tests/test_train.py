@@ -262,13 +262,12 @@ def test_trainer_draws_the_pose_encoder_sizes_from_its_training_set(data, tmp_pa
 def _ddp_worker(rank, world, port, x1, x2, a1, a2, state, out):
     import torch.distributed as dist
 
+    from warpshape.train import distributed
+
     os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port))
-    # One thread a rank, as torchrun gives each of several ranks (OMP_NUM_THREADS=1). With two threads
-    # a rank (Warp launches split over a thread pool in each), one rank died of SIGABRT ("terminate
-    # called without an active exception") in about half of the runs here from 4a2e264 on, and in
-    # none of 26 at one thread; the cause is not found (benchmarks/RESULTS.md, issue 10 sixth session).
-    torch.set_num_threads(1)
-    dist.init_process_group("gloo", rank=rank, world_size=world)
+    # Two threads a rank, so each rank also splits its Warp launches over the launch helper's pool.
+    torch.set_num_threads(2)
+    distributed.start("gloo", rank=rank, world_size=world)
     train = load("smal", split="train", quiet=True, **TINY)
     model = ShapePoseAutoencoder(train.vertices.mean(0), train.faces, SMALL_MODEL)
     model.load_state_dict(state)
@@ -278,14 +277,18 @@ def _ddp_worker(rank, world, port, x1, x2, a1, a2, state, out):
     (0.5 * lc + 0.5 * ls).backward()
     if rank == 0:
         torch.save({k: p.grad for k, p in model.named_parameters()}, out)
-    # Rank 0 hosts the TCP store and writes the file above: without this, rank 1 could reach teardown
-    # while rank 0 is still busy, or rank 0 exit under rank 1's feet (a SIGABRT seen twice, never
-    # reproduced since; this is the usual guard, not a proven fix).
-    dist.barrier()
-    dist.destroy_process_group()
+    del ddp, lc, ls
+    dist.barrier()  # rank 0 has written the gradients before either rank tears the group down
+    distributed.end()
+    # Nothing of the group may outlive it into the interpreter's teardown (train/distributed.py).
+    left = distributed.threads_left()
+    assert not left, f"rank {rank}: {left} still running after the process group ended"
 
 
 def test_ddp_two_processes_average_to_the_joint_batch(data, tmp_path):
+    """Two ranks of two threads each, eight times over (a fault that struck one run in two would pass
+    eight in a row once in 256): each time the gradients equal the joint batch's, and the process group
+    leaves no thread running behind it."""
     import socket
 
     import torch.multiprocessing as mp
@@ -298,15 +301,16 @@ def test_ddp_two_processes_average_to_the_joint_batch(data, tmp_path):
     a1, a2 = augment(x1), augment(x2)
     lc, ls = ConsistencyLoss(model)(x1, x2, a1, a2)
     (0.5 * lc + 0.5 * ls).backward()
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
-    out = tmp_path / "grads.pt"
     state = {k: v.clone() for k, v in model.state_dict().items()}
-    mp.spawn(_ddp_worker, args=(2, port, x1, x2, a1, a2, state, str(out)), nprocs=2, join=True)
-    grads = torch.load(out)
-    for name, p in model.named_parameters():
-        torch.testing.assert_close(grads[name], p.grad, rtol=1e-4, atol=1e-7)
+    for run in range(8):
+        with socket.socket() as s:
+            s.bind(("127.0.0.1", 0))
+            port = s.getsockname()[1]
+        out = tmp_path / f"grads{run}.pt"
+        mp.spawn(_ddp_worker, args=(2, port, x1, x2, a1, a2, state, str(out)), nprocs=2, join=True)
+        grads = torch.load(out)
+        for name, p in model.named_parameters():
+            torch.testing.assert_close(grads[name], p.grad, rtol=1e-4, atol=1e-7)
 
 
 def _cli(*args, env_extra=None, timeout=600):

@@ -23,6 +23,7 @@ from pathlib import Path
 
 from warpshape._cli import ArgumentParser, check_writable, int_at_least, os_error_message, parse_device, positive_float
 
+from . import distributed
 from .rundir import RunLock, RunLocked, clear_run, holds_run
 from .trainer import (PRESET_MODELS, PRESETS, VARIANTS, TrainConfig, Trainer, TrainingDiverged, TrainingStopped,
                       build_model, default_device)
@@ -156,7 +157,7 @@ def _run(args, parser) -> int:
     _check_up_front(args, parser, world)
     if world > 1 and not dist.is_initialized():
         use_cuda = device.type == "cuda" if device is not None else torch.cuda.is_available()
-        dist.init_process_group("nccl" if use_cuda else "gloo")
+        distributed.start("nccl" if use_cuda else "gloo")
     rank = dist.get_rank() if dist.is_initialized() else 0
     try:
         if device is None:
@@ -199,8 +200,7 @@ def _run(args, parser) -> int:
             if lock is not None:
                 lock.release()
     finally:
-        if dist.is_initialized():
-            dist.destroy_process_group()
+        distributed.end()
 
 
 def _prepare(args, parser, rank: int, device):
