@@ -19,6 +19,7 @@ import contextlib
 import os
 import signal
 import sys
+import threading
 from pathlib import Path
 
 from warpshape._cli import ArgumentParser, check_writable, int_at_least, os_error_message, parse_device, positive_float
@@ -295,6 +296,9 @@ def _stop_at_a_step_boundary(trainer: Trainer):
             raise KeyboardInterrupt
         trainer.stop_requested = signum
 
+    if threading.current_thread() is not threading.main_thread():  # only the main thread gets signals
+        yield
+        return
     previous = {s: signal.signal(s, ask) for s in (signal.SIGTERM, signal.SIGINT)}
     try:
         yield
