@@ -2,22 +2,32 @@
 ``torchrun --nproc-per-node N -m warpshape.train ...`` for DistributedDataParallel).
 
 Every refusal (a bad argument, a device this machine lacks, an output folder that cannot be written or
-already holds a run, another process training into it) is one line on stderr and exit code 2, decided
-before any data is made or any training starts. A folder that holds a run is continued with
-``--resume`` or replaced with ``--overwrite``; see :mod:`warpshape.train.rundir`.
+already holds a run, another process training into it, an unusable cache folder, a dataset option the
+data does not take, a global batch that the processes cannot share equally) is one line on stderr and
+exit code 2, decided before any data is made or any training starts. A folder that holds a run is
+continued with ``--resume`` or replaced with ``--overwrite``; see :mod:`warpshape.train.rundir`.
+
+SIGTERM or SIGINT (Ctrl-C) while training stops the run at the next step boundary, after writing the
+checkpoint of its exact state, with exit code 143 or 130 (a second Ctrl-C stops at once, keeping the
+last checkpoint); ``--resume`` then goes on from that step as if the run had not stopped.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
+import signal
 import sys
+import threading
 from pathlib import Path
 
 from warpshape._cli import ArgumentParser, check_writable, int_at_least, os_error_message, parse_device, positive_float
 
+from . import distributed
 from .rundir import RunLock, RunLocked, clear_run, holds_run
-from .trainer import PRESET_MODELS, PRESETS, VARIANTS, TrainConfig, Trainer, TrainingDiverged, build_model, default_device
+from .trainer import (PRESET_MODELS, PRESETS, VARIANTS, TrainConfig, Trainer, TrainingDiverged, TrainingStopped,
+                      build_model, default_device)
 
 DEFAULT_OUT = "runs"
 
@@ -44,7 +54,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="global batch size (default: the preset's)")
     t.add_argument("--lr", type=positive_float, default=None, help="AdamW learning rate (default 1e-3)")
     t.add_argument("--device", default=None, help="cpu, cuda, cuda:1 ... (default: cuda if available)")
-    t.add_argument("--seed", type=int, default=0, help="seed of triplets, augmentation, anchors, weights")
+    t.add_argument("--seed", type=int_at_least(0), default=0, help="seed of triplets, augmentation, anchors, weights")
     run = t.add_mutually_exclusive_group()
     run.add_argument("--resume", action="store_true",
                      help="continue the run in OUT from its checkpoint to the epochs it was started with (same "
@@ -63,6 +73,9 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--pose-dim", type=int_at_least(1), default=None,
                    help="pose code size (default 112; 4 for data with expression classes, e.g. faces)")
     t.add_argument("--val-pairs", type=int_at_least(0), default=64, help="held-out pose-transfer pairs per epoch")
+    t.add_argument("--checkpoint-every", type=int_at_least(1), default=None, metavar="STEPS",
+                   help="also write the checkpoint every STEPS training steps, within epochs (default: at the "
+                        "end of each epoch only; SIGTERM and Ctrl-C write one at the next step either way)")
     t.add_argument("--quiet", action="store_true", help="no progress bar")
     return p
 
@@ -113,6 +126,24 @@ def _agree(ok: bool) -> bool:
     return bool(flag.item())
 
 
+def _check_up_front(args, parser, world: int) -> None:
+    """What can be refused before any data is made: dataset options the data does not take, an unusable
+    cache folder, a global batch that ``world`` processes cannot share equally."""
+    from warpshape.cache import cache_dir
+    from warpshape.datasets import check_dataset_arguments
+
+    try:
+        check_dataset_arguments(args)
+        cache_dir()
+    except ValueError as exc:
+        parser.error(str(exc))
+    batch = args.batch_size or PRESETS[args.preset]["batch_size"]
+    if world > 1 and batch % world:
+        given = "--batch-size" if args.batch_size else f"the {args.preset} preset's batch size"
+        parser.error(f"{given} {batch} does not divide among {world} processes (each trains on an equal share "
+                     f"of the global batch); pass a --batch-size that is a multiple of {world}")
+
+
 def _run(args, parser) -> int:
     import torch
     import torch.distributed as dist
@@ -124,9 +155,10 @@ def _run(args, parser) -> int:
         parser.error(str(exc))
     out = _out_dir(args, parser)
     world = int(os.environ.get("WORLD_SIZE", "1"))
+    _check_up_front(args, parser, world)
     if world > 1 and not dist.is_initialized():
         use_cuda = device.type == "cuda" if device is not None else torch.cuda.is_available()
-        dist.init_process_group("nccl" if use_cuda else "gloo")
+        distributed.start("nccl" if use_cuda else "gloo")
     rank = dist.get_rank() if dist.is_initialized() else 0
     try:
         if device is None:
@@ -136,7 +168,7 @@ def _run(args, parser) -> int:
                 device = parse_device(f"cuda:{int(os.environ.get('LOCAL_RANK', 0))}", "--device (per process)")
             except ValueError as exc:
                 parser.error(str(exc))
-        train_set, val_set, config, model, options = _prepare(args, parser, rank)
+        train_set, val_set, config, model, options = _prepare(args, parser, rank, device)
         # Only process 0 writes, so only it locks the folder; the others learn whether it could.
         lock, problem = None, None
         try:
@@ -157,6 +189,7 @@ def _run(args, parser) -> int:
             try:
                 trainer = Trainer(model, train_set, val_set, config, out, device=device, dataset_info=info,
                                   quiet=args.quiet)
+                trainer.checkpoint_every = args.checkpoint_every
                 if args.resume:
                     # Without --epochs a run ends as it was started: a preset that trains longer now
                     # would extend it with a restarted cosine, which no fresh run of the preset has.
@@ -168,14 +201,15 @@ def _run(args, parser) -> int:
             if lock is not None:
                 lock.release()
     finally:
-        if dist.is_initialized():
-            dist.destroy_process_group()
+        distributed.end()
 
 
-def _prepare(args, parser, rank: int):
-    """The data, schedule and fresh model the arguments ask for (each refused in one line)."""
+def _prepare(args, parser, rank: int, device):
+    """The data, schedule and fresh model the arguments ask for (each refused in one line; a model too
+    large for the device's memory before it is allocated)."""
     from warpshape.datasets import dataset_options, load
-    from warpshape.model import ModelConfig, default_code_sizes
+    from warpshape.model import ModelConfig, default_code_sizes, training_bytes
+    from warpshape.resources import format_bytes, memory_bytes, where
 
     options = dataset_options(args)
     # The paper schedule trains on the paper's 100 x 160 animals unless --data-preset says otherwise.
@@ -200,6 +234,12 @@ def _prepare(args, parser, rank: int):
     shape_dim, pose_dim = default_code_sizes(train_set)
     model_config = ModelConfig(**PRESET_MODELS[args.preset], shape_dim=args.shape_dim or shape_dim,
                                pose_dim=args.pose_dim or pose_dim, kernels=args.kernels)
+    need, have = training_bytes(model_config, train_set.num_vertices), memory_bytes(device)
+    if have is not None and need > have:
+        parser.error(f"a model with codes of {model_config.shape_dim} + {model_config.pose_dim} on "
+                     f"{train_set.num_vertices} vertices would need {format_bytes(need)} for its code layers alone "
+                     f"(weights, gradients, AdamW state), more than {where(device)} ({format_bytes(have)}); "
+                     "pass a smaller --pose-dim or --shape-dim")
     try:
         model = build_model(train_set, model_config, args.seed)
     except ValueError as exc:
@@ -219,12 +259,17 @@ def _fit(trainer: Trainer, parser, rank: int, world: int) -> int:
         f"{len(trainer.val_set)} held out; levels {[lv.num_vertices for lv in trainer.model.hierarchy]}; "
         f"device {trainer.device}; variant {config.variant}; {config.epochs} epochs, batch {config.batch_size}"
         + (f" x {world} processes" if world > 1 else "")
-        + (f"; resuming after epoch {trainer.epoch}" if trainer.epoch else ""))
+        + _resuming(trainer))
     try:
-        trainer.fit(log=say)
+        with _stop_at_a_step_boundary(trainer):
+            trainer.fit(log=say)
     except TrainingDiverged as exc:
         print(f"{parser.prog}: {exc}", file=sys.stderr)
         return 1
+    except TrainingStopped as exc:
+        if rank == 0:
+            print(f"{parser.prog}: {exc}; --resume continues from there", file=sys.stderr)
+        return 128 + exc.signum if exc.signum else 1
     except KeyboardInterrupt:
         print(f"{parser.prog}: interrupted; {trainer.kept()}", file=sys.stderr)
         return 130
@@ -233,3 +278,30 @@ def _fit(trainer: Trainer, parser, rank: int, world: int) -> int:
         return 1
     say(f"warpshape-train: done; checkpoint {out / 'checkpoint.pt'}, metrics {out / 'metrics.jsonl'}")
     return 0
+
+
+def _resuming(trainer: Trainer) -> str:
+    if trainer.saved_step is not None:
+        return f"; resuming at epoch {trainer.epoch + 1}, step {trainer.saved_step} of {trainer.steps_per_epoch}"
+    return f"; resuming after epoch {trainer.epoch}" if trainer.epoch else ""
+
+
+@contextlib.contextmanager
+def _stop_at_a_step_boundary(trainer: Trainer):
+    """While training: SIGTERM and SIGINT ask ``trainer`` to stop at its next step boundary (after its
+    checkpoint); a second SIGINT raises ``KeyboardInterrupt`` at once."""
+
+    def ask(signum, frame):
+        if signum == signal.SIGINT and trainer.stop_requested:
+            raise KeyboardInterrupt
+        trainer.stop_requested = signum
+
+    if threading.current_thread() is not threading.main_thread():  # only the main thread gets signals
+        yield
+        return
+    previous = {s: signal.signal(s, ask) for s in (signal.SIGTERM, signal.SIGINT)}
+    try:
+        yield
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler)
