@@ -43,7 +43,7 @@ def amass(tmp_path_factory):
     d = tmp_path_factory.mktemp("amass")
     for k, g in enumerate(("male", "female", "neutral")):
         write_body_model(d / "smplh" / g / "model.npz", body_model_arrays("smplh", V, seed=10 + k))
-        write_body_model(d / "smplx" / f"SMPLX_{g.upper()}.npz", body_model_arrays("smplx", V, num_betas=20, seed=20 + k))
+        write_body_model(d / "smplx" / f"SMPLX_{g.upper()}.npz", body_model_arrays("smplx", V, seed=20 + k))
     return d, _tree(d / "smplh_release"), _tree(d / "smplx_release", "smplx")
 
 

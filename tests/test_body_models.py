@@ -179,3 +179,42 @@ def test_gender_from_the_names_files_ship_under():
     assert gender_of("SMPLX_NEUTRAL.npz") == "neutral"
     assert gender_of("basicModel_f_lbs_10_207_0_v1.0.0.pkl") == "female"
     assert gender_of("MANO_RIGHT.pkl") is None
+
+
+def test_a_kintree_parent_that_names_no_joint_is_refused(tmp_path):
+    arrays = body_model_arrays("mano", num_vertices=100)
+    arrays["kintree_table"] = arrays["kintree_table"].copy()
+    arrays["kintree_table"][0, 5] = 99  # names no joint: it must not become a second root
+    np.savez(tmp_path / "broken.npz", **arrays)
+    with pytest.raises(ValueError, match=r"broken\.npz: kintree_table names parent 99 for joint 5, which is no joint"):
+        BodyModel(tmp_path / "broken.npz")
+
+
+def test_blend_shapes_in_either_layout_and_transposed_ones_refused(tmp_path):
+    V, J = 100, 16
+    arrays = body_model_arrays("mano", num_vertices=V, seed=3)
+    P, B = 9 * (J - 1), arrays["shapedirs"].shape[2]
+    np.savez(tmp_path / "three.npz", **arrays)
+    flat = dict(arrays, posedirs=arrays["posedirs"].reshape(V * 3, P), shapedirs=arrays["shapedirs"].reshape(V * 3, B))
+    np.savez(tmp_path / "flat.npz", **flat)
+    rng = np.random.default_rng(0)
+    b, t = rng.standard_normal((2, B)), 0.5 * rng.standard_normal((2, 3 * J))
+    np.testing.assert_array_equal(BodyModel(tmp_path / "flat.npz").pose(b, t), BodyModel(tmp_path / "three.npz").pose(b, t))
+    for key, width in (("posedirs", P), ("shapedirs", "K")):
+        bad = dict(flat, **{key: flat[key].T.copy()})  # (P, V*3): the same numbers, another layout
+        np.savez(tmp_path / f"{key}.npz", **bad)
+        with pytest.raises(ValueError, match=rf"{key}\.npz: {key} has shape \({flat[key].shape[1]}, {3 * V}\); expected \({V}, 3, {width}\) or \({3 * V}, {width}\)"):
+            BodyModel(tmp_path / f"{key}.npz")
+
+
+@pytest.mark.parametrize("total, shape, expression", [(20, 10, 10), (400, 300, 100)])
+def test_smplx_keeps_its_expression_directions_apart(tmp_path, total, shape, expression):
+    """SMPL-X files pack shape and expression directions in one shapedirs: v1.0 10 + 10, v1.1 300 + 100."""
+    arrays = body_model_arrays("smplx", num_vertices=120, num_betas=total, seed=9)
+    np.savez(tmp_path / "SMPLX_MALE.npz", **arrays)
+    model = BodyModel(tmp_path / "SMPLX_MALE.npz")
+    assert model.kind == "smplx" and model.num_betas == shape
+    np.testing.assert_array_equal(model.shapedirs, arrays["shapedirs"][:, :, :shape])
+    np.testing.assert_array_equal(model.expressiondirs, arrays["shapedirs"][:, :, shape : shape + expression])
+    with pytest.raises(ValueError, match=rf"{shape + 6} shape coefficients, but SMPL-X \(male\) has {shape} shape directions"):
+        model.pose(np.zeros((1, shape + 6)), np.zeros((1, 165)))

@@ -197,6 +197,42 @@ def gender_of(path) -> str | None:
 # --------------------------------------------------------------------------------------------------
 # the model
 # --------------------------------------------------------------------------------------------------
+def _parents(kintree: np.ndarray, path) -> np.ndarray:
+    """``(J,)`` int64 parent column of each joint from a ``kintree_table (2, J)`` (row 0 parent ids, row 1
+    joint ids, joints in column order); column 0 is the root, whatever its parent id (``2**32 - 1`` or
+    ``-1`` as shipped). Raises ``ValueError`` naming ``path`` for a table of another shape, a parent that
+    names no joint, or a parent listed after its child."""
+    if kintree.ndim != 2 or kintree.shape[0] != 2 or kintree.shape[1] < 1:
+        raise ValueError(f"{path}: kintree_table has shape {kintree.shape}, expected (2, joints)")
+    kintree = kintree.astype(np.int64)
+    col_of = {int(j): c for c, j in enumerate(kintree[1])}
+    parents = np.full(kintree.shape[1], -1, dtype=np.int64)
+    for c in range(1, kintree.shape[1]):
+        p = int(kintree[0, c])
+        if p not in col_of:  # only column 0 is a root: any other unknown parent is a broken file
+            raise ValueError(f"{path}: kintree_table names parent {p} for joint {int(kintree[1, c])}, which is no "
+                             "joint of the model")
+        parents[c] = col_of[p]
+    if np.any(parents[1:] >= np.arange(1, len(parents))):
+        raise ValueError(f"{path}: kintree_table does not list parents before children")
+    return parents
+
+
+def _blend_shapes(a, num_vertices: int, key: str, path, width: int | None = None) -> np.ndarray:
+    """A blend-shape array as ``(V, 3, K)`` float64 from the layouts the files use, ``(V, 3, K)`` or
+    ``(3 V, K)`` (rows vertex-major); any other shape (a transposed ``(K, 3 V)`` among them, which a
+    reshape would silently scramble) raises ``ValueError`` naming ``path`` (``width``: the ``K``
+    expected, for the message)."""
+    a = np.asarray(a, dtype=np.float64)
+    if a.ndim == 3 and a.shape[:2] == (num_vertices, 3):
+        return a
+    if a.ndim == 2 and a.shape[0] == 3 * num_vertices:
+        return a.reshape(num_vertices, 3, a.shape[1])
+    width = "K" if width is None else width
+    raise ValueError(f"{path}: {key} has shape {a.shape}; expected ({num_vertices}, 3, {width}) or "
+                     f"({3 * num_vertices}, {width})")
+
+
 class BodyModel:
     """An SMPL-family model, posed by linear blend skinning.
 
@@ -209,12 +245,17 @@ class BodyModel:
     Attributes:
         v_template ``(V, 3)``, faces ``(F, 3)`` int64, shapedirs ``(V, 3, B)``, posedirs ``(V, 3, 9 (J-1))``
         or ``None``, J_regressor ``(J, V)``, weights ``(V, J)``, parents ``(J,)`` int64 (root ``-1``), all
-        float64 NumPy (metres for the SMPL family, SMAL's own units for SMAL); ``hands_components``,
+        float64 NumPy (metres for the SMPL family, SMAL's own units for SMAL); expressiondirs
+        ``(V, 3, E)`` or ``None``: SMPL-X's expression directions, which its files pack after the shape
+        directions (v1.1: ``B`` = 300, ``E`` = 100; v1.0: 10 and 10), kept out of ``shapedirs`` and not
+        applied (meshes at the neutral expression); ``hands_components``,
         ``hands_mean``, ``hands_coeffs`` (MANO's pose PCA: ``(45, 45)``, ``(45,)``, ``(K, 45)``) or
         ``None``; kind; gender (from the file's name, or ``None``); path.
 
     Raises:
-        ValueError: naming the file and what is wrong (a key missing, shapes that do not agree).
+        ValueError: naming the file and what is wrong (a key missing, a blend-shape array of another
+            layout, a kinematic tree naming a parent that is no joint, shapes that do not agree, values
+            that are not finite).
     """
 
     def __init__(self, path, kind: str | None = None, arrays: dict | None = None):
@@ -228,29 +269,39 @@ class BodyModel:
         self.v_template = np.asarray(d["v_template"], dtype=np.float64)
         num_vertices = len(self.v_template)
         self.faces = np.asarray(d["f"], dtype=np.int64)
-        shapedirs = np.asarray(d["shapedirs"], dtype=np.float64)
-        self.shapedirs = shapedirs.reshape(num_vertices, 3, -1)
         self.J_regressor = np.asarray(d["J_regressor"], dtype=np.float64)
         self.weights = np.asarray(d["weights"], dtype=np.float64)
-        kintree = np.asarray(d["kintree_table"]).astype(np.int64)
-        num_joints = kintree.shape[1]
-        # kintree_table: row 0 parent ids (root: 2**32 - 1 or -1), row 1 joint ids; joints in column order
-        col_of = {int(j): c for c, j in enumerate(kintree[1])}
-        self.parents = np.array([col_of.get(int(p), -1) for p in kintree[0]], dtype=np.int64)
-        self.parents[0] = -1
-        if np.any(self.parents[1:] >= np.arange(1, num_joints)):
-            raise ValueError(f"{path}: kintree_table does not list parents before children")
+        self.parents = _parents(np.asarray(d["kintree_table"]), path)
+        num_joints = len(self.parents)
+        self.kind = kind or KINDS.get(num_joints)
+        shapedirs = _blend_shapes(d["shapedirs"], num_vertices, "shapedirs", path)
+        self.expressiondirs = None
+        if self.kind == "smplx":
+            # SMPL-X packs its expression directions after the shape ones (as smplx reads them): v1.1
+            # files 300 shape + 100 expression, v1.0 files 10 + 10. Posing with betas on an expression
+            # direction would give another body, so they are kept apart (meshes are made at the
+            # neutral expression).
+            num_shape, num_expression = (300, 100) if shapedirs.shape[2] >= 400 else (10, 10)
+            self.expressiondirs = shapedirs[:, :, num_shape : num_shape + num_expression]
+            if self.expressiondirs.shape[2] == 0:
+                self.expressiondirs = None
+            shapedirs = shapedirs[:, :, :num_shape]
+        self.shapedirs = shapedirs
         posedirs = d.get("posedirs")
-        self.posedirs = None if posedirs is None else np.asarray(posedirs, dtype=np.float64).reshape(num_vertices, 3, -1)
+        self.posedirs = None if posedirs is None else _blend_shapes(posedirs, num_vertices, "posedirs", path,
+                                                                       9 * (num_joints - 1))
         if self.posedirs is not None and self.posedirs.shape[2] != 9 * (num_joints - 1):
             raise ValueError(f"{path}: posedirs has {self.posedirs.shape[2]} columns, expected {9 * (num_joints - 1)}")
         if self.weights.shape != (num_vertices, num_joints) or self.J_regressor.shape != (num_joints, num_vertices):
             raise ValueError(f"{path}: weights {self.weights.shape} / J_regressor {self.J_regressor.shape} do not match "
                              f"{num_vertices} vertices and {num_joints} joints")
-        self.kind = kind or KINDS.get(num_joints)
         hand = {k: d.get(k) for k in ("hands_components", "hands_mean", "hands_coeffs")}
         self.hands_components, self.hands_mean, self.hands_coeffs = (
             None if v is None else np.asarray(v, dtype=np.float64) for v in hand.values())
+        for key in ("v_template", "shapedirs", "posedirs", "J_regressor", "weights"):
+            a = getattr(self, key)
+            if a is not None and not np.isfinite(a).all():
+                raise ValueError(f"{path}: {key} holds values that are not finite (NaN or inf)")
         self._tensors = {}
 
     @property
@@ -282,10 +333,22 @@ class BodyModel:
         Returns:
             ``(M, V, 3)`` in the model's units, not centred, no translation: NumPy float64 for NumPy
             input; for torch tensors, a tensor of their dtype on their device.
+
+        Raises:
+            ValueError: if ``betas`` has more columns than the model has shape directions (SMPL-X's
+                expression directions are none), or ``pose`` is not ``3 J`` wide.
         """
-        if isinstance(betas, np.ndarray) or not hasattr(betas, "device"):
+        numpy = isinstance(betas, np.ndarray) or not hasattr(betas, "device")
+        if numpy:
             betas = np.asarray(betas, dtype=np.float64)
             pose = np.asarray(pose, dtype=np.float64)
+        if betas.ndim != 2 or betas.shape[1] > self.num_betas:
+            raise ValueError(f"{self.path}: {betas.shape[-1] if betas.ndim else 0} shape coefficients, but {self.name} "
+                             f"has {self.num_betas} shape directions")
+        if pose.ndim != 2 or pose.shape[1] != 3 * self.num_joints or len(pose) != len(betas):
+            raise ValueError(f"{self.path}: {self.name} takes {len(betas)} poses of {3 * self.num_joints} numbers "
+                             f"(axis-angle per joint) for {len(betas)} shapes, got shape {tuple(pose.shape)}")
+        if numpy:
             return blend_and_skin(self.v_template, self.shapedirs, self.posedirs, self.J_regressor, self.weights,
                                   self.parents, betas, pose)
         t = self.tensors(betas.device, betas.dtype)
@@ -293,7 +356,12 @@ class BodyModel:
                               self.parents, betas, pose.to(betas.dtype))
 
     def tensors(self, device, dtype) -> dict:
-        """The model's arrays as torch tensors on ``device`` in ``dtype`` (kept, one copy per pair)."""
+        """The model's arrays as torch tensors on ``device`` in ``dtype`` (kept, one copy per pair).
+
+        Returns:
+            ``{"v_template": (V, 3), "shapedirs": (V, 3, B), "posedirs": (V, 3, 9 (J - 1)) or None,
+            "J_regressor": (J, V), "weights": (V, J)}``, tensors of ``dtype`` on ``device``.
+        """
         import torch
 
         key = (str(torch.device(device)), dtype)
