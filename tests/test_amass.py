@@ -144,6 +144,89 @@ def test_the_smplx_release_with_its_model(amass):
     np.testing.assert_allclose(ds.vertices[0], ref - ref.mean(axis=0), atol=1e-5)
 
 
+def _posed(arrays, betas, pose, num_betas):
+    """The reference mesh of a model file's arrays: its first ``num_betas`` shape directions only."""
+    from warpshape.datasets.lbs import blend_and_skin
+    from warpshape.synthetic import smpl_family_parents
+
+    kind = {52: "smplh", 55: "smplx"}[arrays["kintree_table"].shape[1]]
+    out = blend_and_skin(arrays["v_template"], arrays["shapedirs"][:, :, :num_betas], arrays["posedirs"],
+                         arrays["J_regressor"], arrays["weights"], smpl_family_parents(kind),
+                         np.asarray(betas, np.float64)[None, :num_betas], np.asarray(pose, np.float64)[None])[0]
+    return out - out.mean(axis=0)
+
+
+def test_smplx_release_with_a_v1_0_model_drops_the_betas_it_has_no_directions_for(amass, tmp_path):
+    """A v1.0 SMPL-X file packs 10 shape and 10 expression directions: AMASS's 16 betas must not reach the
+    expression ones."""
+    d, _, written = amass
+    files = {}
+    for k, g in enumerate(("female", "male", "neutral")):
+        files[g] = body_model_arrays("smplx", V, num_betas=20, seed=30 + k)
+        write_body_model(tmp_path / "smplx10" / f"SMPLX_{g.upper()}.npz", files[g])
+    with pytest.warns(UserWarning, match=r"16 betas.*10 shape directions.*betas 10-15 are dropped"):
+        ds = load("amass", split="test", cache=False, **_opts(d, "smplx", body_model=str(tmp_path / "smplx10")))
+    assert ds.shape_params.shape[1] == 11 and "betas 10-15 of the sequences dropped" in ds.description
+    for i in (0, len(ds) - 1):
+        path, frame = ds.paths[i].split("#")
+        arrays = written[d / "smplx_release" / path]
+        pose = arrays["poses"][int(frame)].astype(np.float32).astype(np.float64)
+        pose[:3] = 0
+        betas = arrays["betas"].astype(np.float32)
+        np.testing.assert_allclose(ds.vertices[i], _posed(files[str(arrays["gender"])], betas, pose, 10), atol=1e-5)
+
+
+def test_the_mano_sites_smplh_pickles(amass, tmp_path):
+    """mano_v1_2/models/ ships SMPLH_female.pkl and SMPLH_male.pkl, with 10 shape directions."""
+    d, written, _ = amass
+    site = tmp_path / "mano_v1_2" / "models"
+    files = {}
+    for k, g in enumerate(("male", "female")):
+        files[g] = body_model_arrays("smplh", V, num_betas=10, seed=10 + k)
+        write_body_model(site / f"SMPLH_{g}.pkl", files[g])
+    with pytest.warns(UserWarning, match=r"16 betas.*10 shape directions.*betas 10-15 are dropped"):
+        ds = load("amass", split="all", cache=False, **_opts(d, body_model=str(site)))
+    assert "female: SMPLH_female.pkl" in ds.description and "betas 10-15 of the sequences dropped" in ds.description
+    path, frame = ds.paths[5].split("#")
+    arrays = written[d / "smplh_release" / path]
+    pose = arrays["poses"][int(frame)].astype(np.float32).astype(np.float64)
+    pose[:3] = 0
+    np.testing.assert_allclose(ds.vertices[5], _posed(files[str(arrays["gender"])], arrays["betas"].astype(np.float32),
+                                                      pose, 10), atol=1e-5)
+
+
+def test_linked_sub_datasets_are_followed(amass, tmp_path):
+    """A sub-dataset folder may be a link (AMASS unpacked elsewhere); a link back up is not followed twice."""
+    import shutil
+
+    d, _, _ = amass
+    real = d / "smplh_release"
+    root = tmp_path / "root"
+    shutil.copytree(real / "ACCAD", root / "ACCAD")
+    (root / "CMU").symlink_to(real / "CMU", target_is_directory=True)
+    (root / "ACCAD" / "accad_0" / "up").symlink_to(root, target_is_directory=True)  # a loop
+    ds = load("amass", split="all", cache=False, **_opts(d, root=str(root)))
+    full = load("amass", split="all", **_opts(d))
+    keep = [i for i, p in enumerate(full.paths) if p.split("/")[0] in ("ACCAD", "CMU")]
+    assert list(ds.paths) == [full.paths[i] for i in keep] and ds.num_subjects == 4
+    np.testing.assert_array_equal(ds.pose_params, full.pose_params[keep])
+
+
+def test_a_wrong_body_model_is_refused_before_the_sequences_are_read(amass, tmp_path, monkeypatch):
+    import warpshape.datasets.amass as amass_module
+
+    d, _, _ = amass
+    monkeypatch.setenv("WARPSHAPE_CACHE", str(tmp_path / "cache"))
+
+    def scan(*args, **kwargs):
+        raise AssertionError("the sequences were read")
+
+    monkeypatch.setattr(amass_module, "_scan", scan)
+    with pytest.raises(ValueError, match=r"_stageii\.npz: a SMPL-X sequence \(poses of 165 numbers a frame\), but the body model"):
+        load("amass", split="all", **_opts(d, "smplx", "smplh"))
+    assert not list((tmp_path / "cache").rglob("amass-*"))
+
+
 def _train_main(capsys, *args):
     from warpshape.train.cli import main
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import numbers
 from dataclasses import dataclass, field
 from typing import Callable
 
@@ -28,7 +29,8 @@ class MeshDataset:
         faces: ``(F, 3)`` int64 shared by all meshes.
         subjects: ``(N,)`` int64; equal ids = same subject (same shape / identity).
         split: ``"train"``, ``"test"`` or ``"all"``.
-        shape_params: ``(N, B)`` float32 parameters that made each mesh's shape, or ``None``.
+        shape_params: ``(N, B)`` float32 parameters that made each mesh's shape, or ``None``; the last
+            ``model_index_columns`` of them name the body model a shape is made with.
         pose_params: ``(N, P)`` float32 parameters that made each mesh's pose, or ``None``.
         expressions: ``(N,)`` int64 expression class (faces), or ``None``.
         expression_names: names of the expression classes, indexed by ``expressions``.
@@ -37,6 +39,10 @@ class MeshDataset:
         subject_names: name of each subject id (folder names for user data), or ``()``.
         paths: source file of each mesh (user folders), or ``()``.
         options: the options that produced the dataset (all of them, defaults filled in).
+        model_index_columns: how many trailing columns of ``shape_params`` are not shape coefficients
+            but the index of the body model that poses the shape (AMASS: the gender's, MANO: the
+            side's; 0 elsewhere). They are part of a shape, so :meth:`generate` gets them with every row;
+            metrics of shape (retrieval's ``E_beta``) read :attr:`shape_coefficients` instead.
     """
 
     name: str
@@ -55,6 +61,7 @@ class MeshDataset:
     paths: tuple[str, ...] = ()
     options: dict = field(default_factory=dict)
     generator: Callable | None = field(default=None, repr=False)
+    model_index_columns: int = 0
 
     def __len__(self) -> int:
         return int(self.vertices.shape[0])
@@ -77,6 +84,14 @@ class MeshDataset:
     def template(self) -> Template:
         """The shared topology (:class:`warpshape.mesh.Template`)."""
         return Template.from_faces(self.faces, self.num_vertices)
+
+    @property
+    def shape_coefficients(self) -> np.ndarray | None:
+        """``(N, B - model_index_columns)`` float32: :attr:`shape_params` without the model index, the
+        shape's own coefficients (``None`` without shape parameters)."""
+        if self.shape_params is None or not self.model_index_columns:
+            return self.shape_params
+        return self.shape_params[:, : self.shape_params.shape[1] - self.model_index_columns]
 
     @property
     def parametric(self) -> bool:
@@ -121,6 +136,21 @@ class MeshDataset:
             families=take(self.families),
             paths=tuple(np.asarray(self.paths, dtype=object)[idx]) if self.paths else (),
         )
+
+
+def check_integer(source: str, name: str, value, minimum: int) -> int:
+    """``value`` as an ``int`` if it is an integer (not a bool) ``>= minimum``; else ``ValueError``
+    ``"<source>: <name> must be an integer >= <minimum>, got <value>"``."""
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < minimum:
+        raise ValueError(f"{source}: {name} must be an integer >= {minimum}, got {value!r}")
+    return int(value)
+
+
+def check_share(source: str, name: str, value) -> float:
+    """``value`` as a ``float`` if it is a real number in ``(0, 1]``; else ``ValueError`` naming it."""
+    if isinstance(value, bool) or not isinstance(value, numbers.Real) or not 0.0 < value <= 1.0:
+        raise ValueError(f"{source}: {name} must be a share in (0, 1], got {value!r}")
+    return float(value)
 
 
 def held_out_subjects(subjects: np.ndarray, test_fraction: float = DEFAULT_TEST_FRACTION, seed: int = 0) -> np.ndarray:

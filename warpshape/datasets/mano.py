@@ -23,12 +23,11 @@ its side.
 
 from __future__ import annotations
 
-import numbers
 from pathlib import Path
 
 import numpy as np
 
-from .base import DEFAULT_TEST_FRACTION, MeshDataset, split_dataset
+from .base import DEFAULT_TEST_FRACTION, MeshDataset, check_integer, split_dataset
 from .body_model import REGISTERED_AT, BodyModel, read_model_file
 from .parametric import ModelMeshes
 
@@ -114,9 +113,8 @@ def load_mano(
     if model is None:
         raise ValueError(f"mano: needs model= (--mano-model: MANO_RIGHT.pkl, a registered download from "
                          f"{REGISTERED_AT['mano']})")
-    for name, v in (("num_shapes", num_shapes), ("num_poses", num_poses)):
-        if isinstance(v, bool) or not isinstance(v, numbers.Integral) or v < 2:
-            raise ValueError(f"mano: {name} must be an integer >= 2, got {v!r}")
+    num_shapes = check_integer("mano", "num_shapes", num_shapes, 2)
+    num_poses = check_integer("mano", "num_poses", num_poses, 2)
     right = read_mano(model, "right")
     models, mirror = [right], [False]
     if left_model is not None:
@@ -127,7 +125,6 @@ def load_mano(
         _fix_left_shapedirs(left, right)
         models.append(left)
         mirror.append(True)
-    num_shapes, num_poses = int(num_shapes), int(num_poses)
     side = np.arange(num_shapes) % len(models)
     beta = np.random.default_rng([seed, 1]).standard_normal((num_shapes, right.num_betas))
     rng = np.random.default_rng([seed, 2])
