@@ -294,6 +294,26 @@ def test_train_and_eval_on_amass(amass, tmp_path, capsys):
     assert 0 < report["pose_transfer_mm"]["mean"] < 1e4 and "retrieval" in report
 
 
+def test_retrieval_measures_shape_on_the_betas_alone(amass):
+    """The gender column picks the model for generate(); retrieval's E_beta must not count it."""
+    from warpshape.evaluation import encode_all, evaluate, retrieval_errors
+    from warpshape.model import ModelConfig
+    from warpshape.train.trainer import build_model
+
+    d, _, _ = amass
+    ds = load("amass", split="all", **_opts(d, frame_step=40))
+    assert ds.model_index_columns == 1 and ds.shape_coefficients.shape == (len(ds), 16)
+    np.testing.assert_array_equal(ds.shape_coefficients, ds.shape_params[:, :16])
+    assert set(ds.subset(np.arange(3)).shape_params[:, 16]) <= {0, 1} and ds.subset([0]).model_index_columns == 1
+    model = build_model(ds, ModelConfig(shape_dim=4, pose_dim=8, min_coarse_vertices=30, hops=(1, 1, 1, 1)))
+    report = evaluate(model, ds, num_pairs=4)
+    beta, theta = encode_all(model, ds.vertices)
+    for key, subjects in (("raw", None), ("raw_other_subjects", ds.subjects)):
+        want = retrieval_errors(beta, theta, ds.shape_params[:, :16], ds.pose_params, subjects=subjects)
+        for by in ("by_beta", "by_theta"):
+            assert report["retrieval"][key][by] == pytest.approx(want[by], rel=1e-9), (key, by)
+
+
 def test_trainer_on_meshes_made_per_batch_equals_it_on_their_array(amass, tmp_path):
     """The trainer's one change: the same meshes, made per batch or held as one array, train alike."""
     import copy

@@ -269,7 +269,9 @@ def retrieval_errors(beta, theta, shape_params, pose_params, subjects=None, pca=
 
     Args:
         beta: ``(N, S)`` shape codes; theta: ``(N, P)`` pose codes.
-        shape_params: ``(N, B)`` ground-truth shape parameters; pose_params: ``(N, 3J)`` axis-angle.
+        shape_params: ``(N, B)`` ground-truth shape coefficients (a dataset's
+            :attr:`~warpshape.datasets.MeshDataset.shape_coefficients`: no model index among them);
+            pose_params: ``(N, 3J)`` axis-angle.
         subjects: if given, neighbours are restricted to other subjects.
         pca: ``None``, or ``(shape_dims, pose_dims)`` to retrieve in the codes' PCA spaces (paper: 5, 15).
 
@@ -305,7 +307,8 @@ def retrieval_references(shape_params, pose_params, subjects=None) -> dict:
     much nearer than any other. These two rows put a model's figures in that scale.
 
     Args:
-        shape_params: ``(N, B)`` ground-truth shape parameters; pose_params: ``(N, 3J)`` axis-angle.
+        shape_params: ``(N, B)`` ground-truth shape coefficients (as :func:`retrieval_errors`);
+            pose_params: ``(N, 3J)`` axis-angle.
         subjects: if given, neighbours are restricted to other subjects (as in :func:`retrieval_errors`).
 
     Returns:
@@ -381,16 +384,17 @@ def evaluate(model, dataset, num_pairs: int = 256, seed: int = 0, device=None) -
     if dataset.shape_params is not None and pose_ok and len(dataset) >= 3:
         beta, theta = encode_all(model, dataset.vertices, device=device)
         dims = (min(5, beta.shape[1]), min(15, theta.shape[1]))
+        shape_gt = dataset.shape_coefficients  # without a model index (gender, hand side): no shape coefficient
         report["retrieval"] = {
-            "raw": retrieval_errors(beta, theta, dataset.shape_params, dataset.pose_params),
-            "pca": retrieval_errors(beta, theta, dataset.shape_params, dataset.pose_params, pca=dims),
+            "raw": retrieval_errors(beta, theta, shape_gt, dataset.pose_params),
+            "pca": retrieval_errors(beta, theta, shape_gt, dataset.pose_params, pca=dims),
             "pca_dims": list(dims),
         }
         if dataset.num_subjects >= 2:
             report["retrieval"]["raw_other_subjects"] = retrieval_errors(
-                beta, theta, dataset.shape_params, dataset.pose_params, subjects=dataset.subjects)
+                beta, theta, shape_gt, dataset.pose_params, subjects=dataset.subjects)
             report["retrieval"]["pca_other_subjects"] = retrieval_errors(
-                beta, theta, dataset.shape_params, dataset.pose_params, subjects=dataset.subjects, pca=dims)
+                beta, theta, shape_gt, dataset.pose_params, subjects=dataset.subjects, pca=dims)
     else:
         report["skipped"]["retrieval"] = "needs ground-truth shape parameters and per-joint axis-angle poses"
     return report

@@ -290,7 +290,7 @@ def table2(args, train_set, val_set, info, schedule, model_config, device, log) 
     r = report["retrieval"]
     rows = ["| method | by beta: E_beta | by beta: E_theta | by theta: E_beta | by theta: E_theta |",
             "|---|---:|---:|---:|---:|"]
-    refs = retrieval_references(val_set.shape_params, val_set.pose_params)
+    refs = retrieval_references(val_set.shape_coefficients, val_set.pose_params)
     measured = [(label, r[key]) for label, key in (
         ("warpshape, without PCA", "raw"), (f"warpshape, with PCA {tuple(r['pca_dims'])}", "pca"),
         ("warpshape, without PCA, other subjects only", "raw_other_subjects"),

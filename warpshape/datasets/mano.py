@@ -138,7 +138,7 @@ def load_mano(
                      f"shapes ({hands}) x {num_poses} poses, half the model's registered training poses and half "
                      f"Gaussian draws of them, {right.num_vertices} vertices"),
         vertices=meshes, faces=right.faces, subjects=np.repeat(np.arange(num_shapes, dtype=np.int64), num_poses),
-        shape_params=shape_params, pose_params=meshes.pose_params,
+        shape_params=shape_params, pose_params=meshes.pose_params, model_index_columns=1,
         families=np.repeat(side.astype(np.int64), num_poses) if left_model is not None else None,
         family_names=SIDES if left_model is not None else (),
         options=dict(model=str(model), left_model=None if left_model is None else str(left_model),
