@@ -340,41 +340,81 @@ def test_trainer_on_meshes_made_per_batch_equals_it_on_their_array(amass, tmp_pa
 # --------------------------------------------------------------------------------------------------
 # MANO
 # --------------------------------------------------------------------------------------------------
+FLIP = np.tile([1.0, -1.0, -1.0], 16)  # an axis-angle mirrored in x: (x, y, z) -> (x, -y, -z), per joint
+
+
 def _mirrored(arrays, release_bug=False):
-    """A left hand that is the exact mirror of the right (x negated), with no pose correctives (they have no
-    simple mirror); ``release_bug``: its x shape directions left unmirrored, as MANO_LEFT.pkl's are."""
+    """A left hand that is the exact mirror of the right (x negated), its pose PCA mirrored with it, with no
+    pose correctives (they have no simple mirror); ``release_bug``: its x shape directions left unmirrored,
+    as MANO_LEFT.pkl's are."""
     left = dict(arrays)
     flip = np.array([-1.0, 1.0, 1.0])
     left["v_template"] = arrays["v_template"] * flip
     left["shapedirs"] = arrays["shapedirs"] * (flip[:, None] if not release_bug else 1.0)
     left["posedirs"] = np.zeros_like(arrays["posedirs"])
+    left["hands_components"] = arrays["hands_components"] * FLIP[3:]
+    left["hands_mean"] = arrays["hands_mean"] * FLIP[3:]
     return left
 
 
-@pytest.mark.parametrize("release_bug", [False, True])
-def test_mano_right_and_mirrored_left_hands(tmp_path, release_bug):
+@pytest.fixture
+def hands(tmp_path):
     right = body_model_arrays("mano", 200, seed=3)
     right["posedirs"] = np.zeros_like(right["posedirs"])
     write_body_model(tmp_path / "MANO_RIGHT.pkl", right)
+    return tmp_path, right
+
+
+@pytest.mark.parametrize("release_bug", [False, True])
+def test_mano_right_and_mirrored_left_hands(hands, release_bug):
+    tmp_path, right = hands
     write_body_model(tmp_path / "MANO_LEFT.pkl", _mirrored(right, release_bug))
     ds = load("mano", split="all", model=str(tmp_path / "MANO_RIGHT.pkl"), left_model=str(tmp_path / "MANO_LEFT.pkl"),
               num_shapes=4, num_poses=6)
     assert len(ds) == 24 and ds.num_subjects == 4 and ds.pose_params.shape == (24, 48)
     assert list(ds.shape_params[::6, 10]) == [0, 1, 0, 1] and list(ds.families[::6]) == [0, 1, 0, 1]
-    # even poses are the model's training poses: hands_mean + coeffs @ components
+    assert ds.model_index_columns == 1 and ds.shape_coefficients.shape == (24, 10)
+    # even poses are the model's training poses: hands_mean + coeffs @ components; every pose is kept in
+    # the right hand's frame, so a left hand's are the right model's training poses too
     hand = ds.pose_params[0::2, 3:].astype(np.float64)
     coeffs = (hand - right["hands_mean"]) @ np.linalg.inv(right["hands_components"])
     dist = np.abs(coeffs[:, None, :] - right["hands_coeffs"][None]).max(-1).min(-1)
     assert dist.max() < 1e-4 and np.all(ds.pose_params[:, :3] == 0)
-    # a mirrored left hand of a shape, in the mirrored pose, is that shape's right hand
+    # a mirrored left hand of a shape, in any pose, is that shape's right hand in the same pose
     rng = np.random.default_rng(4)
     beta, pose = rng.standard_normal(10), np.zeros(48)
     pose[3:] = 0.5 * rng.standard_normal(45)
-    mirror_pose = (pose.reshape(16, 3) * [1, -1, -1]).ravel()
     r = ds.generate(np.append(beta, 0)[None], pose[None])
-    left = ds.generate(np.append(beta, 1)[None], mirror_pose[None])
-    np.testing.assert_allclose(left, r, atol=1e-5)
+    np.testing.assert_allclose(ds.generate(np.append(beta, 1)[None], pose[None]), r, atol=1e-5)
     assert np.abs(r).max() > 0.05
+
+
+def test_a_left_shape_in_a_right_hands_pose_is_its_right_hand_in_that_pose(hands):
+    """Table 1's pairs across sides: generate(shape of a left hand, pose of a right hand)."""
+    tmp_path, right = hands
+    write_body_model(tmp_path / "MANO_LEFT.pkl", _mirrored(right, release_bug=True))
+    ds = load("mano", split="all", model=str(tmp_path / "MANO_RIGHT.pkl"), left_model=str(tmp_path / "MANO_LEFT.pkl"),
+              num_shapes=4, num_poses=6)
+    left_rows, right_rows = np.flatnonzero(ds.families == 1), np.flatnonzero(ds.families == 0)
+    a, b = left_rows[[0, 7]], right_rows[[3, 10]]
+    as_right = ds.shape_params[a].copy()
+    as_right[:, -1] = 0
+    np.testing.assert_allclose(ds.generate(ds.shape_params[a], ds.pose_params[b]),
+                               ds.generate(as_right, ds.pose_params[b]), atol=1e-5)
+    # and a left hand of the data set is its shape's right hand in its (stored) pose
+    np.testing.assert_allclose(ds.vertices[a], ds.generate(as_right, ds.pose_params[a]), atol=1e-5)
+    # the meshes differ across the pairs: the comparison is of posed hands
+    assert np.abs(ds.generate(ds.shape_params[a], ds.pose_params[b]) - ds.vertices[a]).max() > 1e-2
+
+
+def test_rows_naming_a_model_that_is_not_given_are_refused(hands):
+    tmp_path, _ = hands
+    right = BodyModel(tmp_path / "MANO_RIGHT.pkl")
+    meshes = ModelMeshes([right, None], np.zeros((2, 11), np.float32), np.zeros((2, 48), np.float32))
+    with pytest.raises(ValueError, match="shape parameters name model 1, which is not given"):
+        meshes.make(np.array([[0.0] * 10 + [0.0], [0.0] * 10 + [1.0]]), np.zeros((2, 48)))
+    with pytest.raises(ValueError, match="shape parameters name model 1, which is not given"):
+        ModelMeshes([right, None], np.ones((1, 11), np.float32), np.zeros((1, 48), np.float32))
 
 
 # --------------------------------------------------------------------------------------------------

@@ -12,13 +12,17 @@ each subject is a shape ``beta ~ N(0, I)`` over the model's shape components (MA
 ``num_poses`` poses, even ones are training poses (rows of ``hands_coeffs`` drawn uniformly), odd ones
 draws from ``N(mean, cov)`` of those coefficients. A pose's 45 joint angles are
 ``hands_mean + coeffs @ hands_components`` (MANO's own convention), the global orientation 0. With a left
-model, odd subjects are left hands: posed by the left model with its own pose PCA, then mirrored in x, so
-that every mesh is a right hand of the right model's topology.
+model, odd subjects are left hands: their poses drawn from the left model's own pose PCA, posed by the
+left model, then mirrored in x, so that every mesh is a right hand of the right model's topology.
 
-Parameters: ``shape_params (N, B + 1)`` (the betas, then the side: 0 right, 1 left), ``pose_params (N, 48)``
-(axis-angle of the root and the 15 hand joints, in the side's model). :attr:`MeshDataset.vertices` makes
-the meshes on demand (:class:`~.parametric.ModelMeshes`); ``generate`` builds any shape in any pose of
-its side.
+Parameters: ``shape_params (N, B + 1)`` (the betas, then the side: 0 right, 1 left; ``model_index_columns``
+1), ``pose_params (N, 48)`` (axis-angle of the root and the 15 hand joints). Every pose is kept in the
+right hand's frame: a left hand's pose, drawn in the left model's frame, is stored mirrored (each joint's
+axis-angle ``(x, y, z) -> (x, -y, -z)``) and mirrored back when the left model poses it
+(:class:`~.parametric.ModelMeshes`). So one pose row is one pose of either hand: ``generate(shape of a
+left hand, pose of a right hand)`` is the left hand's shape, made a right hand, in that pose, as Table 1's
+pairs across sides need, and retrieval compares the poses of both sides in one frame.
+:attr:`MeshDataset.vertices` makes the meshes on demand.
 """
 
 from __future__ import annotations
@@ -65,16 +69,17 @@ def read_mano(path, side: str = "right") -> BodyModel:
 
 
 def _fix_left_shapedirs(left: BodyModel, right: BodyModel) -> None:
-    """MANO_LEFT.pkl as released carries the right hand's x shape directions instead of their mirror
-    (smplx issue 48): where they equal the right's, mirror them, so that a mirrored left hand of a shape
-    is that shape's right hand."""
+    """As released, MANO_LEFT.pkl's x shape directions equal the right hand's instead of being their
+    mirror: where they do, mirror them, so that a mirrored left hand of a shape is that shape's right
+    hand."""
     if left.shapedirs.shape == right.shapedirs.shape and np.abs(left.shapedirs[:, 0] - right.shapedirs[:, 0]).sum() < 1:
         left.shapedirs = left.shapedirs.copy()
         left.shapedirs[:, 0] *= -1
 
 
 def _poses(model: BodyModel, n: int, rng: np.random.Generator) -> np.ndarray:
-    """``(n, 48)`` float64: training poses at even rows, draws of their Gaussian at odd rows."""
+    """``(n, 48)`` float64 axis-angle in ``model``'s own frame: training poses at even rows, draws of
+    their Gaussian at odd rows."""
     coeffs = model.hands_coeffs
     k = coeffs.shape[1]
     c = np.empty((n, k))
@@ -128,7 +133,9 @@ def load_mano(
     side = np.arange(num_shapes) % len(models)
     beta = np.random.default_rng([seed, 1]).standard_normal((num_shapes, right.num_betas))
     rng = np.random.default_rng([seed, 2])
-    pose = np.concatenate([_poses(models[s], num_poses, rng) for s in side])
+    # in the right hand's frame: a left hand's pose (the left model's PCA) mirrored, per joint
+    flip = np.tile([1.0, -1.0, -1.0], right.num_joints)
+    pose = np.concatenate([_poses(models[s], num_poses, rng) * (flip if mirror[s] else 1.0) for s in side])
     shape_params = np.repeat(np.concatenate([beta, side[:, None]], axis=1), num_poses, axis=0).astype(np.float32)
     meshes = ModelMeshes(models, shape_params, pose.astype(np.float32), mirror)
     hands = "right hands and mirrored left hands in turn" if left_model is not None else "right hands"

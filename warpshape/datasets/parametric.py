@@ -5,8 +5,15 @@ large to hold as vertices (AMASS at the paper's protocol: 10^5 meshes of 6,890 v
 models (AMASS: the gender's; MANO: the side's) and a row of pose parameters. Reading it
 (``meshes[i]``, ``meshes[a:b]``, ``meshes[index_array]``, ``np.asarray(meshes[...])``) poses those rows
 with torch on the CPU; :meth:`ModelMeshes.on` gives the same meshes on a training device, posed there
-batch by batch. Both go through :meth:`ModelMeshes.make`, so the trainer on the CPU sees exactly the
-arrays the evaluation reads. Every mesh is centred (vertex mean subtracted), float32, in metres.
+batch by batch. Both go through :meth:`ModelMeshes.make`, so the trainer on the CPU sees the arrays the
+evaluation reads, to float32 rounding (a mesh made alone and the same mesh made in a batch may differ in
+the last bits of a float32). Every mesh is centred (vertex mean subtracted), float32, in metres.
+
+A model may be mirrored in x (MANO's left hand, whose meshes are made right hands). Pose rows are kept in
+the frame of the unmirrored models for every model, so that a row is one pose whichever model poses it
+(``generate(left shape, right hand's pose)`` is that shape in that pose): before a mirrored model poses a
+row, each joint's axis-angle is mirrored as the rotation is, ``(x, y, z) -> (x, -y, -z)`` (the rotation
+conjugated by the reflection), and its mesh is mirrored after.
 """
 
 from __future__ import annotations
@@ -25,8 +32,12 @@ class ModelMeshes:
         models: the body models (:class:`~.body_model.BodyModel`), all of one topology; an entry may be
             ``None`` if no row uses it.
         shape_params: ``(N, B + 1)`` float32: shape coefficients, then the index of the row's model.
-        pose_params: ``(N, 3 J)`` float32 axis-angle per joint (radians).
+        pose_params: ``(N, 3 J)`` float32 axis-angle per joint (radians), in the frame of the unmirrored
+            models (see the module docstring).
         mirror: per model, whether its meshes are mirrored in x (MANO's left hands made right hands).
+
+    Raises:
+        ValueError: if the rows and the models do not agree (counts, a row naming a model not given).
     """
 
     dtype = np.dtype(np.float32)
@@ -64,11 +75,15 @@ class ModelMeshes:
 
         Args:
             shape_params: ``(M, B + 1)`` as :attr:`shape_params` (NumPy or a tensor).
-            pose_params: ``(M, 3 J)``.
+            pose_params: ``(M, 3 J)`` axis-angle (radians), in the unmirrored models' frame.
             device: torch device (default: the CPU, or the tensors' device).
 
         Returns:
             ``(M, V, 3)`` float32 torch tensor on ``device``, centred per mesh, metres.
+
+        Raises:
+            ValueError: if a row names a model that is not given (or none), its model takes poses of
+                another width, or more shape coefficients than it has shape directions.
         """
         import torch
 
@@ -79,6 +94,9 @@ class ModelMeshes:
         codes = b[:, -1].round().long()
         if len(codes) and (int(codes.min()) < 0 or int(codes.max()) >= len(self.models)):
             raise ValueError(f"shape parameters' last column must name one of {len(self.models)} models")
+        for c, model in enumerate(self.models):
+            if model is None and bool((codes == c).any()):  # else those rows would stay uninitialised memory
+                raise ValueError(f"shape parameters name model {c}, which is not given")
         out = torch.empty((len(b), self.num_vertices, 3), dtype=torch.float32, device=b.device)
         for c, model in enumerate(self.models):
             if model is None:
@@ -86,18 +104,24 @@ class ModelMeshes:
             rows = (codes == c).nonzero()[:, 0]
             if len(rows) == 0:
                 continue
-            betas = b[rows, : min(b.shape[1] - 1, model.num_betas)]
             if t.shape[1] != 3 * model.num_joints:
                 raise ValueError(f"{model.path}: {model.name} takes poses of {3 * model.num_joints} numbers, got {t.shape[1]}")
-            v = model.pose(betas, t[rows])
+            pose = t[rows]
+            if self.mirror[c]:  # the row's pose, mirrored into this model's frame
+                pose = pose * _mirrored_axis_angle(model.num_joints, pose)
+            v = model.pose(b[rows, :-1], pose)
             if self.mirror[c]:
                 v = v * torch.tensor([-1.0, 1.0, 1.0], dtype=v.dtype, device=v.device)
             out[rows] = v
         return out - out.mean(dim=1, keepdim=True)
 
     def _rows(self, key) -> np.ndarray:
-        idx = np.arange(len(self))[key]
-        return np.atleast_1d(idx)
+        """``(M,)`` int64 row indices of an index, slice, index array or boolean mask."""
+        if isinstance(key, slice):
+            return np.arange(*key.indices(len(self)), dtype=np.int64)
+        if np.ndim(key) == 0:  # one row (checked by the caller): no arange of every row
+            return np.array([int(key) % max(len(self), 1)], dtype=np.int64)
+        return np.atleast_1d(np.arange(len(self))[key])
 
     def __getitem__(self, key) -> np.ndarray:
         """``meshes[i]`` ``(V, 3)``; ``meshes[slice | index array | bool mask]`` ``(M, V, 3)``: float32."""
@@ -188,9 +212,25 @@ class DeviceMeshes:
             yield self[torch.arange(s, min(s + size, len(self)), device=self.device)]
 
 
+def _mirrored_axis_angle(num_joints: int, like):
+    """``(3 J,)`` factors ``(1, -1, -1)`` per joint: an axis-angle times them is its mirror in x (a
+    tensor of ``like``'s dtype and device)."""
+    import torch
+
+    return torch.tensor([1.0, -1.0, -1.0], dtype=like.dtype, device=like.device).repeat(num_joints)
+
+
 def on_device(vertices, device):
-    """``vertices`` for the training loop on ``device``: a tensor of an array's meshes (as before), or
-    the :class:`DeviceMeshes` of meshes made on demand."""
+    """``vertices`` for the training loop on ``device``.
+
+    Args:
+        vertices: ``(N, V, 3)`` float32 meshes: an array (or tensor), or a :class:`ModelMeshes`.
+        device: a torch device.
+
+    Returns:
+        a ``(N, V, 3)`` float32 tensor on ``device`` of an array's meshes (as before), or the
+        :class:`DeviceMeshes` that makes meshes kept as parameters there, batch by batch.
+    """
     if isinstance(vertices, ModelMeshes):
         return vertices.on(device)
     import torch
