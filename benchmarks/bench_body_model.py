@@ -2,7 +2,7 @@
 against the training step they feed.
 
     python benchmarks/bench_body_model.py [--sequences 11112] [--frames 100] [--frame-step 10] [--batch 64]
-                                          [--steps 3] [--data DIR] [--json OUT]
+                                          [--steps 3] [--norm-meshes 2048] [--data DIR] [--json OUT]
 
 1. Loading: a simulated AMASS tree (:func:`warpshape.synthetic.write_amass_sequence`, the SMPL+H release's
    files, stored uncompressed as AMASS's) of ``--sequences`` sequences of ``--frames`` frames under 344
@@ -20,6 +20,12 @@ against the training step they feed.
    that training set, where the step's ``data`` time is the making of its ``3 x B`` meshes (x1, x2, x3);
    making ``B`` meshes alone (``ModelMeshes.on("cpu")[index]``, mixed genders) is timed in the same
    process. One untimed step first; medians of ``--steps`` steps (and of 10 makings).
+3. The normalisation pass of ``build_model`` (the per-vertex mean and the RMS deviation of the training
+   meshes, made on demand): ``ModelMeshes.moments`` (one pass, float64 sums of the coordinates and
+   their squares, made on the given device) against its peer, the two-pass NumPy path it replaced
+   (:func:`two_pass_moments`: every mesh made twice on the CPU, through indexing), on the first
+   ``--norm-meshes`` meshes of the paper-sized set, on the CPU, in one process; each timed once, and
+   extrapolated linearly to the whole set (both cost the same per mesh whatever the count).
 
 The simulated tree is written once under ``--data`` (default a temporary folder, removed at the end).
 """
@@ -106,7 +112,7 @@ def child_step(args) -> None:
     ds = load("amass", split="all", root=str(args.data / "small"), body_model=str(args.data / "smplh"),
               frame_step=20, quiet=True, cache=False)
     torch.manual_seed(0)
-    model = build_model(ds, ModelConfig())
+    model = build_model(ds, ModelConfig(), device="cpu")
     meshes = ds.vertices.on("cpu")
     rng = np.random.default_rng(0)
     make = []
@@ -135,9 +141,52 @@ def child_step(args) -> None:
         torch_threads=torch.get_num_threads())), flush=True)
 
 
+def two_pass_moments(meshes):
+    """The normalisation pass as it was: the mean in one pass over NumPy chunks of the meshes (made on
+    the CPU by indexing), the squared deviations from it in a second."""
+    import numpy as np
+
+    from warpshape.datasets.parametric import CHUNK
+
+    mean = np.zeros((meshes.num_vertices, 3))
+    for s in range(0, len(meshes), CHUNK):
+        mean += meshes[s : s + CHUNK].astype(np.float64).sum(axis=0)
+    mean /= max(len(meshes), 1)
+    square = 0.0
+    for s in range(0, len(meshes), CHUNK):
+        square += float(np.square(meshes[s : s + CHUNK].astype(np.float64) - mean).sum())
+    return mean, float(np.sqrt(square / max(len(meshes) * meshes.num_vertices * 3, 1)))
+
+
+def child_norm(args) -> None:
+    import numpy as np
+
+    import warpshape  # noqa: F401  (before torch)
+    import torch
+
+    from warpshape.datasets import load
+
+    ds = load("amass", split="all", root=str(args.data / "amass"), body_model=str(args.data / "smplh"),
+              frame_step=args.frame_step, quiet=True)
+    subset = ds.vertices.rows(np.arange(min(args.norm_meshes, len(ds))))
+    subset[0:1]  # the models' float32 copies, made once
+    t = time.perf_counter()
+    old_mean, old_rms = two_pass_moments(subset)
+    old = time.perf_counter() - t
+    t = time.perf_counter()
+    mean, rms = subset.moments("cpu")
+    new = time.perf_counter() - t
+    scale = len(ds) / len(subset)
+    print("RESULT " + json.dumps(dict(
+        meshes=len(subset), total_meshes=len(ds), two_pass_s=old, one_pass_s=new, speedup=old / new,
+        two_pass_total_min=old * scale / 60, one_pass_total_min=new * scale / 60,
+        max_mean_difference=float(np.abs(mean - old_mean).max()), rms_relative_difference=abs(rms / old_rms - 1),
+        torch_threads=torch.get_num_threads())), flush=True)
+
+
 def _child(mode: str, args) -> dict:
     cmd = [sys.executable, __file__, "--child", mode, "--data", str(args.data), "--frame-step", str(args.frame_step),
-           "--batch", str(args.batch), "--steps", str(args.steps)]
+           "--batch", str(args.batch), "--steps", str(args.steps), "--norm-meshes", str(args.norm_meshes)]
     r = subprocess.run(cmd, capture_output=True, text=True, env={**os.environ, "OMP_WAIT_POLICY": "PASSIVE"})
     line = [x for x in r.stdout.splitlines() if x.startswith("RESULT ")]
     if r.returncode or not line:
@@ -153,12 +202,13 @@ def main() -> None:
     p.add_argument("--vertices", type=int, default=6890)
     p.add_argument("--batch", type=int, default=64)
     p.add_argument("--steps", type=int, default=3)
+    p.add_argument("--norm-meshes", type=int, default=2048, help="meshes of the normalisation pass's timing")
     p.add_argument("--data", type=Path, default=None, help="where the simulated tree goes (kept if given)")
     p.add_argument("--json", help="write the results here")
-    p.add_argument("--child", choices=["load", "step"], help=argparse.SUPPRESS)
+    p.add_argument("--child", choices=["load", "step", "norm"], help=argparse.SUPPRESS)
     args = p.parse_args()
     if args.child:
-        return child_load(args) if args.child == "load" else child_step(args)
+        return {"load": child_load, "step": child_step, "norm": child_norm}[args.child](args)
     keep = args.data is not None
     args.data = args.data or Path(tempfile.mkdtemp(prefix="bench-amass-"))
     cache = tempfile.mkdtemp(prefix="bench-amass-cache-")
@@ -179,9 +229,15 @@ def main() -> None:
               f"{step['batch']} meshes {1000 * step['make_batch_s']:.0f} ms = {100 * step['make_batch_share']:.1f} % of "
               f"a training step ({step['step_s']:.2f} s); the step's own data time (3 x {step['batch']} meshes) "
               f"{1000 * step['step_data_s']:.0f} ms = {100 * step['step_data_share']:.1f} %")
+        norm = _child("norm", args)
+        print(f"normalisation pass over {norm['meshes']} meshes on the CPU ({norm['torch_threads']} torch threads): "
+              f"one pass {norm['one_pass_s']:.1f} s, the two-pass peer {norm['two_pass_s']:.1f} s "
+              f"({norm['speedup']:.2f}x); for all {norm['total_meshes']} meshes {norm['one_pass_total_min']:.1f} min "
+              f"against {norm['two_pass_total_min']:.1f} min; largest mean difference {norm['max_mean_difference']:.1e} m, "
+              f"rms relative difference {norm['rms_relative_difference']:.1e}")
         print("load average: " + " ".join(f"{x:.2f}" for x in os.getloadavg()))
         if args.json:
-            Path(args.json).write_text(json.dumps(dict(load_cold=cold, load_cached=warm, step=step,
+            Path(args.json).write_text(json.dumps(dict(load_cold=cold, load_cached=warm, step=step, norm=norm,
                                                        loadavg=os.getloadavg()), indent=2))
     finally:
         shutil.rmtree(cache, ignore_errors=True)

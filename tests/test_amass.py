@@ -314,6 +314,31 @@ def test_retrieval_measures_shape_on_the_betas_alone(amass):
             assert report["retrieval"][key][by] == pytest.approx(want[by], rel=1e-9), (key, by)
 
 
+def test_normalisation_is_one_pass_on_the_training_device(amass, monkeypatch):
+    """build_model's mean and scale of meshes made on demand: each mesh made once, where training runs,
+    and the moments those of the dense array."""
+    import warpshape.datasets.parametric as parametric
+    from warpshape.model import ModelConfig
+    from warpshape.train.trainer import build_model
+
+    d, _, _ = amass
+    monkeypatch.setattr(parametric, "CHUNK", 8)  # several chunks
+    lazy = load("amass", split="train", **_opts(d, frame_step=40))
+    dense = np.asarray(lazy.vertices).astype(np.float64)
+    calls, make = [], ModelMeshes.make
+
+    def counting(self, b, t, device=None):
+        calls.append((len(b), None if device is None else torch.device(device).type))
+        return make(self, b, t, device)
+
+    monkeypatch.setattr(ModelMeshes, "make", counting)
+    build_model(lazy, ModelConfig(shape_dim=4, pose_dim=8, min_coarse_vertices=30, hops=(1, 1, 1, 1)), device="cpu")
+    assert sum(n for n, _ in calls) == len(lazy) > 16 and {dev for _, dev in calls} == {"cpu"}
+    mean, rms = lazy.vertices.moments()
+    np.testing.assert_allclose(mean, dense.mean(axis=0), rtol=0, atol=1e-12)
+    assert rms == pytest.approx(float(np.sqrt(np.square(dense - dense.mean(axis=0)).mean())), rel=1e-10)
+
+
 def test_trainer_on_meshes_made_per_batch_equals_it_on_their_array(amass, tmp_path):
     """The trainer's one change: the same meshes, made per batch or held as one array, train alike."""
     import copy

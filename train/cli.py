@@ -136,7 +136,7 @@ def _run(args, parser) -> int:
                 device = parse_device(f"cuda:{int(os.environ.get('LOCAL_RANK', 0))}", "--device (per process)")
             except ValueError as exc:
                 parser.error(str(exc))
-        train_set, val_set, config, model, options = _prepare(args, parser, rank)
+        train_set, val_set, config, model, options = _prepare(args, parser, rank, device)
         # Only process 0 writes, so only it locks the folder; the others learn whether it could.
         lock, problem = None, None
         try:
@@ -172,7 +172,7 @@ def _run(args, parser) -> int:
             dist.destroy_process_group()
 
 
-def _prepare(args, parser, rank: int):
+def _prepare(args, parser, rank: int, device=None):
     """The data, schedule and fresh model the arguments ask for (each refused in one line)."""
     from warpshape.datasets import dataset_options, load
     from warpshape.model import ModelConfig, default_code_sizes
@@ -201,7 +201,7 @@ def _prepare(args, parser, rank: int):
     model_config = ModelConfig(**PRESET_MODELS[args.preset], shape_dim=args.shape_dim or shape_dim,
                                pose_dim=args.pose_dim or pose_dim, kernels=args.kernels)
     try:
-        model = build_model(train_set, model_config, args.seed)
+        model = build_model(train_set, model_config, args.seed, device=device)
     except ValueError as exc:
         parser.error(f"{train_set.name} ({train_set.num_vertices} vertices): cannot build the model: {exc}")
     return train_set, val_set, config, model, options

@@ -484,13 +484,18 @@ def check_resumable(path, saved_config: dict, config: TrainConfig, epochs: str =
                          f"other settings cannot be resumed with that preset: train a new one, with {new_run})")
 
 
-def build_model(train_set, model_config=None, seed: int = 0):
+def build_model(train_set, model_config=None, seed: int = 0, device=None):
     """A fresh autoencoder on ``train_set``'s topology, its hierarchy built from the mean training mesh.
 
-    The initial weights depend only on ``seed``.
+    The initial weights depend only on ``seed``. ``device``: where meshes kept as body-model parameters
+    are made for the mean and the normalisation, one pass (default: :func:`default_device`, where the
+    trainer trains); an array's meshes are averaged in NumPy as always. The model stays on the CPU.
     """
     from warpshape.model import ShapePoseAutoencoder
 
+    moments = getattr(train_set.vertices, "moments", None)
+    if moments is not None:  # made on demand: one pass on the training device, kept for both uses below
+        moments(device if device is not None else default_device())
     torch.manual_seed(seed)
     model = ShapePoseAutoencoder(train_set.vertices.mean(axis=0), train_set.faces, model_config)
     model.set_normalization(train_set.vertices)

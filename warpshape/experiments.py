@@ -66,7 +66,7 @@ def train_or_resume(train_set, val_set, out_dir: Path, config, model_config, dat
     from .train.rundir import RunLock, clear_run
     from .train.trainer import Trainer, build_model
 
-    model = build_model(train_set, model_config, config.seed)
+    model = build_model(train_set, model_config, config.seed, device=device)
     with RunLock(out_dir):
         trainer = Trainer(model, train_set, val_set, config, out_dir, device=device, dataset_info=dataset_info,
                           quiet=quiet)

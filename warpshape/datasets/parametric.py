@@ -53,6 +53,9 @@ class ModelMeshes:
         self.num_vertices = first.num_vertices
         if len(self.shape_params) != len(self.pose_params):
             raise ValueError(f"{len(self.shape_params)} shape rows but {len(self.pose_params)} pose rows")
+        bad = ~(np.isfinite(self.shape_params).all(axis=1) & np.isfinite(self.pose_params).all(axis=1))
+        if bad.any():
+            raise ValueError(f"parameter rows {np.flatnonzero(bad)[:5].tolist()} hold values that are not finite")
         codes = np.unique(self.shape_params[:, -1]).astype(np.int64) if len(self.shape_params) else []
         for c in codes:
             if not 0 <= c < len(self.models) or self.models[c] is None:
@@ -155,18 +158,37 @@ class ModelMeshes:
         return ModelMeshes(self.models, self.shape_params[idx], self.pose_params[idx], self.mirror)
 
     # ----------------------------------------------------------------------------------------------
-    def moments(self) -> tuple[np.ndarray, float]:
+    def moments(self, device=None) -> tuple[np.ndarray, float]:
         """``(mean (V, 3), rms)`` float64 over all meshes: the per-vertex mean, and the root mean square
-        of every coordinate's deviation from it (metres), in two passes of :data:`CHUNK` meshes (kept)."""
+        of every coordinate's deviation from it (metres).
+
+        One pass over the meshes, made :data:`CHUNK` at a time on ``device`` (default the CPU; the
+        trainer's device, so a GPU run does not pose the set on the CPU first), summing per vertex the
+        coordinates and their squares in float64: ``rms^2 = sum_v (S2_v - S_v^2 / N) / (3 N V)``, which
+        float64 keeps exact to far below float32 rounding for metre-sized meshes. Kept: a later call,
+        on any device, returns the same numbers.
+
+        Raises:
+            ValueError: if a mesh made holds values that are not finite.
+        """
         if self._moments is None:
-            mean = np.zeros((self.num_vertices, 3))
+            import torch
+
+            dev = torch.device(device) if device is not None else torch.device("cpu")
+            b = torch.as_tensor(self.shape_params, device=dev)
+            t = torch.as_tensor(self.pose_params, device=dev)
+            total = torch.zeros((self.num_vertices, 3), dtype=torch.float64, device=dev)
+            square = torch.zeros_like(total)
             for s in range(0, len(self), CHUNK):
-                mean += self[s : s + CHUNK].astype(np.float64).sum(axis=0)
-            mean /= max(len(self), 1)
-            square = 0.0
-            for s in range(0, len(self), CHUNK):
-                square += float(np.square(self[s : s + CHUNK].astype(np.float64) - mean).sum())
-            self._moments = (mean, float(np.sqrt(square / max(len(self) * self.num_vertices * 3, 1))))
+                x = self.make(b[s : s + CHUNK], t[s : s + CHUNK], dev).double()
+                total += x.sum(dim=0)
+                square += x.square().sum(dim=0)
+            if not bool(torch.isfinite(total).all() and torch.isfinite(square).all()):
+                raise ValueError("meshes made from the body-model parameters hold values that are not finite")
+            n = max(len(self), 1)
+            mean = total / n
+            deviation = (square - total * mean).sum().clamp_min(0.0) / max(len(self) * self.num_vertices * 3, 1)
+            self._moments = (mean.cpu().numpy(), float(deviation.sqrt()))
         return self._moments
 
     def mean(self, axis=0) -> np.ndarray:
