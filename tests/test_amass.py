@@ -362,6 +362,32 @@ def test_trainer_on_meshes_made_per_batch_equals_it_on_their_array(amass, tmp_pa
     np.testing.assert_allclose(histories[1], histories[0], rtol=1e-5)
 
 
+def test_supervised_targets_are_made_on_the_training_device(amass, tmp_path):
+    """The supervised variant's x3-shape-in-x2-pose meshes: made by the torch LBS where training runs, not
+    posed through generate() on the CPU and copied, and equal to generate()'s to float32 rounding."""
+    import dataclasses
+
+    from warpshape.model import ModelConfig
+    from warpshape.train.trainer import TrainConfig, Trainer, build_model
+
+    d, _, _ = amass
+    lazy = load("amass", split="train", **_opts(d, frame_step=40))
+
+    def cpu_posing(shape_params, pose_params):
+        raise AssertionError("the supervised targets were posed through generate()")
+
+    guarded = dataclasses.replace(lazy, generator=cpu_posing)
+    model = build_model(lazy, ModelConfig(shape_dim=4, pose_dim=8, min_coarse_vertices=30, hops=(1, 1, 1, 1)), device="cpu")
+    trainer = Trainer(model, guarded, None, TrainConfig(epochs=1, batch_size=8, val_pairs=0, variant="supervised"),
+                      tmp_path, device="cpu", quiet=True)
+    idx = next(iter(trainer._batches(1)))
+    truth = trainer._proxy(idx, None, None, None, {})
+    assert truth.device.type == "cpu" and truth.dtype == torch.float32
+    np.testing.assert_allclose(truth.numpy(), lazy.generate(lazy.shape_params[idx[:, 2]], lazy.pose_params[idx[:, 1]]),
+                               atol=1e-6)
+    assert np.isfinite(trainer.train_epoch()["loss"])
+
+
 # --------------------------------------------------------------------------------------------------
 # MANO
 # --------------------------------------------------------------------------------------------------

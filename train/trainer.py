@@ -225,6 +225,9 @@ class Trainer:
         if variant == "no-self-consistency":
             return None
         if variant == "supervised":
+            make_rows = getattr(self.data, "make_rows", None)
+            if make_rows is not None:  # kept as parameters: made where training runs, as the batch is
+                return make_rows(idx[:, 2], idx[:, 1])
             ds = self.train_set
             mesh = ds.generate(ds.shape_params[idx[:, 2]], ds.pose_params[idx[:, 1]])
             return torch.as_tensor(mesh, device=self.device)
@@ -253,7 +256,8 @@ class Trainer:
     def step(self, idx: np.ndarray, generator: torch.Generator, timings: dict) -> dict:
         """One training step on triplets ``idx (B, 3)``; returns this rank's losses."""
         t0 = time.perf_counter()
-        x1, x2, x3 = (self.data[torch.as_tensor(idx[:, k], device=self.device)] for k in range(3))
+        # one read of 3 B meshes (one making of them, for meshes kept as parameters)
+        x1, x2, x3 = self.data[torch.as_tensor(idx.T.reshape(-1), device=self.device)].split(len(idx))
         t1 = time.perf_counter()
         timings["data"] += t1 - t0
         arap_before = timings["arap"]

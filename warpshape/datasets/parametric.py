@@ -206,7 +206,8 @@ class DeviceMeshes:
     """:class:`ModelMeshes` on a torch device: ``meshes[index_tensor]`` poses the rows there.
 
     Supports what the training loop needs of a tensor of all meshes: ``len``, indexing by an index
-    tensor (or array) giving ``(B, V, 3)`` float32 on the device, and ``split(n)``.
+    tensor (or array) giving ``(B, V, 3)`` float32 on the device, and ``split(n)``; and
+    :meth:`make_rows`, one row's shape in another's pose.
     """
 
     def __init__(self, meshes: ModelMeshes, device):
@@ -226,6 +227,16 @@ class DeviceMeshes:
 
         index = torch.as_tensor(index, device=self.device)
         return self.meshes.make(self.shape_params[index], self.pose_params[index], self.device)
+
+    def make_rows(self, shape_rows, pose_rows):
+        """The shapes of rows ``shape_rows (M,)`` in the poses of rows ``pose_rows (M,)`` (index arrays or
+        tensors), made on the device: ``(M, V, 3)`` float32, centred, metres (the generator's meshes, to
+        float32 rounding; the supervised variant's targets)."""
+        import torch
+
+        a = torch.as_tensor(shape_rows, device=self.device)
+        b = torch.as_tensor(pose_rows, device=self.device)
+        return self.meshes.make(self.shape_params[a], self.pose_params[b], self.device)
 
     def split(self, size: int):
         import torch
