@@ -251,6 +251,9 @@ def test_bad_input_is_one_line_and_exit_2(amass, tmp_path, capsys):
     arrays = body_model_arrays("mano", 100)
     del arrays["hands_components"]
     write_body_model(mano, arrays)
+    with_model = tmp_path / "with_model"  # a body model's folder inside the root, not the one given
+    write_amass_sequence(with_model / "CMU" / "01" / "01_poses.npz", 50, "male")
+    write_body_model(with_model / "smplh" / "male" / "model.npz", body_model_arrays("smplh", V, seed=10))
     out = tmp_path / "run"
     cases = [
         (["--dataset", "amass", "--amass-root", str(root), "--body-model", str(tmp_path / "nowhere")],
@@ -262,6 +265,10 @@ def test_bad_input_is_one_line_and_exit_2(amass, tmp_path, capsys):
         (["--dataset", "amass", "--amass-root", str(root), "--body-model", str(only_male)],
          "no female SMPL+H model (female/model.npz", "for the female sequences"),
         (["--dataset", "mano", "--mano-model", str(mano)], "MANO_RIGHT.pkl: no 'hands_components'", "mano.is.tue.mpg.de"),
+        (["--dataset", "smal", "--amass-root", str(root)], "smal: got an unexpected option 'root' (--amass-root), "
+         "an option of amass", ""),
+        (["--dataset", "amass", "--amass-root", str(with_model), "--body-model", str(model)],
+         "model.npz: no 'poses' array", "a body-model file, not an AMASS sequence"),
         (["--dataset", "mano", "--mano-model", str(tmp_path / "MANO_RIGHT_missing.pkl")],
          "no such file; MANO (MANO_RIGHT.pkl, MANO_LEFT.pkl) is a registered download from mano.is.tue.mpg.de", ""),
     ]
@@ -274,24 +281,54 @@ def test_bad_input_is_one_line_and_exit_2(amass, tmp_path, capsys):
         assert not out.exists()  # refused before any work
 
 
-def test_train_and_eval_on_amass(amass, tmp_path, capsys):
-    from warpshape.apps import eval_main
+def test_train_eval_and_retrieve_on_amass(amass, tmp_path, capsys, monkeypatch):
+    from warpshape.apps import eval_main, retrieve_main
     from warpshape.checkpoint import read_checkpoint
+    from warpshape.evaluation import pose_transfer_pairs
+    from warpshape.mesh import save_mesh
+    from warpshape.model import load_model
 
     d, _, _ = amass
     out = tmp_path / "run"
-    code, cap = _train_main(capsys, "--dataset", "amass", "--amass-root", str(d / "smplh_release"), "--body-model",
-                            str(d / "smplh"), "--frame-step", "25", "--epochs", "1", "--batch-size", "8",
+    monkeypatch.chdir(d)  # the data given by relative paths, as typed in a shell
+    code, cap = _train_main(capsys, "--dataset", "amass", "--amass-root", "smplh_release", "--body-model", "smplh",
+                            "--frame-step", "25", "--epochs", "1", "--batch-size", "8",
                             "--shape-dim", "4", "--pose-dim", "8", "--val-pairs", "8", "--quiet", "--out", str(out))
     assert code == 0, cap.err
     assert "AMASS" in cap.out and "epoch 1" in cap.out and "val pose transfer" in cap.out
+    # monitored on AMASS's validation sub-datasets, not on its test ones
+    validation = load("amass", split="validation", **_opts(d, frame_step=25))
+    assert f"{len(validation)} held out (validation split)" in cap.out
     info = read_checkpoint(out)["dataset"]
-    assert info["name"] == "amass" and info["options"]["root"] == str(d / "smplh_release")
+    assert info["name"] == "amass" and info["options"]["root"] == str((d / "smplh_release").resolve())
+    assert info["options"]["body_model"] == str((d / "smplh").resolve())
+    monkeypatch.chdir(tmp_path)  # the checkpoint's data found from another folder
     code = eval_main(["--checkpoint", str(out), "--pairs", "8", "--json", str(tmp_path / "r.json")])
     report = json.loads((tmp_path / "r.json").read_text())
-    assert code == 0 and report["dataset"] == "amass" and report["split"] == "test"
-    assert report["meshes"] == len(load("amass", split="test", **_opts(d, frame_step=25)))
-    assert 0 < report["pose_transfer_mm"]["mean"] < 1e4 and "retrieval" in report
+    test = load("amass", split="test", **_opts(d, frame_step=25))
+    assert code == 0 and report["dataset"] == "amass" and report["split"] == "test" and report["meshes"] == len(test)
+    # the pose-transfer error against the body model posed here, independently of generate()
+    model = load_model(out)
+    one_way = pose_transfer_pairs(test.subjects, 4, 0)
+    pairs = np.concatenate([one_way, one_way[:, ::-1]])
+    errors = []
+    for a, b in pairs:
+        gender = ("female", "male", "neutral")[int(test.shape_params[a, 16])]
+        truth = BodyModel(d / "smplh" / gender / "model.npz").pose(test.shape_params[a : a + 1, :16],
+                                                                   test.pose_params[b : b + 1])[0]
+        with torch.no_grad():
+            pred = model.transfer(torch.as_tensor(test.vertices[[a]]), torch.as_tensor(test.vertices[[b]]))[0].double().numpy()
+        errors.append(1000 * np.linalg.norm((pred - pred.mean(0)) - (truth - truth.mean(0)), axis=1).mean())
+    assert report["pose_transfer_mm"]["mean"] == pytest.approx(float(np.mean(errors)), abs=1e-3)
+    assert report["pose_transfer_mm"]["mean"] > 1.0 and "retrieval" in report
+    # warpshape-retrieve takes the data-file options too
+    save_mesh(tmp_path / "query.obj", test.vertices[0], test.faces)
+    capsys.readouterr()
+    code = retrieve_main(["--checkpoint", str(out), "--query", str(tmp_path / "query.obj"), "--by", "shape", "--k", "3",
+                          "--dataset", "amass", "--amass-root", str(d / "smplh_release"), "--body-model", str(d / "smplh"),
+                          "--frame-step", "25"])
+    lines = capsys.readouterr().out.strip().splitlines()
+    assert code == 0 and len(lines) == 4 and lines[1].split()[-1].startswith("Transitions_mocap/")
 
 
 def test_retrieval_measures_shape_on_the_betas_alone(amass):

@@ -185,7 +185,7 @@ def _prepare(args, parser, rank: int, device=None):
         options["quiet"] = True
     try:
         train_set = load(args.dataset, split="train", **options)
-        val_set = load(args.dataset, split="test", **options)
+        val_set = _monitored(args.dataset, options)
     except (ValueError, ImportError) as exc:
         parser.error(str(exc))
     schedule = dict(PRESETS[args.preset])
@@ -207,6 +207,21 @@ def _prepare(args, parser, rank: int, device=None):
     return train_set, val_set, config, model, options
 
 
+def _monitored(dataset, options: dict):
+    """The held-out data the trainer reports on every epoch: AMASS's validation sub-datasets where its own
+    split is used and the root has them (its test sub-datasets then stay unseen until ``warpshape-eval``),
+    else the test split."""
+    from warpshape.datasets import load
+    from warpshape.datasets.base import EmptySplit
+
+    if dataset == "amass" and options.get("split_by", "amass") == "amass":
+        try:
+            return load(dataset, split="validation", **options)
+        except EmptySplit:
+            pass
+    return load(dataset, split="test", **options)
+
+
 def _fit(trainer: Trainer, parser, rank: int, world: int) -> int:
     say = (lambda s: print(s, flush=True)) if rank == 0 else (lambda s: None)
     out, config, ds = trainer.out_dir, trainer.config, trainer.train_set
@@ -216,7 +231,7 @@ def _fit(trainer: Trainer, parser, rank: int, world: int) -> int:
             "pass a larger --epochs to train on")
         return 0
     say(f"warpshape-train: {ds.description}; {len(ds)} training meshes of {ds.num_vertices} vertices, "
-        f"{len(trainer.val_set)} held out; levels {[lv.num_vertices for lv in trainer.model.hierarchy]}; "
+        f"{len(trainer.val_set)} held out ({trainer.val_set.split} split); levels {[lv.num_vertices for lv in trainer.model.hierarchy]}; "
         f"device {trainer.device}; variant {config.variant}; {config.epochs} epochs, batch {config.batch_size}"
         + (f" x {world} processes" if world > 1 else "")
         + (f"; resuming after epoch {trainer.epoch}" if trainer.epoch else ""))

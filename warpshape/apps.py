@@ -170,10 +170,13 @@ def _check_outputs(files, inputs, folder=None) -> None:
 def _checkpoint_dataset(args, split: str):
     """The dataset named on the command line, else the one the checkpoint was trained on."""
     from .checkpoint import load_data, read_checkpoint
-    from .datasets import dataset_options, load
+    from .datasets import NAMES, dataset_options, load
 
     if getattr(args, "dataset", None):
-        return load(args.dataset, split=split, quiet=True, **dataset_options(args))
+        options = dataset_options(args)
+        if args.dataset in NAMES:  # warpshape-retrieve's --scale is its mesh files' (a folder's), no option of these
+            options.pop("scale", None)
+        return load(args.dataset, split=split, quiet=True, **options)
     return load_data(read_checkpoint(args.checkpoint)["dataset"], split, args.checkpoint, quiet=True)
 
 
@@ -187,7 +190,8 @@ def eval_main(argv=None) -> int:
     p = _parser("warpshape-eval", "Evaluate a trained model with the paper's protocols (pose transfer, PMD, "
                 "reconstruction, retrieval).")
     p.add_argument("--dataset", default=None, help="dataset name or path (default: the checkpoint's)")
-    p.add_argument("--split", default="test", choices=("train", "test", "all"), help="split (default test)")
+    p.add_argument("--split", default="test", choices=("train", "test", "all", "validation"),
+                   help="split (default test; validation: AMASS's own)")
     add_data_file_arguments(p.add_argument_group("the paper's data files (with --dataset amass or mano)"))
     p.add_argument("--pairs", type=int, default=256, help="pose-transfer pairs, both directions (default 256)")
     p.add_argument("--seed", type=int, default=0, help="seed of the pair draw (default 0)")
@@ -316,7 +320,9 @@ def retrieve_main(argv=None) -> int:
     p.add_argument("--by", required=True, choices=("shape", "pose"), help="which code to compare")
     p.add_argument("--k", type=int, default=5, help="how many neighbours (default 5)")
     p.add_argument("--dataset", default=None, help="dataset name or path to search (default: the checkpoint's)")
-    p.add_argument("--split", default="test", choices=("train", "test", "all"), help="dataset split (default test)")
+    p.add_argument("--split", default="test", choices=("train", "test", "all", "validation"),
+                   help="dataset split (default test; validation: AMASS's own)")
+    add_data_file_arguments(p.add_argument_group("the paper's data files (with --dataset amass or mano)"))
     p.add_argument("--folder", default=None, help="search the meshes of this folder instead of a dataset")
     p.add_argument("--scale", type=float, default=1.0, help="factor from the files' units to metres (default 1)")
     p.add_argument("--png", default=None, help="also draw the query and its neighbours to this PNG")

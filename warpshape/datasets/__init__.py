@@ -74,16 +74,41 @@ def load(name_or_path, split: str = "train", **options) -> MeshDataset:
         name_or_path: ``"smal"``, ``"humans"``, ``"hands"``, ``"faces"``, ``"amass"``, ``"mano"``, a folder
             or an ``.npz`` path.
         split: ``"train"``, ``"test"`` or ``"all"`` (``"amass"`` also ``"validation"``).
-        **options: source options (see each loader); an option a source does not take is an error.
+        **options: source options (see each loader); an option a source does not take is an error that
+            names its command-line option and the sources that take it.
 
     Returns:
         a :class:`MeshDataset`.
     """
-    if split not in SPLITS and not (split == "validation" and name_or_path == "amass"):
+    if split == "validation" and name_or_path != "amass":
+        raise ValueError(f"{name_or_path}: the validation split is AMASS's own (--dataset amass); splits here are "
+                         f"{', '.join(SPLITS)}")
+    if split not in SPLITS and split != "validation":
         raise ValueError(f"split must be one of {SPLITS}, got {split!r}")
     loader = _loader(name_or_path)
     try:
         inspect.signature(loader).bind(split, **options)
     except TypeError as exc:
-        raise ValueError(f"{name_or_path}: {exc}") from None
+        raise ValueError(_unexpected(name_or_path, loader, options) or f"{name_or_path}: {exc}") from None
     return loader(split, **options)
+
+
+def _unexpected(name_or_path, loader, options: dict) -> str | None:
+    """The message for an option ``loader`` does not take: its command-line option and the datasets that
+    take it (``smal: got an unexpected option 'root' (--amass-root), an option of amass``); ``None`` if
+    every option is the loader's."""
+    from .cli import option_flag
+
+    unknown = [k for k in options if k not in inspect.signature(loader).parameters]
+    if not unknown:
+        return None
+    k = unknown[0]
+    owners = [n for n in NAMES if k in inspect.signature(_loader(n)).parameters]
+    from .user import load_folder
+
+    if k in inspect.signature(load_folder).parameters:
+        owners.append("a folder or an .npz")
+    flag = option_flag(k)
+    where = f" ({flag})" if flag else ""
+    whose = f", an option of {' and '.join(owners)}" if owners else ""
+    return f"{name_or_path}: got an unexpected option {k!r}{where}{whose}"

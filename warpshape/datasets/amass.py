@@ -43,7 +43,7 @@ from pathlib import Path
 import numpy as np
 from tqdm.auto import tqdm
 
-from .base import DEFAULT_TEST_FRACTION, MeshDataset, cached_arrays, check_integer, check_share, split_dataset
+from .base import DEFAULT_TEST_FRACTION, EmptySplit, MeshDataset, cached_arrays, check_integer, check_share, split_dataset
 from .body_model import GENDERS, KIND_NAMES, REGISTERED_AT, BodyModel, gender_of
 from .parametric import ModelMeshes
 
@@ -419,7 +419,7 @@ def amass_split(ds: MeshDataset, sub_datasets: np.ndarray, split: str) -> MeshDa
         split: ``"train"``, ``"validation"``, ``"test"`` or ``"all"``.
 
     Raises:
-        ValueError: if no mesh falls in ``split``.
+        EmptySplit: (a ``ValueError``) if no mesh falls in ``split``.
     """
     if split == "all":
         return ds
@@ -430,7 +430,7 @@ def amass_split(ds: MeshDataset, sub_datasets: np.ndarray, split: str) -> MeshDa
     keep = np.flatnonzero(group == split)
     if len(keep) == 0:
         have = ", ".join(sorted(set(sub_datasets.tolist())))
-        raise ValueError(f"amass: no sequence of AMASS's {split} sub-datasets "
+        raise EmptySplit(f"amass: no sequence of AMASS's {split} sub-datasets "
                          f"({', '.join(AMASS_SPLIT.get(split, ('all but the others',)))}) under the root (it has {have}); "
                          "--amass-split subjects (split_by='subjects') holds out subjects instead")
     return ds.subset(keep, split=split)

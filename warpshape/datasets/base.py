@@ -13,6 +13,10 @@ from ..cache import cache_dir, hash_key, load_npz, save_npz
 from ..mesh import Template
 
 SPLITS = ("train", "test", "all")
+
+
+class EmptySplit(ValueError):
+    """A split that the data's own division leaves empty (AMASS without its validation sub-datasets)."""
 DEFAULT_TEST_FRACTION = 0.1  # the paper's 9:1 split
 
 

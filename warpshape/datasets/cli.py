@@ -8,6 +8,7 @@ being shadowed by it.
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 
 from .._cli import int_at_least, positive_float
 
@@ -90,12 +91,28 @@ def add_data_file_arguments(g) -> None:
                    help="mano: MANO_LEFT.pkl, for mirrored left hands beside the right ones (default: right hands only)")
 
 
+# the paper's data files: recorded resolved, so that a checkpoint's options read from any working folder
+_PATHS = ("amass_root", "body_model", "mano_model", "mano_left_model")
+
+
 def dataset_options(args: argparse.Namespace) -> dict:
-    """The ``load()`` options the user set on the command line (``--dataset`` itself excluded)."""
+    """The ``load()`` options the user set on the command line (``--dataset`` itself excluded); the
+    paper's data files (``--amass-root``, ``--body-model``, ``--mano-model``, ``--mano-left-model``) as
+    absolute paths."""
     out = {}
     for dest, option in _OPTIONS.items():
         value = getattr(args, dest, None)
         if value is None:
             continue
+        if dest in _PATHS:
+            value = str(Path(value).expanduser().resolve())
         out[option] = (not value) if dest == "no_cache" else value
     return out
+
+
+def option_flag(option: str) -> str | None:
+    """The command-line option that sets the ``load()`` option ``option`` (``"root"`` -> ``"--amass-root"``)."""
+    for dest, name in _OPTIONS.items():
+        if name == option:
+            return "--" + dest.replace("_", "-")
+    return None

@@ -148,7 +148,8 @@ def load_mano(
         shape_params=shape_params, pose_params=meshes.pose_params, model_index_columns=1,
         families=np.repeat(side.astype(np.int64), num_poses) if left_model is not None else None,
         family_names=SIDES if left_model is not None else (),
-        options=dict(model=str(model), left_model=None if left_model is None else str(left_model),
+        options=dict(model=str(Path(model).expanduser().resolve()),
+                     left_model=None if left_model is None else str(Path(left_model).expanduser().resolve()),
                      num_shapes=num_shapes, num_poses=num_poses, seed=seed, test_fraction=test_fraction),
         generator=lambda b, t: meshes.make(b, t).numpy(),
     )
