@@ -306,6 +306,9 @@ def test_nearest_other_matches_the_dense_version(monkeypatch, n, dim):
             got = evaluation.nearest_other(codes, exclude)
             assert got.dtype == np.int64 and got.shape == (n,)
             np.testing.assert_array_equal(got, _nearest_other_dense(codes, exclude))
+        # the same bar given as labels, applied chunk by chunk (no N x N mask)
+        np.testing.assert_array_equal(evaluation.nearest_other(codes, groups=subjects),
+                                      _nearest_other_dense(codes, subjects[:, None] == subjects[None, :]))
     with pytest.raises(ValueError, match="exclude"):
         evaluation.nearest_other(codes, np.zeros((n + 1, n + 1), dtype=bool))
 

@@ -231,20 +231,24 @@ def pca_project(codes: np.ndarray, dims: int) -> np.ndarray:
 NEAREST_CHUNK_ELEMENTS = 1 << 22  # float64 differences held at once by nearest_other (32 MiB)
 
 
-def nearest_other(codes: np.ndarray, exclude: np.ndarray | None = None) -> np.ndarray:
-    """Index of each row's nearest other row (Euclidean); rows with ``exclude[i, j]`` True are skipped.
+def nearest_other(codes: np.ndarray, exclude: np.ndarray | None = None, groups=None) -> np.ndarray:
+    """Index of each row's nearest other row (Euclidean); rows with ``exclude[i, j]`` True, or of the
+    same ``groups`` entry, are skipped.
 
     The squared distances are the plain sums of squared coordinate differences, so ties (equal codes)
     resolve to the lowest index exactly as a dense ``(N, N, D)`` computation would; the rows are done
     in chunks, so memory is ``O(N D)`` per chunk instead of ``O(N^2 D)`` (2.3 GB for the paper's SMAL
-    test split of 1600 meshes with 112-dimensional pose codes).
+    test split of 1600 meshes with 112-dimensional pose codes). ``groups`` bars neighbours chunk by
+    chunk too, where an ``exclude`` mask is ``N^2`` booleans (10 GB at AMASS's 10^5 meshes).
 
     Args:
         codes: ``(N, D)``.
         exclude: optional ``(N, N)`` boolean mask of forbidden neighbours (the diagonal always is).
+        groups: optional ``(N,)`` labels (subjects): neighbours of the row's own label are forbidden.
 
     Returns:
-        ``(N,)`` int64 indices.
+        ``(N,)`` int64 indices (a row with no allowed neighbour gets index 0, as ``argmin`` of all-``inf``
+        distances gives).
     """
     codes = np.asarray(codes, dtype=np.float64)
     n, dim = codes.shape
@@ -252,6 +256,10 @@ def nearest_other(codes: np.ndarray, exclude: np.ndarray | None = None) -> np.nd
         exclude = np.asarray(exclude, dtype=bool)
         if exclude.shape != (n, n):
             raise ValueError(f"exclude: expected shape ({n}, {n}), got {exclude.shape}")
+    if groups is not None:
+        groups = np.asarray(groups)
+        if groups.shape != (n,):
+            raise ValueError(f"groups: expected shape ({n},), got {groups.shape}")
     rows = max(1, NEAREST_CHUNK_ELEMENTS // max(1, n * dim))
     out = np.empty(n, dtype=np.int64)
     for s in range(0, n, rows):
@@ -260,6 +268,8 @@ def nearest_other(codes: np.ndarray, exclude: np.ndarray | None = None) -> np.nd
         d[np.arange(e - s), np.arange(s, e)] = np.inf
         if exclude is not None:
             d[exclude[s:e]] = np.inf
+        if groups is not None:
+            d[groups[s:e, None] == groups[None, :]] = np.inf
         out[s:e] = d.argmin(axis=1)
     return out
 
@@ -285,13 +295,10 @@ def retrieval_errors(beta, theta, shape_params, pose_params, subjects=None, pca=
         beta, theta = pca_project(beta, pca[0]), pca_project(theta, pca[1])
     shape_gt = np.asarray(shape_params, np.float64)
     pose_gt = pose_distance_features(pose_params)
-    exclude = None
-    if subjects is not None:
-        s = np.asarray(subjects)
-        exclude = s[:, None] == s[None, :]
+    groups = None if subjects is None else np.asarray(subjects)
     out = {}
     for name, codes in (("by_beta", beta), ("by_theta", theta)):
-        nn_idx = nearest_other(codes, exclude)
+        nn_idx = nearest_other(codes, groups=groups)
         out[name] = {
             "E_beta": float(np.linalg.norm(shape_gt - shape_gt[nn_idx], axis=1).mean()),
             "E_theta": float(np.linalg.norm(pose_gt - pose_gt[nn_idx], axis=1).mean()),
@@ -324,18 +331,23 @@ def retrieval_references(shape_params, pose_params, subjects=None) -> dict:
     shape_gt = np.asarray(shape_params, np.float64)
     pose_gt = pose_distance_features(pose_params)
     n = len(shape_gt)
-    allowed = ~np.eye(n, dtype=bool)
-    if subjects is not None:
-        s = np.asarray(subjects)
-        allowed &= s[:, None] != s[None, :]
-    if not allowed.any(axis=1).all():
-        raise ValueError("retrieval_references: a mesh has no other mesh to retrieve (one subject)")
+    s = None if subjects is None else np.asarray(subjects)
+
+    def allowed(a: int, b: int) -> np.ndarray:  # (b - a, N): the neighbours queries a..b may retrieve
+        ok = np.ones((b - a, n), dtype=bool)
+        ok[np.arange(b - a), np.arange(a, b)] = False
+        if s is not None:
+            ok &= s[a:b, None] != s[None, :]
+        return ok
+
     chance = {}
     for key, x in (("E_beta", shape_gt), ("E_theta", pose_gt)):
         total, rows = 0.0, max(1, NEAREST_CHUNK_ELEMENTS // max(1, n * x.shape[1]))
         for a in range(0, n, rows):
             d = np.sqrt(((x[a : a + rows, None, :] - x[None, :, :]) ** 2).sum(-1))
-            ok = allowed[a : a + rows]
+            ok = allowed(a, min(a + rows, n))
+            if not ok.any(axis=1).all():
+                raise ValueError("retrieval_references: a mesh has no other mesh to retrieve (one subject)")
             total += ((d * ok).sum(axis=1) / ok.sum(axis=1)).sum()  # each query: its mean neighbour
         chance[key] = float(total / n)
     ground_truth = retrieval_errors(shape_gt, pose_gt, shape_gt, pose_params, subjects=subjects)
