@@ -5,7 +5,6 @@ on test-written files of the real structure (SMPL+H at 6,890 vertices, MANO at 7
 from __future__ import annotations
 
 import sys
-import types
 
 import numpy as np
 import pytest
@@ -13,6 +12,8 @@ import torch
 
 from warpshape.datasets.body_model import BodyModel, gender_of, read_model_file
 from warpshape.synthetic import body_model_arrays, smpl_family_parents, write_body_model
+
+from reference_models import fake_chumpy, naive_skinning
 
 smplx = pytest.importorskip("smplx")
 
@@ -32,47 +33,6 @@ def mano_files(tmp_path_factory):
     arrays = body_model_arrays("mano", seed=2)
     write_body_model(d / "MANO_RIGHT.pkl", arrays)
     return d, arrays
-
-
-def _fake_chumpy(monkeypatch):
-    """A stand-in 'chumpy' whose Ch pickles as chumpy's does (its __dict__ without caches)."""
-    pkg, mod = types.ModuleType("chumpy"), types.ModuleType("chumpy.ch")
-
-    class Ch:
-        def __init__(self, x):
-            self.x = np.asarray(x)
-            self._cache = {}
-
-        def __getstate__(self):
-            return {k: v for k, v in self.__dict__.items() if k != "_cache"}
-
-    Ch.__module__, Ch.__qualname__ = "chumpy.ch", "Ch"
-    mod.Ch, pkg.ch = Ch, mod
-    monkeypatch.setitem(sys.modules, "chumpy", pkg)
-    monkeypatch.setitem(sys.modules, "chumpy.ch", mod)
-    return Ch
-
-
-def _naive(arrays, betas, pose):
-    """Per-joint 4 x 4 matrices and a loop over vertices: obviously-correct SMPL skinning (one mesh)."""
-    from scipy.spatial.transform import Rotation
-
-    parents = smpl_family_parents("smplh")
-    v = arrays["v_template"] + arrays["shapedirs"][:, :, : len(betas)] @ betas
-    J = arrays["J_regressor"] @ v
-    R = Rotation.from_rotvec(pose.reshape(-1, 3)).as_matrix()
-    v = v + arrays["posedirs"] @ np.concatenate([(R[j] - np.eye(3)).ravel() for j in range(1, len(R))])
-    G = []
-    for j in range(len(R)):
-        local = np.eye(4)
-        local[:3, :3] = R[j]
-        local[:3, 3] = J[j] - (J[parents[j]] if j else 0)
-        G.append(local if j == 0 else G[parents[j]] @ local)
-    out = np.zeros_like(v)
-    for i in range(0, len(v), 97):  # every 97th vertex is plenty for a reference
-        for j in range(len(R)):
-            out[i] += arrays["weights"][i, j] * (G[j] @ np.append(v[i] - J[j], 1.0))[:3]
-    return out[::97]
 
 
 def _smplx_smplh(path, ext, betas, pose):
@@ -112,7 +72,9 @@ def test_all_sixteen_shape_coefficients_against_the_reference(smplh_files):
     model = BodyModel(d / "male" / "model.npz")
     rng = np.random.default_rng(4)
     betas, pose = 2 * rng.standard_normal(16), 0.6 * rng.standard_normal(156)
-    np.testing.assert_allclose(model.pose(betas[None], pose[None])[0, ::97], _naive(arrays, betas, pose), atol=1e-10)
+    np.testing.assert_allclose(model.pose(betas[None], pose[None])[0, ::97],
+                               naive_skinning(arrays, smpl_family_parents("smplh"), betas, pose, slice(None, None, 97)),
+                               atol=1e-10)  # every 97th vertex is plenty for a reference
     ten = betas.copy()
     ten[10:] = 0
     assert np.abs(model.pose(betas[None], pose[None]) - model.pose(ten[None], pose[None])).max() > 1e-3
@@ -134,7 +96,7 @@ def test_mano_agrees_with_smplx(mano_files):
 
 def test_pickles_with_chumpy_objects_read_without_chumpy(tmp_path, monkeypatch):
     arrays = body_model_arrays("mano", num_vertices=200, seed=6)
-    Ch = _fake_chumpy(monkeypatch)
+    Ch = fake_chumpy(monkeypatch)
     write_body_model(tmp_path / "MANO_RIGHT.pkl", arrays, chumpy=Ch)
     monkeypatch.delitem(sys.modules, "chumpy.ch")
     monkeypatch.delitem(sys.modules, "chumpy")

@@ -7,7 +7,6 @@ import argparse
 import os
 import pickle
 import sys
-import types
 
 import numpy as np
 import pytest
@@ -24,6 +23,8 @@ from warpshape.datasets import (
 from warpshape.datasets import quadruped as Q
 from warpshape.datasets.base import cache_path
 from warpshape.mesh import save_mesh
+
+from reference_models import fake_chumpy, naive_skinning
 
 SMALL = dict(num_shapes=10, num_poses=4, vertices=600)
 
@@ -201,25 +202,6 @@ def test_paper_preset_and_options():
 # --------------------------------------------------------------------------------------------------
 # real SMAL, from a test-written pickle of the same structure
 # --------------------------------------------------------------------------------------------------
-def _fake_chumpy(monkeypatch):
-    """A stand-in 'chumpy' whose Ch pickles like chumpy's (its __dict__ without caches)."""
-    pkg, mod = types.ModuleType("chumpy"), types.ModuleType("chumpy.ch")
-
-    class Ch:
-        def __init__(self, x):
-            self.x = np.asarray(x)
-            self._cache, self._parents = {}, {}
-
-        def __getstate__(self):
-            return {k: v for k, v in self.__dict__.items() if k not in ("_cache", "_parents")}
-
-    Ch.__module__, Ch.__qualname__ = "chumpy.ch", "Ch"
-    mod.Ch, pkg.ch = Ch, mod
-    monkeypatch.setitem(sys.modules, "chumpy", pkg)
-    monkeypatch.setitem(sys.modules, "chumpy.ch", mod)
-    return Ch
-
-
 @pytest.fixture
 def fake_smal(tmp_path, monkeypatch, capsule):
     import scipy.sparse as sp
@@ -239,7 +221,7 @@ def fake_smal(tmp_path, monkeypatch, capsule):
         posedirs=0.01 * rng.standard_normal((len(v), 3, 9 * (num_joints - 1))),
         bs_type="lrotmin", bs_style="lbs",
     )
-    Ch = _fake_chumpy(monkeypatch)
+    Ch = fake_chumpy(monkeypatch)
     for k in ("v_template", "shapedirs", "posedirs", "weights"):
         model[k] = Ch(model[k])
     model_path = tmp_path / "smal_CVPR2017.pkl"
@@ -255,24 +237,8 @@ def fake_smal(tmp_path, monkeypatch, capsule):
 
 
 def _naive_lbs(m, beta, pose):
-    """Per-joint 4x4 matrices and a loop over vertices: obviously-correct SMPL-style skinning."""
-    from scipy.spatial.transform import Rotation
-
-    v = m["v_template"] + m["shapedirs"][:, :, : len(beta)] @ beta
-    J = m["J_regressor"] @ v
-    R = Rotation.from_rotvec(pose.reshape(-1, 3)).as_matrix()
-    v = v + m["posedirs"] @ np.concatenate([(R[j] - np.eye(3)).ravel() for j in range(1, len(R))])
-    parents = [-1, 0, 1, 2]
-    G = []
-    for j in range(len(R)):
-        local = np.eye(4)
-        local[:3, :3] = R[j]
-        local[:3, 3] = J[j] - (J[parents[j]] if j else 0)
-        G.append(local if j == 0 else G[parents[j]] @ local)
-    out = np.zeros_like(v)
-    for i in range(len(v)):
-        for j in range(len(R)):
-            out[i] += m["weights"][i, j] * (G[j] @ np.append(v[i] - J[j], 1.0))[:3]
+    """The fake SMAL posed by the naive reference (its chain of four joints), centred."""
+    out = naive_skinning(m, [-1, 0, 1, 2], beta, pose)
     return out - out.mean(0)
 
 

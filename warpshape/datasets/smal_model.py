@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .body_model import REQUIRED_KEYS, BodyModel, read_pickle
+from .body_model import BodyModel, read_pickle
 
 ENV_MODEL = "WARPSHAPE_SMAL_MODEL"
 MODEL_FILE = "smal_CVPR2017.pkl"
@@ -54,11 +54,7 @@ class SMALModel(BodyModel):
     """
 
     def __init__(self, path):
-        d = load_smal_pickle(path)
-        missing = [k for k in REQUIRED_KEYS if k not in d]
-        if missing:
-            raise ValueError(f"{path}: not a SMAL model, missing {missing}")
-        super().__init__(path, kind="smal", arrays=d)
+        super().__init__(path, kind="smal", arrays=load_smal_pickle(path))  # BodyModel checks the keys
 
 
 def load_family_clusters(path) -> tuple[np.ndarray, np.ndarray | None]:
