@@ -212,6 +212,25 @@ def test_linked_sub_datasets_are_followed(amass, tmp_path):
     np.testing.assert_array_equal(ds.pose_params, full.pose_params[keep])
 
 
+def test_a_poses_member_of_a_newer_npy_format(amass, tmp_path):
+    """A sequence whose poses.npy is of format 3.0 (NumPy writes it for non-latin-1 headers) reads alike."""
+    import zipfile
+
+    d, written, _ = amass
+    path, arrays = next(iter(written.items()))
+    target = tmp_path / "v3" / "CMU" / "01" / "01_poses.npz"
+    target.parent.mkdir(parents=True)
+    with zipfile.ZipFile(target, "w") as z:
+        for key, value in arrays.items():
+            with z.open(key + ".npy", "w") as fh:
+                np.lib.format.write_array(fh, np.asarray(value), version=(3, 0) if key == "poses" else None)
+    ds = load("amass", split="all", cache=False, **_opts(d, root=str(tmp_path / "v3")))
+    want = arrays["poses"][selected_frames(len(arrays["poses"]), 10, 0.9)].astype(np.float32)
+    want[:, :3] = 0
+    assert len(want) > 5
+    np.testing.assert_array_equal(ds.pose_params, want)
+
+
 def test_a_wrong_body_model_is_refused_before_the_sequences_are_read(amass, tmp_path, monkeypatch):
     import warpshape.datasets.amass as amass_module
 

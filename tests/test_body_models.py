@@ -180,3 +180,48 @@ def test_smplx_keeps_its_expression_directions_apart(tmp_path, total, shape, exp
     np.testing.assert_array_equal(model.expressiondirs, arrays["shapedirs"][:, :, shape : shape + expression])
     with pytest.raises(ValueError, match=rf"{shape + 6} shape coefficients, but SMPL-X \(male\) has {shape} shape directions"):
         model.pose(np.zeros((1, shape + 6)), np.zeros((1, 165)))
+
+
+@pytest.mark.parametrize("total", [20, 400])
+def test_smplx_agrees_with_smplx(tmp_path, monkeypatch, total):
+    """SMPL-X (the tree with jaw and eyes, shape and expression directions packed in one shapedirs) against
+    smplx's SMPLX at the neutral expression, for both file layouts."""
+    import smplx.body_models
+
+    V = 400  # smplx picks its extra keypoints at SMPL-X's vertex ids: folded into this smaller mesh (the
+    # vertices compared do not depend on them)
+    monkeypatch.setitem(smplx.body_models.VERTEX_IDS, "smplx",
+                        {k: v % V for k, v in smplx.body_models.VERTEX_IDS["smplx"].items()})
+    arrays = body_model_arrays("smplx", num_vertices=V, num_betas=total, seed=12)
+    np.savez(tmp_path / "SMPLX_FEMALE.npz", **arrays)
+    model = BodyModel(tmp_path / "SMPLX_FEMALE.npz")
+    ref = smplx.SMPLX(str(tmp_path / "SMPLX_FEMALE.npz"), ext="npz", use_pca=False, flat_hand_mean=True,
+                      num_betas=model.num_betas, num_expression_coeffs=10, batch_size=3)
+    assert ref.num_betas == model.num_betas and ref.expr_dirs.shape[-1] == 10
+    np.testing.assert_allclose(ref.expr_dirs.numpy(), model.expressiondirs[:, :, :10], atol=1e-7)
+    rng = np.random.default_rng(13)
+    betas, pose = 2 * rng.standard_normal((3, model.num_betas)), 0.5 * rng.standard_normal((3, 165))
+    p = torch.as_tensor(pose, dtype=torch.float32)
+    with torch.no_grad():
+        out = ref(betas=torch.as_tensor(betas, dtype=torch.float32), global_orient=p[:, :3], body_pose=p[:, 3:66],
+                  jaw_pose=p[:, 66:69], leye_pose=p[:, 69:72], reye_pose=p[:, 72:75], left_hand_pose=p[:, 75:120],
+                  right_hand_pose=p[:, 120:], expression=torch.zeros(3, 10))
+    ref_v = out.vertices.numpy().astype(np.float64)
+    assert np.abs(ref_v - ref_v.mean(axis=1, keepdims=True)).max() > 0.1
+    np.testing.assert_allclose(model.pose(betas, pose), ref_v, atol=1e-5)
+
+
+def test_mano_pose_pca_agrees_with_smplx(mano_files):
+    """MANO's own pose convention (hands_mean + coefficients @ hands_components), as the mano dataset draws
+    its poses, against smplx's MANO with use_pca and the hand mean."""
+    from warpshape.datasets.mano import pca_pose, read_mano
+
+    d, arrays = mano_files
+    model = read_mano(d / "MANO_RIGHT.pkl")
+    rng = np.random.default_rng(14)
+    betas, coeffs = rng.standard_normal((4, 10)), rng.standard_normal((4, 12))
+    ref = smplx.MANO(str(d / "MANO_RIGHT.pkl"), use_pca=True, num_pca_comps=12, flat_hand_mean=False, batch_size=4)
+    with torch.no_grad():
+        out = ref(betas=torch.as_tensor(betas, dtype=torch.float32), global_orient=torch.zeros(4, 3),
+                  hand_pose=torch.as_tensor(coeffs, dtype=torch.float32))
+    np.testing.assert_allclose(model.pose(betas, pca_pose(model, coeffs)), out.vertices.numpy(), atol=1e-5)

@@ -137,7 +137,9 @@ def body_model_arrays(kind: str = "smplh", num_vertices: int | None = None, num_
     have them, with made-up contents: a closed ``num_vertices`` mesh (default the real count), joints
     inside it along the real kinematic tree, skinning weights falling off with the distance to each
     joint, a joint regressor over each joint's nearest vertices, smooth shape blend shapes and small
-    pose correctives, and (SMPL+H, MANO) a hand-pose PCA with ``hand_poses`` training coefficients.
+    pose correctives, (SMPL+H, SMPL-X, MANO) a hand-pose PCA with ``hand_poses`` training coefficients,
+    and (SMPL-X) facial landmarks; SMPL-X's ``num_betas`` columns are its shape and expression
+    directions together, as its files pack them (default 400: v1.1's 300 + 100).
 
     Returns:
         ``{name: array}`` (metres), ready for :func:`write_body_model`.
@@ -175,6 +177,11 @@ def body_model_arrays(kind: str = "smplh", num_vertices: int | None = None, num_
     elif kind in ("smplh", "smplx"):
         for side in "lr":
             out[f"hands_components{side}"], out[f"hands_mean{side}"], out[f"hands_coeffs{side}"] = pca()
+    if kind == "smplx":  # the facial landmarks' triangles and barycentric coordinates (51 static, 79 x 17 dynamic)
+        bary = lambda *shape: (lambda w: w / w.sum(-1, keepdims=True))(rng.random(shape + (3,)) + 0.1)  # noqa: E731
+        out.update(lmk_faces_idx=rng.integers(0, len(f), 51).astype(np.int64), lmk_bary_coords=bary(51),
+                   dynamic_lmk_faces_idx=rng.integers(0, len(f), (79, 17)).astype(np.int64),
+                   dynamic_lmk_bary_coords=bary(79, 17))
     return out
 
 

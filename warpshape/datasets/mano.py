@@ -77,6 +77,22 @@ def _fix_left_shapedirs(left: BodyModel, right: BodyModel) -> None:
         left.shapedirs[:, 0] *= -1
 
 
+def pca_pose(model: BodyModel, coeffs) -> np.ndarray:
+    """MANO's pose of PCA coefficients: ``hands_mean + coeffs @ hands_components[:K]`` for the 15 hand
+    joints, the root 0 (what smplx's MANO computes with ``use_pca=True, flat_hand_mean=False``).
+
+    Args:
+        model: a MANO model (:func:`read_mano`); coeffs: ``(M, K)`` coefficients, ``K <= 45``.
+
+    Returns:
+        ``(M, 48)`` float64 axis-angle (radians) in ``model``'s own frame.
+    """
+    c = np.asarray(coeffs, dtype=np.float64)
+    pose = np.zeros((len(c), 3 * model.num_joints))
+    pose[:, 3:] = model.hands_mean + c @ model.hands_components[: c.shape[1]]
+    return pose
+
+
 def _poses(model: BodyModel, n: int, rng: np.random.Generator) -> np.ndarray:
     """``(n, 48)`` float64 axis-angle in ``model``'s own frame: training poses at even rows, draws of
     their Gaussian at odd rows."""
@@ -85,9 +101,7 @@ def _poses(model: BodyModel, n: int, rng: np.random.Generator) -> np.ndarray:
     c = np.empty((n, k))
     c[0::2] = coeffs[rng.integers(0, len(coeffs), (n + 1) // 2)]
     c[1::2] = rng.multivariate_normal(coeffs.mean(axis=0), np.cov(coeffs, rowvar=False), n // 2, method="eigh")
-    pose = np.zeros((n, 3 * model.num_joints))
-    pose[:, 3:] = model.hands_mean + c @ model.hands_components[:k]
-    return pose
+    return pca_pose(model, c)
 
 
 def load_mano(
