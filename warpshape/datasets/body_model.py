@@ -124,6 +124,11 @@ def _to_numpy(obj, where: str):
 def read_pickle(path) -> dict:
     """A model pickle (``.pkl``) as a dict of NumPy arrays (and plain values), without chumpy.
 
+    Returns:
+        ``{key: value}``: each chumpy object as the NumPy array of its values (its stored dtype, e.g.
+        ``v_template (V, 3)`` float64), each ``scipy.sparse`` matrix as a dense array of its shape and
+        dtype (``J_regressor (J, V)``), NumPy arrays and plain values (strings, numbers) as pickled.
+
     Raises:
         ValueError: naming the file, if it cannot be read or holds anything but arrays and plain values.
     """
@@ -138,7 +143,15 @@ def read_pickle(path) -> dict:
 
 
 def read_npz(path) -> dict:
-    """A model ``.npz`` as a dict of NumPy arrays; members that would need unpickling are left out."""
+    """A model ``.npz`` as a dict of NumPy arrays; members that would need unpickling are left out.
+
+    Returns:
+        ``{member name: array}`` with each member's stored shape and dtype (``v_template (V, 3)``,
+        ``shapedirs (V, 3, B)``, ``f (F, 3)`` as the file has them).
+
+    Raises:
+        ValueError: naming the file, if it is not a readable ``.npz``.
+    """
     out = {}
     try:
         with np.load(path, allow_pickle=False) as z:
