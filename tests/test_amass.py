@@ -273,6 +273,12 @@ def test_bad_input_is_one_line_and_exit_2(amass, tmp_path, capsys):
     with_model = tmp_path / "with_model"  # a body model's folder inside the root, not the one given
     write_amass_sequence(with_model / "CMU" / "01" / "01_poses.npz", 50, "male")
     write_body_model(with_model / "smplh" / "male" / "model.npz", body_model_arrays("smplh", V, seed=10))
+    odd = tmp_path / "odd"  # a surface model type of no SMPL-family model
+    arrays = write_amass_sequence(odd / "CMU" / "01" / "01_stageii.npz", 50, "male", "smplx")
+    np.savez(odd / "CMU" / "01" / "01_stageii.npz", **{**arrays, "surface_model_type": np.array("smplxx")})
+    train_only = tmp_path / "train_only"  # no test sub-dataset under the root
+    write_amass_sequence(train_only / "CMU" / "01" / "01_poses.npz", 300, "male", seed=1)
+    write_amass_sequence(train_only / "CMU" / "02" / "01_poses.npz", 300, "female", seed=2)
     out = tmp_path / "run"
     cases = [
         (["--dataset", "amass", "--amass-root", str(root), "--body-model", str(tmp_path / "nowhere")],
@@ -284,6 +290,10 @@ def test_bad_input_is_one_line_and_exit_2(amass, tmp_path, capsys):
         (["--dataset", "amass", "--amass-root", str(root), "--body-model", str(only_male)],
          "no female SMPL+H model (female/model.npz", "for the female sequences"),
         (["--dataset", "mano", "--mano-model", str(mano)], "MANO_RIGHT.pkl: no 'hands_components'", "mano.is.tue.mpg.de"),
+        (["--dataset", "amass", "--amass-root", str(odd), "--body-model", str(d / "smplx")],
+         "01_stageii.npz: surface_model_type 'smplxx' is none of smpl, smplh, smplx", ""),
+        (["--dataset", "amass", "--amass-root", str(train_only), "--body-model", str(model)],
+         "no sequence of AMASS's test sub-datasets", "--amass-split subjects"),
         (["--dataset", "smal", "--amass-root", str(root)], "smal: got an unexpected option 'root' (--amass-root), "
          "an option of amass", ""),
         (["--dataset", "amass", "--amass-root", str(with_model), "--body-model", str(model)],
@@ -589,3 +599,25 @@ def test_coma_layout_at_flame_size_builds_a_hierarchy_and_trains(tmp_path):
     t = Trainer(model, train, None, TrainConfig(epochs=1, batch_size=4, val_pairs=0), tmp_path / "run", quiet=True)
     record = t.train_epoch()
     assert np.isfinite(record["loss"]) and record["steps"] == 3
+
+
+def test_the_paper_data_files_and_sections_speak_of_the_project_only():
+    """Code, docs and figures of this part name no people, tickets or work periods, only the project."""
+    import re
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    texts = {name: (root / name).read_text() for name in (
+        "warpshape/datasets/body_model.py", "warpshape/datasets/lbs.py", "warpshape/datasets/parametric.py",
+        "warpshape/datasets/amass.py", "warpshape/datasets/mano.py", "warpshape/datasets/cli.py",
+        "benchmarks/bench_body_model.py", "tests/test_amass.py", "tests/test_body_models.py", "tests/reference_models.py")}
+    results = (root / "benchmarks/RESULTS.md").read_text()
+    start = results.index("# AMASS kept as body-model parameters")
+    texts["RESULTS.md, AMASS"] = results[start : results.index("\n# ", start + 1)]
+    readme = (root / "README.md").read_text()
+    start = readme.index("## Using the paper's data")
+    texts["README.md, Using the paper's data"] = readme[start : readme.index("\n## ", start + 1)]
+    # (this file's own pattern does not match itself: each word follows a "\b", a letter)
+    banned = re.compile(r"\bthe lead\b|\bissues? \d+|\bsmplx issue\b|\bsessions?\b", re.IGNORECASE)
+    for name, text in texts.items():
+        assert not banned.findall(text), (name, banned.findall(text))
