@@ -43,7 +43,7 @@ def amass(tmp_path_factory):
     d = tmp_path_factory.mktemp("amass")
     for k, g in enumerate(("male", "female", "neutral")):
         write_body_model(d / "smplh" / g / "model.npz", body_model_arrays("smplh", V, seed=10 + k))
-        write_body_model(d / "smplx" / f"SMPLX_{g.upper()}.npz", body_model_arrays("smplx", V, num_betas=20, seed=20 + k))
+        write_body_model(d / "smplx" / f"SMPLX_{g.upper()}.npz", body_model_arrays("smplx", V, seed=20 + k))
     return d, _tree(d / "smplh_release"), _tree(d / "smplx_release", "smplx")
 
 
@@ -144,6 +144,108 @@ def test_the_smplx_release_with_its_model(amass):
     np.testing.assert_allclose(ds.vertices[0], ref - ref.mean(axis=0), atol=1e-5)
 
 
+def _posed(arrays, betas, pose, num_betas):
+    """The reference mesh of a model file's arrays: its first ``num_betas`` shape directions only."""
+    from warpshape.datasets.lbs import blend_and_skin
+    from warpshape.synthetic import smpl_family_parents
+
+    kind = {52: "smplh", 55: "smplx"}[arrays["kintree_table"].shape[1]]
+    out = blend_and_skin(arrays["v_template"], arrays["shapedirs"][:, :, :num_betas], arrays["posedirs"],
+                         arrays["J_regressor"], arrays["weights"], smpl_family_parents(kind),
+                         np.asarray(betas, np.float64)[None, :num_betas], np.asarray(pose, np.float64)[None])[0]
+    return out - out.mean(axis=0)
+
+
+def test_smplx_release_with_a_v1_0_model_drops_the_betas_it_has_no_directions_for(amass, tmp_path):
+    """A v1.0 SMPL-X file packs 10 shape and 10 expression directions: AMASS's 16 betas must not reach the
+    expression ones."""
+    d, _, written = amass
+    files = {}
+    for k, g in enumerate(("female", "male", "neutral")):
+        files[g] = body_model_arrays("smplx", V, num_betas=20, seed=30 + k)
+        write_body_model(tmp_path / "smplx10" / f"SMPLX_{g.upper()}.npz", files[g])
+    with pytest.warns(UserWarning, match=r"16 betas.*10 shape directions.*betas 10-15 are dropped"):
+        ds = load("amass", split="test", cache=False, **_opts(d, "smplx", body_model=str(tmp_path / "smplx10")))
+    assert ds.shape_params.shape[1] == 11 and "betas 10-15 of the sequences dropped" in ds.description
+    for i in (0, len(ds) - 1):
+        path, frame = ds.paths[i].split("#")
+        arrays = written[d / "smplx_release" / path]
+        pose = arrays["poses"][int(frame)].astype(np.float32).astype(np.float64)
+        pose[:3] = 0
+        betas = arrays["betas"].astype(np.float32)
+        np.testing.assert_allclose(ds.vertices[i], _posed(files[str(arrays["gender"])], betas, pose, 10), atol=1e-5)
+
+
+def test_the_mano_sites_smplh_pickles(amass, tmp_path):
+    """mano_v1_2/models/ ships SMPLH_female.pkl and SMPLH_male.pkl, with 10 shape directions."""
+    d, written, _ = amass
+    site = tmp_path / "mano_v1_2" / "models"
+    files = {}
+    for k, g in enumerate(("male", "female")):
+        files[g] = body_model_arrays("smplh", V, num_betas=10, seed=10 + k)
+        write_body_model(site / f"SMPLH_{g}.pkl", files[g])
+    with pytest.warns(UserWarning, match=r"16 betas.*10 shape directions.*betas 10-15 are dropped"):
+        ds = load("amass", split="all", cache=False, **_opts(d, body_model=str(site)))
+    assert "female: SMPLH_female.pkl" in ds.description and "betas 10-15 of the sequences dropped" in ds.description
+    path, frame = ds.paths[5].split("#")
+    arrays = written[d / "smplh_release" / path]
+    pose = arrays["poses"][int(frame)].astype(np.float32).astype(np.float64)
+    pose[:3] = 0
+    np.testing.assert_allclose(ds.vertices[5], _posed(files[str(arrays["gender"])], arrays["betas"].astype(np.float32),
+                                                      pose, 10), atol=1e-5)
+
+
+def test_linked_sub_datasets_are_followed(amass, tmp_path):
+    """A sub-dataset folder may be a link (AMASS unpacked elsewhere); a link back up is not followed twice."""
+    import shutil
+
+    d, _, _ = amass
+    real = d / "smplh_release"
+    root = tmp_path / "root"
+    shutil.copytree(real / "ACCAD", root / "ACCAD")
+    (root / "CMU").symlink_to(real / "CMU", target_is_directory=True)
+    (root / "ACCAD" / "accad_0" / "up").symlink_to(root, target_is_directory=True)  # a loop
+    ds = load("amass", split="all", cache=False, **_opts(d, root=str(root)))
+    full = load("amass", split="all", **_opts(d))
+    keep = [i for i, p in enumerate(full.paths) if p.split("/")[0] in ("ACCAD", "CMU")]
+    assert list(ds.paths) == [full.paths[i] for i in keep] and ds.num_subjects == 4
+    np.testing.assert_array_equal(ds.pose_params, full.pose_params[keep])
+
+
+def test_a_poses_member_of_a_newer_npy_format(amass, tmp_path):
+    """A sequence whose poses.npy is of format 3.0 (NumPy writes it for non-latin-1 headers) reads alike."""
+    import zipfile
+
+    d, written, _ = amass
+    path, arrays = next(iter(written.items()))
+    target = tmp_path / "v3" / "CMU" / "01" / "01_poses.npz"
+    target.parent.mkdir(parents=True)
+    with zipfile.ZipFile(target, "w") as z:
+        for key, value in arrays.items():
+            with z.open(key + ".npy", "w") as fh:
+                np.lib.format.write_array(fh, np.asarray(value), version=(3, 0) if key == "poses" else None)
+    ds = load("amass", split="all", cache=False, **_opts(d, root=str(tmp_path / "v3")))
+    want = arrays["poses"][selected_frames(len(arrays["poses"]), 10, 0.9)].astype(np.float32)
+    want[:, :3] = 0
+    assert len(want) > 5
+    np.testing.assert_array_equal(ds.pose_params, want)
+
+
+def test_a_wrong_body_model_is_refused_before_the_sequences_are_read(amass, tmp_path, monkeypatch):
+    import warpshape.datasets.amass as amass_module
+
+    d, _, _ = amass
+    monkeypatch.setenv("WARPSHAPE_CACHE", str(tmp_path / "cache"))
+
+    def scan(*args, **kwargs):
+        raise AssertionError("the sequences were read")
+
+    monkeypatch.setattr(amass_module, "_scan", scan)
+    with pytest.raises(ValueError, match=r"_stageii\.npz: a SMPL-X sequence \(poses of 165 numbers a frame\), but the body model"):
+        load("amass", split="all", **_opts(d, "smplx", "smplh"))
+    assert not list((tmp_path / "cache").rglob("amass-*"))
+
+
 def _train_main(capsys, *args):
     from warpshape.train.cli import main
 
@@ -168,6 +270,15 @@ def test_bad_input_is_one_line_and_exit_2(amass, tmp_path, capsys):
     arrays = body_model_arrays("mano", 100)
     del arrays["hands_components"]
     write_body_model(mano, arrays)
+    with_model = tmp_path / "with_model"  # a body model's folder inside the root, not the one given
+    write_amass_sequence(with_model / "CMU" / "01" / "01_poses.npz", 50, "male")
+    write_body_model(with_model / "smplh" / "male" / "model.npz", body_model_arrays("smplh", V, seed=10))
+    odd = tmp_path / "odd"  # a surface model type of no SMPL-family model
+    arrays = write_amass_sequence(odd / "CMU" / "01" / "01_stageii.npz", 50, "male", "smplx")
+    np.savez(odd / "CMU" / "01" / "01_stageii.npz", **{**arrays, "surface_model_type": np.array("smplxx")})
+    train_only = tmp_path / "train_only"  # no test sub-dataset under the root
+    write_amass_sequence(train_only / "CMU" / "01" / "01_poses.npz", 300, "male", seed=1)
+    write_amass_sequence(train_only / "CMU" / "02" / "01_poses.npz", 300, "female", seed=2)
     out = tmp_path / "run"
     cases = [
         (["--dataset", "amass", "--amass-root", str(root), "--body-model", str(tmp_path / "nowhere")],
@@ -179,6 +290,14 @@ def test_bad_input_is_one_line_and_exit_2(amass, tmp_path, capsys):
         (["--dataset", "amass", "--amass-root", str(root), "--body-model", str(only_male)],
          "no female SMPL+H model (female/model.npz", "for the female sequences"),
         (["--dataset", "mano", "--mano-model", str(mano)], "MANO_RIGHT.pkl: no 'hands_components'", "mano.is.tue.mpg.de"),
+        (["--dataset", "amass", "--amass-root", str(odd), "--body-model", str(d / "smplx")],
+         "01_stageii.npz: surface_model_type 'smplxx' is none of smpl, smplh, smplx", ""),
+        (["--dataset", "amass", "--amass-root", str(train_only), "--body-model", str(model)],
+         "no sequence of AMASS's test sub-datasets", "--amass-split subjects"),
+        (["--dataset", "smal", "--amass-root", str(root)], "--amass-root does not apply to --dataset smal (it takes ",
+         "; --amass-root is an option of amass)"),
+        (["--dataset", "amass", "--amass-root", str(with_model), "--body-model", str(model)],
+         "model.npz: no 'poses' array", "a body-model file, not an AMASS sequence"),
         (["--dataset", "mano", "--mano-model", str(tmp_path / "MANO_RIGHT_missing.pkl")],
          "no such file; MANO (MANO_RIGHT.pkl, MANO_LEFT.pkl) is a registered download from mano.is.tue.mpg.de", ""),
     ]
@@ -191,24 +310,99 @@ def test_bad_input_is_one_line_and_exit_2(amass, tmp_path, capsys):
         assert not out.exists()  # refused before any work
 
 
-def test_train_and_eval_on_amass(amass, tmp_path, capsys):
-    from warpshape.apps import eval_main
+def test_train_eval_and_retrieve_on_amass(amass, tmp_path, capsys, monkeypatch):
+    from warpshape.apps import eval_main, retrieve_main
     from warpshape.checkpoint import read_checkpoint
+    from warpshape.evaluation import pose_transfer_pairs
+    from warpshape.mesh import save_mesh
+    from warpshape.model import load_model
 
     d, _, _ = amass
     out = tmp_path / "run"
-    code, cap = _train_main(capsys, "--dataset", "amass", "--amass-root", str(d / "smplh_release"), "--body-model",
-                            str(d / "smplh"), "--frame-step", "25", "--epochs", "1", "--batch-size", "8",
+    monkeypatch.chdir(d)  # the data given by relative paths, as typed in a shell
+    code, cap = _train_main(capsys, "--dataset", "amass", "--amass-root", "smplh_release", "--body-model", "smplh",
+                            "--frame-step", "25", "--epochs", "1", "--batch-size", "8",
                             "--shape-dim", "4", "--pose-dim", "8", "--val-pairs", "8", "--quiet", "--out", str(out))
     assert code == 0, cap.err
     assert "AMASS" in cap.out and "epoch 1" in cap.out and "val pose transfer" in cap.out
+    # monitored on AMASS's validation sub-datasets, not on its test ones
+    validation = load("amass", split="validation", **_opts(d, frame_step=25))
+    assert f"{len(validation)} held out (validation split)" in cap.out
     info = read_checkpoint(out)["dataset"]
-    assert info["name"] == "amass" and info["options"]["root"] == str(d / "smplh_release")
+    assert info["name"] == "amass" and info["options"]["root"] == str((d / "smplh_release").resolve())
+    assert info["options"]["body_model"] == str((d / "smplh").resolve())
+    monkeypatch.chdir(tmp_path)  # the checkpoint's data found from another folder
     code = eval_main(["--checkpoint", str(out), "--pairs", "8", "--json", str(tmp_path / "r.json")])
     report = json.loads((tmp_path / "r.json").read_text())
-    assert code == 0 and report["dataset"] == "amass" and report["split"] == "test"
-    assert report["meshes"] == len(load("amass", split="test", **_opts(d, frame_step=25)))
-    assert 0 < report["pose_transfer_mm"]["mean"] < 1e4 and "retrieval" in report
+    test = load("amass", split="test", **_opts(d, frame_step=25))
+    assert code == 0 and report["dataset"] == "amass" and report["split"] == "test" and report["meshes"] == len(test)
+    # the pose-transfer error against the body model posed here, independently of generate()
+    model = load_model(out)
+    one_way = pose_transfer_pairs(test.subjects, 4, 0)
+    pairs = np.concatenate([one_way, one_way[:, ::-1]])
+    errors = []
+    for a, b in pairs:
+        gender = ("female", "male", "neutral")[int(test.shape_params[a, 16])]
+        truth = BodyModel(d / "smplh" / gender / "model.npz").pose(test.shape_params[a : a + 1, :16],
+                                                                   test.pose_params[b : b + 1])[0]
+        with torch.no_grad():
+            pred = model.transfer(torch.as_tensor(test.vertices[[a]]), torch.as_tensor(test.vertices[[b]]))[0].double().numpy()
+        errors.append(1000 * np.linalg.norm((pred - pred.mean(0)) - (truth - truth.mean(0)), axis=1).mean())
+    assert report["pose_transfer_mm"]["mean"] == pytest.approx(float(np.mean(errors)), abs=1e-3)
+    assert report["pose_transfer_mm"]["mean"] > 1.0 and "retrieval" in report
+    # warpshape-retrieve takes the data-file options too
+    save_mesh(tmp_path / "query.obj", test.vertices[0], test.faces)
+    capsys.readouterr()
+    code = retrieve_main(["--checkpoint", str(out), "--query", str(tmp_path / "query.obj"), "--by", "shape", "--k", "3",
+                          "--dataset", "amass", "--amass-root", str(d / "smplh_release"), "--body-model", str(d / "smplh"),
+                          "--frame-step", "25"])
+    lines = capsys.readouterr().out.strip().splitlines()
+    assert code == 0 and len(lines) == 4 and lines[1].split()[-1].startswith("Transitions_mocap/")
+
+
+def test_retrieval_measures_shape_on_the_betas_alone(amass):
+    """The gender column picks the model for generate(); retrieval's E_beta must not count it."""
+    from warpshape.evaluation import encode_all, evaluate, retrieval_errors
+    from warpshape.model import ModelConfig
+    from warpshape.train.trainer import build_model
+
+    d, _, _ = amass
+    ds = load("amass", split="all", **_opts(d, frame_step=40))
+    assert ds.model_index_columns == 1 and ds.shape_coefficients.shape == (len(ds), 16)
+    np.testing.assert_array_equal(ds.shape_coefficients, ds.shape_params[:, :16])
+    assert set(ds.subset(np.arange(3)).shape_params[:, 16]) <= {0, 1} and ds.subset([0]).model_index_columns == 1
+    model = build_model(ds, ModelConfig(shape_dim=4, pose_dim=8, min_coarse_vertices=30, hops=(1, 1, 1, 1)))
+    report = evaluate(model, ds, num_pairs=4)
+    beta, theta = encode_all(model, ds.vertices)
+    for key, subjects in (("raw", None), ("raw_other_subjects", ds.subjects)):
+        want = retrieval_errors(beta, theta, ds.shape_params[:, :16], ds.pose_params, subjects=subjects)
+        for by in ("by_beta", "by_theta"):
+            assert report["retrieval"][key][by] == pytest.approx(want[by], rel=1e-9), (key, by)
+
+
+def test_normalisation_is_one_pass_on_the_training_device(amass, monkeypatch):
+    """build_model's mean and scale of meshes made on demand: each mesh made once, where training runs,
+    and the moments those of the dense array."""
+    import warpshape.datasets.parametric as parametric
+    from warpshape.model import ModelConfig
+    from warpshape.train.trainer import build_model
+
+    d, _, _ = amass
+    monkeypatch.setattr(parametric, "CHUNK", 8)  # several chunks
+    lazy = load("amass", split="train", **_opts(d, frame_step=40))
+    dense = np.asarray(lazy.vertices).astype(np.float64)
+    calls, make = [], ModelMeshes.make
+
+    def counting(self, b, t, device=None):
+        calls.append((len(b), None if device is None else torch.device(device).type))
+        return make(self, b, t, device)
+
+    monkeypatch.setattr(ModelMeshes, "make", counting)
+    build_model(lazy, ModelConfig(shape_dim=4, pose_dim=8, min_coarse_vertices=30, hops=(1, 1, 1, 1)), device="cpu")
+    assert sum(n for n, _ in calls) == len(lazy) > 16 and {dev for _, dev in calls} == {"cpu"}
+    mean, rms = lazy.vertices.moments()
+    np.testing.assert_allclose(mean, dense.mean(axis=0), rtol=0, atol=1e-12)
+    assert rms == pytest.approx(float(np.sqrt(np.square(dense - dense.mean(axis=0)).mean())), rel=1e-10)
 
 
 def test_trainer_on_meshes_made_per_batch_equals_it_on_their_array(amass, tmp_path):
@@ -234,44 +428,110 @@ def test_trainer_on_meshes_made_per_batch_equals_it_on_their_array(amass, tmp_pa
     np.testing.assert_allclose(histories[1], histories[0], rtol=1e-5)
 
 
+def test_supervised_targets_are_made_on_the_training_device(amass, tmp_path):
+    """The supervised variant's x3-shape-in-x2-pose meshes: made by the torch LBS where training runs, not
+    posed through generate() on the CPU and copied, and equal to generate()'s to float32 rounding."""
+    import dataclasses
+
+    from warpshape.model import ModelConfig
+    from warpshape.train.trainer import TrainConfig, Trainer, build_model
+
+    d, _, _ = amass
+    lazy = load("amass", split="train", **_opts(d, frame_step=40))
+
+    def cpu_posing(shape_params, pose_params):
+        raise AssertionError("the supervised targets were posed through generate()")
+
+    guarded = dataclasses.replace(lazy, generator=cpu_posing)
+    model = build_model(lazy, ModelConfig(shape_dim=4, pose_dim=8, min_coarse_vertices=30, hops=(1, 1, 1, 1)), device="cpu")
+    trainer = Trainer(model, guarded, None, TrainConfig(epochs=1, batch_size=8, val_pairs=0, variant="supervised"),
+                      tmp_path, device="cpu", quiet=True)
+    idx = next(iter(trainer._batches(1)))
+    truth = trainer._proxy(idx, None, None, None, {})
+    assert truth.device.type == "cpu" and truth.dtype == torch.float32
+    np.testing.assert_allclose(truth.numpy(), lazy.generate(lazy.shape_params[idx[:, 2]], lazy.pose_params[idx[:, 1]]),
+                               atol=1e-6)
+    assert np.isfinite(trainer.train_epoch()["loss"])
+
+
 # --------------------------------------------------------------------------------------------------
 # MANO
 # --------------------------------------------------------------------------------------------------
+FLIP = np.tile([1.0, -1.0, -1.0], 16)  # an axis-angle mirrored in x: (x, y, z) -> (x, -y, -z), per joint
+
+
 def _mirrored(arrays, release_bug=False):
-    """A left hand that is the exact mirror of the right (x negated), with no pose correctives (they have no
-    simple mirror); ``release_bug``: its x shape directions left unmirrored, as MANO_LEFT.pkl's are."""
+    """A left hand that is the exact mirror of the right (x negated), its pose PCA mirrored with it, with no
+    pose correctives (they have no simple mirror); ``release_bug``: its x shape directions left unmirrored,
+    as MANO_LEFT.pkl's are."""
     left = dict(arrays)
     flip = np.array([-1.0, 1.0, 1.0])
     left["v_template"] = arrays["v_template"] * flip
     left["shapedirs"] = arrays["shapedirs"] * (flip[:, None] if not release_bug else 1.0)
     left["posedirs"] = np.zeros_like(arrays["posedirs"])
+    left["hands_components"] = arrays["hands_components"] * FLIP[3:]
+    left["hands_mean"] = arrays["hands_mean"] * FLIP[3:]
     return left
 
 
-@pytest.mark.parametrize("release_bug", [False, True])
-def test_mano_right_and_mirrored_left_hands(tmp_path, release_bug):
+@pytest.fixture
+def hands(tmp_path):
     right = body_model_arrays("mano", 200, seed=3)
     right["posedirs"] = np.zeros_like(right["posedirs"])
     write_body_model(tmp_path / "MANO_RIGHT.pkl", right)
+    return tmp_path, right
+
+
+@pytest.mark.parametrize("release_bug", [False, True])
+def test_mano_right_and_mirrored_left_hands(hands, release_bug):
+    tmp_path, right = hands
     write_body_model(tmp_path / "MANO_LEFT.pkl", _mirrored(right, release_bug))
     ds = load("mano", split="all", model=str(tmp_path / "MANO_RIGHT.pkl"), left_model=str(tmp_path / "MANO_LEFT.pkl"),
               num_shapes=4, num_poses=6)
     assert len(ds) == 24 and ds.num_subjects == 4 and ds.pose_params.shape == (24, 48)
     assert list(ds.shape_params[::6, 10]) == [0, 1, 0, 1] and list(ds.families[::6]) == [0, 1, 0, 1]
-    # even poses are the model's training poses: hands_mean + coeffs @ components
+    assert ds.model_index_columns == 1 and ds.shape_coefficients.shape == (24, 10)
+    # even poses are the model's training poses: hands_mean + coeffs @ components; every pose is kept in
+    # the right hand's frame, so a left hand's are the right model's training poses too
     hand = ds.pose_params[0::2, 3:].astype(np.float64)
     coeffs = (hand - right["hands_mean"]) @ np.linalg.inv(right["hands_components"])
     dist = np.abs(coeffs[:, None, :] - right["hands_coeffs"][None]).max(-1).min(-1)
     assert dist.max() < 1e-4 and np.all(ds.pose_params[:, :3] == 0)
-    # a mirrored left hand of a shape, in the mirrored pose, is that shape's right hand
+    # a mirrored left hand of a shape, in any pose, is that shape's right hand in the same pose
     rng = np.random.default_rng(4)
     beta, pose = rng.standard_normal(10), np.zeros(48)
     pose[3:] = 0.5 * rng.standard_normal(45)
-    mirror_pose = (pose.reshape(16, 3) * [1, -1, -1]).ravel()
     r = ds.generate(np.append(beta, 0)[None], pose[None])
-    left = ds.generate(np.append(beta, 1)[None], mirror_pose[None])
-    np.testing.assert_allclose(left, r, atol=1e-5)
+    np.testing.assert_allclose(ds.generate(np.append(beta, 1)[None], pose[None]), r, atol=1e-5)
     assert np.abs(r).max() > 0.05
+
+
+def test_a_left_shape_in_a_right_hands_pose_is_its_right_hand_in_that_pose(hands):
+    """Table 1's pairs across sides: generate(shape of a left hand, pose of a right hand)."""
+    tmp_path, right = hands
+    write_body_model(tmp_path / "MANO_LEFT.pkl", _mirrored(right, release_bug=True))
+    ds = load("mano", split="all", model=str(tmp_path / "MANO_RIGHT.pkl"), left_model=str(tmp_path / "MANO_LEFT.pkl"),
+              num_shapes=4, num_poses=6)
+    left_rows, right_rows = np.flatnonzero(ds.families == 1), np.flatnonzero(ds.families == 0)
+    a, b = left_rows[[0, 7]], right_rows[[3, 10]]
+    as_right = ds.shape_params[a].copy()
+    as_right[:, -1] = 0
+    np.testing.assert_allclose(ds.generate(ds.shape_params[a], ds.pose_params[b]),
+                               ds.generate(as_right, ds.pose_params[b]), atol=1e-5)
+    # and a left hand of the data set is its shape's right hand in its (stored) pose
+    np.testing.assert_allclose(ds.vertices[a], ds.generate(as_right, ds.pose_params[a]), atol=1e-5)
+    # the meshes differ across the pairs: the comparison is of posed hands
+    assert np.abs(ds.generate(ds.shape_params[a], ds.pose_params[b]) - ds.vertices[a]).max() > 1e-2
+
+
+def test_rows_naming_a_model_that_is_not_given_are_refused(hands):
+    tmp_path, _ = hands
+    right = BodyModel(tmp_path / "MANO_RIGHT.pkl")
+    meshes = ModelMeshes([right, None], np.zeros((2, 11), np.float32), np.zeros((2, 48), np.float32))
+    with pytest.raises(ValueError, match="shape parameters name model 1, which is not given"):
+        meshes.make(np.array([[0.0] * 10 + [0.0], [0.0] * 10 + [1.0]]), np.zeros((2, 48)))
+    with pytest.raises(ValueError, match="shape parameters name model 1, which is not given"):
+        ModelMeshes([right, None], np.ones((1, 11), np.float32), np.zeros((1, 48), np.float32))
 
 
 # --------------------------------------------------------------------------------------------------
@@ -339,3 +599,25 @@ def test_coma_layout_at_flame_size_builds_a_hierarchy_and_trains(tmp_path):
     t = Trainer(model, train, None, TrainConfig(epochs=1, batch_size=4, val_pairs=0), tmp_path / "run", quiet=True)
     record = t.train_epoch()
     assert np.isfinite(record["loss"]) and record["steps"] == 3
+
+
+def test_the_paper_data_files_and_sections_speak_of_the_project_only():
+    """Code, docs and figures of this part name no people, tickets or work periods, only the project."""
+    import re
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    texts = {name: (root / name).read_text() for name in (
+        "warpshape/datasets/body_model.py", "warpshape/datasets/lbs.py", "warpshape/datasets/parametric.py",
+        "warpshape/datasets/amass.py", "warpshape/datasets/mano.py", "warpshape/datasets/cli.py",
+        "benchmarks/bench_body_model.py", "tests/test_amass.py", "tests/test_body_models.py", "tests/reference_models.py")}
+    results = (root / "benchmarks/RESULTS.md").read_text()
+    start = results.index("# AMASS kept as body-model parameters")
+    texts["RESULTS.md, AMASS"] = results[start : results.index("\n# ", start + 1)]
+    readme = (root / "README.md").read_text()
+    start = readme.index("## Using the paper's data")
+    texts["README.md, Using the paper's data"] = readme[start : readme.index("\n## ", start + 1)]
+    # (this file's own pattern does not match itself: each word follows a "\b", a letter)
+    banned = re.compile(r"\bthe lead\b|\bissues? \d+|\bsmplx issue\b|\bsessions?\b", re.IGNORECASE)
+    for name, text in texts.items():
+        assert not banned.findall(text), (name, banned.findall(text))

@@ -362,7 +362,8 @@ def test_careless_arguments_are_refused_before_any_data_is_made(npz, run, meshes
                                  "-o", str(out), "--scale", "-1"], "argument --scale: must be a finite number > 0"),
         (train_cli.main, train_args(npz, out, "--num-shapes", "3", "--vertices", "900"),
          f"--num-shapes --vertices do not apply to --dataset {npz} (it takes --dataset-seed, --test-fraction, "
-         "--scale, --no-cache)"),
+         "--scale, --no-cache; --num-shapes is an option of smal, humans, hands, faces and mano; --vertices is an "
+         "option of smal)"),
         (train_cli.main, ["--scale", "0.5", "--out", str(out)], "--scale does not apply to --dataset smal"),
     ]
     for main, argv, message in cases:

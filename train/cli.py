@@ -204,7 +204,7 @@ def _run(args, parser) -> int:
         distributed.end()
 
 
-def _prepare(args, parser, rank: int, device):
+def _prepare(args, parser, rank: int, device=None):
     """The data, schedule and fresh model the arguments ask for (each refused in one line; a model too
     large for the device's memory before it is allocated)."""
     from warpshape.datasets import dataset_options, load
@@ -219,7 +219,7 @@ def _prepare(args, parser, rank: int, device):
         options["quiet"] = True
     try:
         train_set = load(args.dataset, split="train", **options)
-        val_set = load(args.dataset, split="test", **options)
+        val_set = _monitored(args.dataset, options)
     except (ValueError, ImportError) as exc:
         parser.error(str(exc))
     schedule = dict(PRESETS[args.preset])
@@ -241,10 +241,25 @@ def _prepare(args, parser, rank: int, device):
                      f"(weights, gradients, AdamW state), more than {where(device)} ({format_bytes(have)}); "
                      "pass a smaller --pose-dim or --shape-dim")
     try:
-        model = build_model(train_set, model_config, args.seed)
+        model = build_model(train_set, model_config, args.seed, device=device)
     except ValueError as exc:
         parser.error(f"{train_set.name} ({train_set.num_vertices} vertices): cannot build the model: {exc}")
     return train_set, val_set, config, model, options
+
+
+def _monitored(dataset, options: dict):
+    """The held-out data the trainer reports on every epoch: AMASS's validation sub-datasets where its own
+    split is used and the root has them (its test sub-datasets then stay unseen until ``warpshape-eval``),
+    else the test split."""
+    from warpshape.datasets import load
+    from warpshape.datasets.base import EmptySplit
+
+    if dataset == "amass" and options.get("split_by", "amass") == "amass":
+        try:
+            return load(dataset, split="validation", **options)
+        except EmptySplit:
+            pass
+    return load(dataset, split="test", **options)
 
 
 def _fit(trainer: Trainer, parser, rank: int, world: int) -> int:
@@ -256,7 +271,7 @@ def _fit(trainer: Trainer, parser, rank: int, world: int) -> int:
             "pass a larger --epochs to train on")
         return 0
     say(f"warpshape-train: {ds.description}; {len(ds)} training meshes of {ds.num_vertices} vertices, "
-        f"{len(trainer.val_set)} held out; levels {[lv.num_vertices for lv in trainer.model.hierarchy]}; "
+        f"{len(trainer.val_set)} held out ({trainer.val_set.split} split); levels {[lv.num_vertices for lv in trainer.model.hierarchy]}; "
         f"device {trainer.device}; variant {config.variant}; {config.epochs} epochs, batch {config.batch_size}"
         + (f" x {world} processes" if world > 1 else "")
         + _resuming(trainer))

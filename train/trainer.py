@@ -260,6 +260,9 @@ class Trainer:
         if variant == "no-self-consistency":
             return None
         if variant == "supervised":
+            make_rows = getattr(self.data, "make_rows", None)
+            if make_rows is not None:  # kept as parameters: made where training runs, as the batch is
+                return make_rows(idx[:, 2], idx[:, 1])
             ds = self.train_set
             mesh = ds.generate(ds.shape_params[idx[:, 2]], ds.pose_params[idx[:, 1]])
             return torch.as_tensor(mesh, device=self.device)
@@ -288,7 +291,8 @@ class Trainer:
     def step(self, idx: np.ndarray, generator: torch.Generator, timings: dict) -> dict:
         """One training step on triplets ``idx (B, 3)``; returns this rank's losses."""
         t0 = time.perf_counter()
-        x1, x2, x3 = (self.data[torch.as_tensor(idx[:, k], device=self.device)] for k in range(3))
+        # one read of 3 B meshes (one making of them, for meshes kept as parameters)
+        x1, x2, x3 = self.data[torch.as_tensor(idx.T.reshape(-1), device=self.device)].split(len(idx))
         t1 = time.perf_counter()
         timings["data"] += t1 - t0
         arap_before = timings["arap"]
@@ -633,13 +637,18 @@ def _signum(asked: int) -> int | None:
         return None
 
 
-def build_model(train_set, model_config=None, seed: int = 0):
+def build_model(train_set, model_config=None, seed: int = 0, device=None):
     """A fresh autoencoder on ``train_set``'s topology, its hierarchy built from the mean training mesh.
 
-    The initial weights depend only on ``seed``.
+    The initial weights depend only on ``seed``. ``device``: where meshes kept as body-model parameters
+    are made for the mean and the normalisation, one pass (default: :func:`default_device`, where the
+    trainer trains); an array's meshes are averaged in NumPy as always. The model stays on the CPU.
     """
     from warpshape.model import ShapePoseAutoencoder
 
+    moments = getattr(train_set.vertices, "moments", None)
+    if moments is not None:  # made on demand: one pass on the training device, kept for both uses below
+        moments(device if device is not None else default_device())
     torch.manual_seed(seed)
     model = ShapePoseAutoencoder(train_set.vertices.mean(axis=0), train_set.faces, model_config)
     model.set_normalization(train_set.vertices)

@@ -231,20 +231,24 @@ def pca_project(codes: np.ndarray, dims: int) -> np.ndarray:
 NEAREST_CHUNK_ELEMENTS = 1 << 22  # float64 differences held at once by nearest_other (32 MiB)
 
 
-def nearest_other(codes: np.ndarray, exclude: np.ndarray | None = None) -> np.ndarray:
-    """Index of each row's nearest other row (Euclidean); rows with ``exclude[i, j]`` True are skipped.
+def nearest_other(codes: np.ndarray, exclude: np.ndarray | None = None, groups=None) -> np.ndarray:
+    """Index of each row's nearest other row (Euclidean); rows with ``exclude[i, j]`` True, or of the
+    same ``groups`` entry, are skipped.
 
     The squared distances are the plain sums of squared coordinate differences, so ties (equal codes)
     resolve to the lowest index exactly as a dense ``(N, N, D)`` computation would; the rows are done
     in chunks, so memory is ``O(N D)`` per chunk instead of ``O(N^2 D)`` (2.3 GB for the paper's SMAL
-    test split of 1600 meshes with 112-dimensional pose codes).
+    test split of 1600 meshes with 112-dimensional pose codes). ``groups`` bars neighbours chunk by
+    chunk too, where an ``exclude`` mask is ``N^2`` booleans (10 GB at AMASS's 10^5 meshes).
 
     Args:
         codes: ``(N, D)``.
         exclude: optional ``(N, N)`` boolean mask of forbidden neighbours (the diagonal always is).
+        groups: optional ``(N,)`` labels (subjects): neighbours of the row's own label are forbidden.
 
     Returns:
-        ``(N,)`` int64 indices.
+        ``(N,)`` int64 indices (a row with no allowed neighbour gets index 0, as ``argmin`` of all-``inf``
+        distances gives).
     """
     codes = np.asarray(codes, dtype=np.float64)
     n, dim = codes.shape
@@ -252,6 +256,10 @@ def nearest_other(codes: np.ndarray, exclude: np.ndarray | None = None) -> np.nd
         exclude = np.asarray(exclude, dtype=bool)
         if exclude.shape != (n, n):
             raise ValueError(f"exclude: expected shape ({n}, {n}), got {exclude.shape}")
+    if groups is not None:
+        groups = np.asarray(groups)
+        if groups.shape != (n,):
+            raise ValueError(f"groups: expected shape ({n},), got {groups.shape}")
     rows = max(1, NEAREST_CHUNK_ELEMENTS // max(1, n * dim))
     out = np.empty(n, dtype=np.int64)
     for s in range(0, n, rows):
@@ -260,6 +268,8 @@ def nearest_other(codes: np.ndarray, exclude: np.ndarray | None = None) -> np.nd
         d[np.arange(e - s), np.arange(s, e)] = np.inf
         if exclude is not None:
             d[exclude[s:e]] = np.inf
+        if groups is not None:
+            d[groups[s:e, None] == groups[None, :]] = np.inf
         out[s:e] = d.argmin(axis=1)
     return out
 
@@ -269,7 +279,9 @@ def retrieval_errors(beta, theta, shape_params, pose_params, subjects=None, pca=
 
     Args:
         beta: ``(N, S)`` shape codes; theta: ``(N, P)`` pose codes.
-        shape_params: ``(N, B)`` ground-truth shape parameters; pose_params: ``(N, 3J)`` axis-angle.
+        shape_params: ``(N, B)`` ground-truth shape coefficients (a dataset's
+            :attr:`~warpshape.datasets.MeshDataset.shape_coefficients`: no model index among them);
+            pose_params: ``(N, 3J)`` axis-angle.
         subjects: if given, neighbours are restricted to other subjects.
         pca: ``None``, or ``(shape_dims, pose_dims)`` to retrieve in the codes' PCA spaces (paper: 5, 15).
 
@@ -283,13 +295,10 @@ def retrieval_errors(beta, theta, shape_params, pose_params, subjects=None, pca=
         beta, theta = pca_project(beta, pca[0]), pca_project(theta, pca[1])
     shape_gt = np.asarray(shape_params, np.float64)
     pose_gt = pose_distance_features(pose_params)
-    exclude = None
-    if subjects is not None:
-        s = np.asarray(subjects)
-        exclude = s[:, None] == s[None, :]
+    groups = None if subjects is None else np.asarray(subjects)
     out = {}
     for name, codes in (("by_beta", beta), ("by_theta", theta)):
-        nn_idx = nearest_other(codes, exclude)
+        nn_idx = nearest_other(codes, groups=groups)
         out[name] = {
             "E_beta": float(np.linalg.norm(shape_gt - shape_gt[nn_idx], axis=1).mean()),
             "E_theta": float(np.linalg.norm(pose_gt - pose_gt[nn_idx], axis=1).mean()),
@@ -305,7 +314,8 @@ def retrieval_references(shape_params, pose_params, subjects=None) -> dict:
     much nearer than any other. These two rows put a model's figures in that scale.
 
     Args:
-        shape_params: ``(N, B)`` ground-truth shape parameters; pose_params: ``(N, 3J)`` axis-angle.
+        shape_params: ``(N, B)`` ground-truth shape coefficients (as :func:`retrieval_errors`);
+            pose_params: ``(N, 3J)`` axis-angle.
         subjects: if given, neighbours are restricted to other subjects (as in :func:`retrieval_errors`).
 
     Returns:
@@ -321,18 +331,23 @@ def retrieval_references(shape_params, pose_params, subjects=None) -> dict:
     shape_gt = np.asarray(shape_params, np.float64)
     pose_gt = pose_distance_features(pose_params)
     n = len(shape_gt)
-    allowed = ~np.eye(n, dtype=bool)
-    if subjects is not None:
-        s = np.asarray(subjects)
-        allowed &= s[:, None] != s[None, :]
-    if not allowed.any(axis=1).all():
-        raise ValueError("retrieval_references: a mesh has no other mesh to retrieve (one subject)")
+    s = None if subjects is None else np.asarray(subjects)
+
+    def allowed(a: int, b: int) -> np.ndarray:  # (b - a, N): the neighbours queries a..b may retrieve
+        ok = np.ones((b - a, n), dtype=bool)
+        ok[np.arange(b - a), np.arange(a, b)] = False
+        if s is not None:
+            ok &= s[a:b, None] != s[None, :]
+        return ok
+
     chance = {}
     for key, x in (("E_beta", shape_gt), ("E_theta", pose_gt)):
         total, rows = 0.0, max(1, NEAREST_CHUNK_ELEMENTS // max(1, n * x.shape[1]))
         for a in range(0, n, rows):
             d = np.sqrt(((x[a : a + rows, None, :] - x[None, :, :]) ** 2).sum(-1))
-            ok = allowed[a : a + rows]
+            ok = allowed(a, min(a + rows, n))
+            if not ok.any(axis=1).all():
+                raise ValueError("retrieval_references: a mesh has no other mesh to retrieve (one subject)")
             total += ((d * ok).sum(axis=1) / ok.sum(axis=1)).sum()  # each query: its mean neighbour
         chance[key] = float(total / n)
     ground_truth = retrieval_errors(shape_gt, pose_gt, shape_gt, pose_params, subjects=subjects)
@@ -381,16 +396,17 @@ def evaluate(model, dataset, num_pairs: int = 256, seed: int = 0, device=None) -
     if dataset.shape_params is not None and pose_ok and len(dataset) >= 3:
         beta, theta = encode_all(model, dataset.vertices, device=device)
         dims = (min(5, beta.shape[1]), min(15, theta.shape[1]))
+        shape_gt = dataset.shape_coefficients  # without a model index (gender, hand side): no shape coefficient
         report["retrieval"] = {
-            "raw": retrieval_errors(beta, theta, dataset.shape_params, dataset.pose_params),
-            "pca": retrieval_errors(beta, theta, dataset.shape_params, dataset.pose_params, pca=dims),
+            "raw": retrieval_errors(beta, theta, shape_gt, dataset.pose_params),
+            "pca": retrieval_errors(beta, theta, shape_gt, dataset.pose_params, pca=dims),
             "pca_dims": list(dims),
         }
         if dataset.num_subjects >= 2:
             report["retrieval"]["raw_other_subjects"] = retrieval_errors(
-                beta, theta, dataset.shape_params, dataset.pose_params, subjects=dataset.subjects)
+                beta, theta, shape_gt, dataset.pose_params, subjects=dataset.subjects)
             report["retrieval"]["pca_other_subjects"] = retrieval_errors(
-                beta, theta, dataset.shape_params, dataset.pose_params, subjects=dataset.subjects, pca=dims)
+                beta, theta, shape_gt, dataset.pose_params, subjects=dataset.subjects, pca=dims)
     else:
         report["skipped"]["retrieval"] = "needs ground-truth shape parameters and per-joint axis-angle poses"
     return report

@@ -66,7 +66,7 @@ def train_or_resume(train_set, val_set, out_dir: Path, config, model_config, dat
     from .train.rundir import RunLock, clear_run
     from .train.trainer import Trainer, build_model
 
-    model = build_model(train_set, model_config, config.seed)
+    model = build_model(train_set, model_config, config.seed, device=device)
     with RunLock(out_dir):
         trainer = Trainer(model, train_set, val_set, config, out_dir, device=device, dataset_info=dataset_info,
                           quiet=quiet)
@@ -290,7 +290,7 @@ def table2(args, train_set, val_set, info, schedule, model_config, device, log) 
     r = report["retrieval"]
     rows = ["| method | by beta: E_beta | by beta: E_theta | by theta: E_beta | by theta: E_theta |",
             "|---|---:|---:|---:|---:|"]
-    refs = retrieval_references(val_set.shape_params, val_set.pose_params)
+    refs = retrieval_references(val_set.shape_coefficients, val_set.pose_params)
     measured = [(label, r[key]) for label, key in (
         ("warpshape, without PCA", "raw"), (f"warpshape, with PCA {tuple(r['pca_dims'])}", "pca"),
         ("warpshape, without PCA, other subjects only", "raw_other_subjects"),

@@ -78,6 +78,17 @@ def options_of(name_or_path) -> tuple[str, ...]:
     return tuple(p.name for p in params if p.kind is inspect.Parameter.KEYWORD_ONLY)
 
 
+def datasets_taking(option: str) -> list[str]:
+    """The dataset names (and ``"a folder or an .npz"``) whose loaders take the ``load()`` option ``option``."""
+    from .user import load_folder
+
+    owners = [n for n in NAMES if option in options_of(n)]
+    folder = inspect.signature(load_folder).parameters.get(option)
+    if folder is not None and folder.kind is inspect.Parameter.KEYWORD_ONLY:
+        owners.append("a folder or an .npz")
+    return owners
+
+
 def check_options(name_or_path, options) -> None:
     """Raise ``ValueError`` naming the ``options`` (names) that ``name_or_path``'s source does not take,
     and the ones it does; nothing is read or made."""
@@ -96,12 +107,16 @@ def load(name_or_path, split: str = "train", **options) -> MeshDataset:
         name_or_path: ``"smal"``, ``"humans"``, ``"hands"``, ``"faces"``, ``"amass"``, ``"mano"``, a folder
             or an ``.npz`` path.
         split: ``"train"``, ``"test"`` or ``"all"`` (``"amass"`` also ``"validation"``).
-        **options: source options (see each loader); an option a source does not take is an error.
+        **options: source options (see each loader); an option a source does not take is an error that
+            names its command-line option and the sources that take it.
 
     Returns:
         a :class:`MeshDataset`.
     """
-    if split not in SPLITS and not (split == "validation" and name_or_path == "amass"):
+    if split == "validation" and name_or_path != "amass":
+        raise ValueError(f"{name_or_path}: the validation split is AMASS's own (--dataset amass); splits here are "
+                         f"{', '.join(SPLITS)}")
+    if split not in SPLITS and split != "validation":
         raise ValueError(f"split must be one of {SPLITS}, got {split!r}")
     check_options(name_or_path, options)
     return _loader(name_or_path)(split, **options)

@@ -8,6 +8,7 @@ being shadowed by it.
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 
 from .._cli import int_at_least, positive_float
 
@@ -90,6 +91,10 @@ def add_data_file_arguments(g) -> None:
                    help="mano: MANO_LEFT.pkl, for mirrored left hands beside the right ones (default: right hands only)")
 
 
+# the paper's data files: recorded resolved, so that a checkpoint's options read from any working folder
+_PATHS = ("amass_root", "body_model", "mano_model", "mano_left_model")
+
+
 def _flag(dest: str) -> str:
     return "--" + dest.replace("_", "-")
 
@@ -97,24 +102,32 @@ def _flag(dest: str) -> str:
 def check_dataset_arguments(args: argparse.Namespace) -> None:
     """Raise ``ValueError`` (one line, naming the command-line options) if an option given does not
     apply to ``args.dataset``, or the dataset is not a name, folder or ``.npz``; nothing is read or made."""
-    from . import options_of
+    from . import datasets_taking, options_of
 
     takes = options_of(args.dataset)
     given = dataset_options(args)
-    other = [_flag(dest) for dest, option in _OPTIONS.items() if option in given and option not in takes]
-    if other:
-        verb = "does" if len(other) == 1 else "do"
+    stray = [(dest, option) for dest, option in _OPTIONS.items() if option in given and option not in takes]
+    if stray:
+        verb = "does" if len(stray) == 1 else "do"
         its = [_flag(dest) for dest, option in _OPTIONS.items() if option in takes]
-        raise ValueError(f"{' '.join(other)} {verb} not apply to --dataset {args.dataset} (it takes "
-                         f"{', '.join(its) or 'none of the dataset options'})")
+        names = lambda n: n[0] if len(n) == 1 else f"{', '.join(n[:-1])} and {n[-1]}"  # noqa: E731
+        owners = [f"{_flag(dest)} is an option of {names(datasets_taking(option))}"
+                  for dest, option in stray if datasets_taking(option)]
+        raise ValueError(f"{' '.join(_flag(dest) for dest, _ in stray)} {verb} not apply to --dataset {args.dataset} "
+                         f"(it takes {', '.join(its) or 'none of the dataset options'}"
+                         + "".join(f"; {o}" for o in owners) + ")")
 
 
 def dataset_options(args: argparse.Namespace) -> dict:
-    """The ``load()`` options the user set on the command line (``--dataset`` itself excluded)."""
+    """The ``load()`` options the user set on the command line (``--dataset`` itself excluded); the
+    paper's data files (``--amass-root``, ``--body-model``, ``--mano-model``, ``--mano-left-model``) as
+    absolute paths."""
     out = {}
     for dest, option in _OPTIONS.items():
         value = getattr(args, dest, None)
         if value is None:
             continue
+        if dest in _PATHS:
+            value = str(Path(value).expanduser().resolve())
         out[option] = (not value) if dest == "no_cache" else value
     return out
