@@ -10,7 +10,7 @@ import torch
 
 from warpshape import _warp
 
-KERNEL_MODULES = ("spiral", "sparse", "arap", "cg")
+KERNEL_MODULES = ("spiral", "sparse", "arap", "cg", "closest")
 
 
 @pytest.mark.parametrize("name", KERNEL_MODULES)
