@@ -92,3 +92,49 @@ def test_template_topology(sphere):
         t.check(np.full((len(v), 3), np.nan))
     with pytest.raises(ValueError, match="out of range"):
         Template.from_faces(f, len(v) - 5)
+
+
+def test_point_clouds_and_empty_files_are_named(tmp_path):
+    import trimesh
+
+    trimesh.PointCloud(np.random.default_rng(0).random((10, 3))).export(tmp_path / "cloud.ply")
+    with pytest.raises(ValueError, match="cloud.ply: has 10 vertices and no faces \\(a point cloud\\)"):
+        load_mesh(tmp_path / "cloud.ply")
+    p = _write(tmp_path / "pts.obj", "v 0 0 0\nv 1 0 0\nv 0 1 0\n")
+    with pytest.raises(ValueError, match="3 vertices and no faces"):
+        load_mesh(p)
+    p = _write(tmp_path / "empty.obj", "")
+    with pytest.raises(ValueError, match="empty.obj: .*an empty mesh"):
+        load_mesh(p)
+
+
+def test_check_manifold(sphere):
+    from warpshape.mesh import check_manifold
+
+    v, f = sphere
+    check_manifold(f)
+    check_manifold(f[10:])  # boundaries are fine: scans are open
+    with pytest.raises(ValueError, match="not a manifold surface: 3 edge\\(s\\) lie in more than two faces"):
+        check_manifold(np.concatenate([f, f[:1, ::-1]]))  # a face and its reverse: a fin
+    fin = np.concatenate([f, [[f[0, 0], f[0, 1], len(v)]]])  # a third face on one edge
+    with pytest.raises(ValueError, match=f"vertices {min(f[0, :2])}-{max(f[0, :2])}, in 3 faces"):
+        check_manifold(fin)
+    with pytest.raises(ValueError, match="repeat a vertex"):
+        check_manifold(np.concatenate([f, [[1, 1, 2]]]))
+
+
+def test_remeshed_and_subdivided_are_manifold_other_topologies(sphere):
+    from warpshape.mesh import check_manifold
+    from warpshape.synthetic import remeshed, subdivided
+
+    v, f = sphere
+    rv, rf = remeshed(v, f, seed=3, noise=0.0)
+    check_manifold(rf)
+    assert abs(len(rf) - len(f) // 2) <= 4 and len(rv) < len(v) and rv.dtype == np.float32
+    # the same surface: every new vertex lies near the unit sphere, in a shuffled order
+    assert np.abs(np.linalg.norm(rv, axis=1) - 1).max() < 0.05
+    sv, sf = subdivided(v, f, num_vertices=2000, seed=1, noise=0.0)
+    check_manifold(sf)
+    assert len(sv) == 2000 and np.abs(np.linalg.norm(sv, axis=1) - 1).max() < 0.02
+    again, _ = subdivided(v, f, num_vertices=2000, seed=1, noise=0.0)
+    np.testing.assert_array_equal(sv, again)

@@ -56,6 +56,30 @@ def check_vertices(vertices, num_vertices: int | None = None, name: str = "verti
         raise ValueError(f"{name}: contains NaN or inf coordinates")
 
 
+def check_manifold(faces, name: str = "faces") -> None:
+    """Raise ``ValueError`` unless every edge of ``faces`` ``(F, 3)`` lies in at most two faces and no face
+    repeats a vertex.
+
+    An edge in three or more faces (a fin, a duplicated face) has no one-sided neighbourhood: surface
+    normals, closest-point correspondences and anything interpolated across it are ill defined there.
+    Boundary edges (one face) are allowed: scans are open surfaces.
+    """
+    f = check_faces(faces, name=name)
+    bad = (f[:, 0] == f[:, 1]) | (f[:, 1] == f[:, 2]) | (f[:, 2] == f[:, 0])
+    if bad.any():
+        k = int(np.flatnonzero(bad)[0])
+        raise ValueError(f"{name}: {int(bad.sum())} face(s) repeat a vertex (first: face {k}, {f[k].tolist()}); "
+                         "remove degenerate faces")
+    e = np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1)
+    edges, counts = np.unique(e, axis=0, return_counts=True)
+    over = counts > 2
+    if over.any():
+        k = int(np.flatnonzero(over)[0])
+        raise ValueError(f"{name}: not a manifold surface: {int(over.sum())} edge(s) lie in more than two faces "
+                         f"(first: vertices {int(edges[k, 0])}-{int(edges[k, 1])}, in {int(counts[k])} faces); "
+                         "repair the mesh (remove duplicated or fin faces)")
+
+
 # --------------------------------------------------------------------------------------------------
 # files
 # --------------------------------------------------------------------------------------------------
@@ -137,7 +161,10 @@ def load_mesh(path) -> tuple[np.ndarray, np.ndarray]:
     vertices = np.asarray(getattr(mesh, "vertices", np.zeros((0, 3))), dtype=np.float64)
     faces = np.asarray(getattr(mesh, "faces", np.zeros((0, 3))), dtype=np.int64)
     if len(vertices) == 0 or len(faces) == 0:
-        raise ValueError(f"{path}: no vertices or no faces could be read")
+        if declared_v and not declared_f:
+            raise ValueError(f"{path}: has {declared_v} vertices and no faces (a point cloud); a triangle mesh "
+                             "is needed (its surface and faces are what the tools use)")
+        raise ValueError(f"{path}: no vertices or no faces could be read (an empty mesh)")
     if declared_v is not None and declared_v != len(vertices):
         raise ValueError(
             f"{path}: the file declares {declared_v} vertices but {len(vertices)} were read "

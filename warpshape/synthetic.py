@@ -12,7 +12,8 @@ import math
 import numpy as np
 import torch
 
-__all__ = ["ANCHOR_FRACTION", "closed_mesh", "deformed_batch", "random_anchors", "synthetic_dataset"]
+__all__ = ["ANCHOR_FRACTION", "closed_mesh", "deformed_batch", "random_anchors", "remeshed", "subdivided",
+           "synthetic_dataset"]
 
 ANCHOR_FRACTION = 0.05  # share of anchors per sample in the ARAP inputs (training draws 1-10 %)
 
@@ -101,3 +102,67 @@ def synthetic_dataset(vertices: np.ndarray, faces: np.ndarray, subjects: int, po
         split="train",
         options={"subjects": subjects, "poses": poses, "vertices": len(vertices), "seed": seed},
     )
+
+
+def _shuffled_noisy(vertices: np.ndarray, faces: np.ndarray, noise: float, rng) -> tuple[np.ndarray, np.ndarray]:
+    """Vertices in a random order (faces renumbered to match) plus Gaussian noise of std ``noise``."""
+    perm = rng.permutation(len(vertices))
+    inverse = np.argsort(perm)
+    v = vertices[perm] + rng.normal(0.0, noise, (len(vertices), 3))
+    return v, inverse[faces]
+
+
+def _simplified(vertices: np.ndarray, faces: np.ndarray, target_faces: int) -> tuple[np.ndarray, np.ndarray]:
+    """Quadric simplification to about ``target_faces`` faces, without the fins it can leave where a thin
+    part collapses (a face and its reverse on the same three vertices, which make their edges
+    non-manifold), removed as a user would repair them, nor the vertices no face uses any more."""
+    import fast_simplification
+
+    vs, fs = fast_simplification.simplify(np.asarray(vertices, np.float64), np.asarray(faces, np.int64),
+                                          target_count=int(target_faces))
+    _, inverse, counts = np.unique(np.sort(fs, axis=1), axis=0, return_inverse=True, return_counts=True)
+    fs = fs[counts[inverse.reshape(-1)] == 1]
+    used = np.unique(fs)
+    renumber = np.full(len(vs), -1, dtype=np.int64)
+    renumber[used] = np.arange(len(used))
+    return vs[used], renumber[fs]
+
+
+def remeshed(vertices: np.ndarray, faces: np.ndarray, seed: int = 0, reduction: float = 0.5,
+             noise: float = 0.001) -> tuple[np.ndarray, np.ndarray]:
+    """A mesh of another topology over the same surface: what a registration is tested on.
+
+    Quadric simplification (``fast_simplification``) to ``1 - reduction`` of the faces (the fins it can
+    leave removed, see :func:`_simplified`), the vertices shuffled, and Gaussian noise of std ``noise``
+    (the vertices' units) added per coordinate.
+
+    Args:
+        vertices: ``(V, 3)``; faces: ``(F, 3)`` int, a manifold mesh.
+
+    Returns:
+        vertices ``(N, 3)`` float32, faces ``(M, 3)`` int64, a manifold mesh (boundaries where fins were).
+    """
+    rng = np.random.default_rng([seed, 41])
+    v, f = _simplified(vertices, faces, round((1.0 - float(reduction)) * len(faces)))
+    v, f = _shuffled_noisy(v, f, noise, rng)
+    return v.astype(np.float32), f.astype(np.int64)
+
+
+def subdivided(vertices: np.ndarray, faces: np.ndarray, num_vertices: int = 10_000, seed: int = 0,
+               noise: float = 0.001) -> tuple[np.ndarray, np.ndarray]:
+    """A finer mesh over the same surface, of about ``num_vertices`` vertices: midpoint subdivision (each
+    face into four) until it has more, quadric simplification down to ``2 num_vertices - 4`` faces (a
+    closed genus-0 mesh of that many vertices), then shuffled, with Gaussian noise of std ``noise``.
+
+    Returns:
+        vertices ``(N, 3)`` float32, faces ``(M, 3)`` int64.
+    """
+    import trimesh
+
+    rng = np.random.default_rng([seed, 43])
+    v, f = np.asarray(vertices, np.float64), np.asarray(faces, np.int64)
+    while len(v) < num_vertices:
+        v, f = trimesh.remesh.subdivide(v, f)
+    v, f = _simplified(v, f, 2 * num_vertices - 4)
+    v, f = _shuffled_noisy(v, f, noise, rng)
+    return v.astype(np.float32), f.astype(np.int64)
