@@ -259,12 +259,12 @@ def test_cli_topology_and_argument_errors(trained, tmp_path):
     import trimesh
 
     other = trimesh.creation.icosphere(subdivisions=2)
-    save_mesh(tmp_path / "other.obj", other.vertices, other.faces)
+    # Another topology is registered first (tests/test_register.py); one in other units is refused.
+    save_mesh(tmp_path / "other.obj", 1000 * other.vertices, other.faces)
     save_mesh(tmp_path / "ok.obj", val.vertices[0], val.faces)
-    save_mesh(tmp_path / "flipped.obj", val.vertices[0], val.faces[:, ::-1])
     cases = [
-        (["--shape", str(tmp_path / "other.obj"), "--pose", str(tmp_path / "ok.obj")], "has 162 vertices; the model's template has 500"),
-        (["--shape", str(tmp_path / "ok.obj"), "--pose", str(tmp_path / "flipped.obj")], "faces differ"),
+        (["--shape", str(tmp_path / "other.obj"), "--pose", str(tmp_path / "ok.obj")],
+         "other.obj: the input is 1.98e+03 times the size of the model's template"),
         (["--shape", str(tmp_path / "ok.obj"), "--pose", str(tmp_path / "nothing")], "no such file or folder"),
         (["--shape", str(tmp_path / "ok.obj"), "--pose", str(tmp_path / "ok.obj"), "-o", str(tmp_path / "x.txt")], "output must end"),
     ]

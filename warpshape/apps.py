@@ -4,9 +4,13 @@
 - ``warpshape-transfer``: the shape of one mesh in the pose of another (or of every mesh of a motion).
 - ``warpshape-interpolate``: linear paths in the shape code (pose fixed) or the pose code (shape fixed).
 - ``warpshape-retrieve``: the meshes of a dataset or folder nearest to a query by shape or by pose.
+- ``warpshape-register``: the template laid over a mesh of any topology (:mod:`warpshape.register`).
 
-Input meshes must have the model's template topology (same vertex count and faces, in the same order);
-they are centred before encoding, and results are written centred, in the model's units (metres).
+Input meshes of the model's template topology (same vertex count and faces, in the same order) are
+centred and used as they are. Any other triangle mesh is registered first (:func:`read_model_mesh`) and
+its registered template, in the model's frame, stands in for it. Results in the template's topology
+are written centred, in the model's units (metres); a transfer onto a shape source of another topology
+is carried back onto that mesh's own vertices and faces, in its own frame and units.
 Outputs are checked before any work: a place that cannot be written, or an output that is one of the
 inputs (``-o B.obj --pose B.obj``), is refused in one line with exit code 2.
 """
@@ -21,7 +25,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ._cli import ArgumentParser, check_writable, os_error_message, parse_device, refuse_overwriting_inputs
+from ._cli import (ArgumentParser, check_writable, os_error_message, parse_device, positive_float,
+                   refuse_overwriting_inputs)
 from .cache import atomic_write
 from .mesh import MESH_SUFFIXES, list_mesh_files, load_mesh, save_mesh
 
@@ -50,6 +55,43 @@ def read_template_mesh(path, model, scale: float = 1.0) -> np.ndarray:
                          "meshes must be registered to the template")
     v = v * np.float32(scale)
     return v - v.mean(axis=0, keepdims=True)
+
+
+def has_template_topology(vertices: np.ndarray, faces: np.ndarray, model) -> bool:
+    """Whether a mesh ``(V, 3)``, ``(F, 3)`` has ``model``'s template topology (vertex count and faces)."""
+    expect = model.faces.cpu().numpy()
+    return len(vertices) == model.num_vertices and faces.shape == expect.shape and np.array_equal(faces, expect)
+
+
+def read_model_mesh(path, model, scale: float = 1.0, up=None, model_up="y", config=None):
+    """A mesh file as the model takes it: ``(V, 3)`` float32 in the model's frame, and how it was made.
+
+    A mesh of the template's topology is centred and used as it is (:func:`read_template_mesh`); any
+    other triangle mesh is registered onto the template (:func:`warpshape.register.register`) and its
+    registered template, in the model's frame, stands in for it.
+
+    Args:
+        path: the mesh file; scale: factor from its units to metres; up, model_up, config: as for
+            :func:`~warpshape.register.register` (used for meshes of another topology only).
+
+    Returns:
+        ``(mesh, registration)``: the ``(V, 3)`` float32 mesh (centred, metres) and the
+        :class:`~warpshape.register.Registration`, ``None`` for a mesh of the template's topology.
+
+    Raises:
+        ValueError: naming the file, for an unreadable mesh or one the registration refuses.
+    """
+    from .register import register
+
+    v, f = load_mesh(path)
+    if has_template_topology(v, f, model):
+        v = v * np.float32(scale)
+        return v - v.mean(axis=0, keepdims=True), None
+    try:
+        reg = register(model, v, f, scale=scale, up=up, model_up=model_up, config=config)
+    except ValueError as exc:
+        raise ValueError(f"{path}: {exc}") from None
+    return reg.canonical, reg
 
 
 def _device(model):
@@ -142,6 +184,38 @@ def _model(args):
     return load_model(args.checkpoint, device=parse_device(args.device))
 
 
+def _add_registration_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--scale", type=positive_float, default=1.0,
+                   help="factor from the files' units to metres (default 1; 0.001 for millimetres)")
+    p.add_argument("--up", default=None,
+                   help="meshes of another topology are upright with this axis up (x, y, z, -x, ...): only turns "
+                        "about the vertical are searched when registering them (default: any orientation)")
+
+
+def _model_up(args) -> str:
+    """The template's up axis: the view of the checkpoint's dataset (warpshape.render.VIEWS), else y."""
+    from .checkpoint import read_checkpoint
+    from .render.camera import VIEWS, View
+
+    name = str(read_checkpoint(args.checkpoint).get("dataset", {}).get("name", ""))
+    return VIEWS.get(name, View()).up
+
+
+def _check_axis(args) -> None:
+    if args.up is not None:
+        from .render.camera import axis_vector
+
+        try:
+            axis_vector(args.up, "--up")
+        except ValueError as exc:
+            raise UsageError(str(exc)) from None
+
+
+def _read(path, model, args):
+    """:func:`read_model_mesh` with the command line's --scale and --up."""
+    return read_model_mesh(path, model, args.scale, args.up, _model_up(args) if args.up else "y")
+
+
 def _checkpoint_files(args) -> list[Path]:
     """The checkpoint as given and, for a run folder, the file in it (inputs no output may replace)."""
     return [Path(args.checkpoint), Path(args.checkpoint) / "checkpoint.pt"]
@@ -229,29 +303,40 @@ def transfer_main(argv=None) -> int:
     """``warpshape-transfer --checkpoint CK --shape A.obj --pose B.obj [more or a folder] -o OUT.obj``."""
     p = _parser("warpshape-transfer", "Write the shape of one mesh in the pose of another; with several pose "
                 "meshes (or a folder: a motion) a numbered sequence OUT_0000.obj, OUT_0001.obj, ...")
-    p.add_argument("--shape", required=True, help="mesh giving the shape (template topology)")
-    p.add_argument("--pose", required=True, nargs="+", help="mesh(es) or folder(s) giving the pose(s)")
+    p.add_argument("--shape", required=True, help="mesh giving the shape (any topology: another one is registered "
+                   "first, and the result is that mesh itself, in the new pose)")
+    p.add_argument("--pose", required=True, nargs="+", help="mesh(es) or folder(s) giving the pose(s), any topology")
     p.add_argument("-o", "--output", required=True, help="output mesh (.obj, .ply or .off)")
-    p.add_argument("--scale", type=float, default=1.0, help="factor from the files' units to metres (default 1)")
-    p.add_argument("--png", default=None, help="also draw shape, poses and results to this PNG")
+    _add_registration_arguments(p)
+    p.add_argument("--png", default=None, help="also draw shape, poses and results (template topology) to this PNG")
 
     def body(args):
         out = Path(args.output)
         if out.suffix.lower() not in MESH_SUFFIXES:
             raise UsageError(f"{out}: output must end in one of {', '.join(MESH_SUFFIXES)}")
+        _check_axis(args)
         pose_paths = _mesh_inputs(args.pose)
         outputs = [("-o", path) for path in _numbered(out, len(pose_paths))] + [("--png", args.png)]
         _check_outputs(outputs, [args.shape, *pose_paths, *_checkpoint_files(args)])
         model = _model(args)
-        shape = read_template_mesh(args.shape, model, args.scale)
-        poses = np.stack([read_template_mesh(q, model, args.scale) for q in pose_paths])
+        shape, shape_reg = _read(args.shape, model, args)
+        poses = np.stack([_read(q, model, args)[0] for q in pose_paths])
         results = transfer(model, shape, poses)
         faces = model.faces.cpu().numpy()
-        for path, mesh in zip(_numbered(out, len(results)), results):
-            save_mesh(path, mesh, faces)
+        if shape_reg is None:
+            written = [(mesh, faces) for mesh in results]
+        else:
+            from .register import carry_displacement
+
+            # The shape source's own mesh, moved as its registered template moved.
+            own_v, own_f = load_mesh(args.shape)
+            written = [(carry_displacement(shape_reg, own_v, mesh), own_f) for mesh in results]
+        for path, (mesh, mesh_faces) in zip(_numbered(out, len(results)), written):
+            save_mesh(path, mesh, mesh_faces)
         print(f"wrote {len(results)} mesh{'es' if len(results) > 1 else ''}: shape of {args.shape} in the pose of "
               f"{len(pose_paths)} mesh{'es' if len(pose_paths) > 1 else ''} -> {_numbered(out, len(results))[0]}"
-              + (" ..." if len(results) > 1 else ""))
+              + (" ..." if len(results) > 1 else "")
+              + ("" if shape_reg is None else f" ({len(written[0][0])} vertices, the shape mesh's own, in its frame)"))
         if args.png:
             from .render import pose_transfer_grid
 
@@ -264,25 +349,26 @@ def interpolate_main(argv=None) -> int:
     """``warpshape-interpolate --checkpoint CK --from A.obj --to B.obj --what shape|pose --steps 8 -o DIR``."""
     p = _parser("warpshape-interpolate", "Interpolate linearly in the shape code (pose of --from kept) or in the "
                 "pose code (shape of --from kept); writes DIR/step_000.obj ...")
-    p.add_argument("--from", dest="start", required=True, help="start mesh (template topology)")
-    p.add_argument("--to", dest="end", required=True, help="end mesh (template topology)")
+    p.add_argument("--from", dest="start", required=True, help="start mesh (any topology; another one is registered)")
+    p.add_argument("--to", dest="end", required=True, help="end mesh (any topology)")
     p.add_argument("--what", required=True, choices=("shape", "pose"), help="which code to interpolate")
     p.add_argument("--steps", type=int, default=8, help="meshes including both ends (default 8)")
     p.add_argument("-o", "--output", required=True, help="output folder")
     p.add_argument("--format", default="obj", choices=("obj", "ply", "off"), help="mesh format (default obj)")
-    p.add_argument("--scale", type=float, default=1.0, help="factor from the files' units to metres (default 1)")
+    _add_registration_arguments(p)
     p.add_argument("--png", default=None, help="also draw the strip to this PNG")
 
     def body(args):
         if args.steps < 2:
             raise UsageError("--steps must be >= 2")
+        _check_axis(args)
         out = Path(args.output)
         steps = [("-o", out / f"step_{i:03d}.{args.format}") for i in range(args.steps)]
         _check_outputs([*steps, ("--png", args.png)], [args.start, args.end, *_checkpoint_files(args)],
                        folder=("-o", out))
         model = _model(args)
-        a = read_template_mesh(args.start, model, args.scale)
-        b = read_template_mesh(args.end, model, args.scale)
+        a = _read(args.start, model, args)[0]
+        b = _read(args.end, model, args)[0]
         meshes = interpolate(model, a, b, args.what, args.steps)
         faces = model.faces.cpu().numpy()
         for i, mesh in enumerate(meshes):
@@ -300,24 +386,25 @@ def retrieve_main(argv=None) -> int:
     """``warpshape-retrieve --checkpoint CK --query Q.obj --by shape|pose --k 5 [--dataset D | --folder F]``."""
     p = _parser("warpshape-retrieve", "List the meshes nearest to a query by shape code or by pose code, over a "
                 "dataset split (default: the checkpoint's dataset, test split) or a folder of meshes.")
-    p.add_argument("--query", required=True, help="query mesh (template topology)")
+    p.add_argument("--query", required=True, help="query mesh (any topology; another one is registered)")
     p.add_argument("--by", required=True, choices=("shape", "pose"), help="which code to compare")
     p.add_argument("--k", type=int, default=5, help="how many neighbours (default 5)")
     p.add_argument("--dataset", default=None, help="dataset name or path to search (default: the checkpoint's)")
     p.add_argument("--split", default="test", choices=("train", "test", "all"), help="dataset split (default test)")
-    p.add_argument("--folder", default=None, help="search the meshes of this folder instead of a dataset")
-    p.add_argument("--scale", type=float, default=1.0, help="factor from the files' units to metres (default 1)")
+    p.add_argument("--folder", default=None, help="search the meshes of this folder (any topology) instead of a dataset")
+    _add_registration_arguments(p)
     p.add_argument("--png", default=None, help="also draw the query and its neighbours to this PNG")
 
     def body(args):
         if args.k < 1:
             raise UsageError("--k must be >= 1")
+        _check_axis(args)
         _check_outputs([("--png", args.png)], [args.query, *_checkpoint_files(args)])
         model = _model(args)
-        query = read_template_mesh(args.query, model, args.scale)
+        query = _read(args.query, model, args)[0]
         if args.folder:
             paths = _mesh_inputs([args.folder])
-            gallery = np.stack([read_template_mesh(q, model, args.scale) for q in paths])
+            gallery = np.stack([_read(q, model, args)[0] for q in paths])
             names = [str(q) for q in paths]
         else:
             ds = _checkpoint_dataset(args, args.split)
@@ -332,6 +419,59 @@ def retrieve_main(argv=None) -> int:
 
             _png(Path(args.png), lambda path: retrieval_rows(query[None], gallery[idx][None], model.faces.cpu().numpy(),
                                                              path, distances=dist[None]))
+
+    return _run_cli(p, body, argv)
+
+
+def register_main(argv=None) -> int:
+    """``warpshape-register --checkpoint CK --mesh scan.ply -o registered.ply [--correspondence out.npz]``."""
+    p = _parser("warpshape-register", "Register a triangle mesh of any topology (a scan, a mesh from another source) "
+                "onto the model's template: writes the template laid over it, in its frame and units, and "
+                "optionally the dense correspondence (each input vertex: a template face and barycentric "
+                "coordinates).")
+    p.add_argument("--mesh", required=True, help="the mesh to register (.obj, .ply or .off)")
+    p.add_argument("-o", "--output", required=True, help="the registered template mesh (.obj, .ply or .off)")
+    p.add_argument("--correspondence", default=None, help="also write the correspondence here (.npz: faces, bary, "
+                   "residual_mm per input vertex; rotation, translation, scale to the model's frame)")
+    _add_registration_arguments(p)
+    p.add_argument("--seed", type=int, default=0, help="seed of the input vertices the fit measures (default 0)")
+    p.add_argument("--png", default=None, help="also draw input, registration and residual colours to this PNG")
+
+    def body(args):
+        from .register import RegisterConfig, register
+
+        out = Path(args.output)
+        if out.suffix.lower() not in MESH_SUFFIXES:
+            raise UsageError(f"{out}: output must end in one of {', '.join(MESH_SUFFIXES)}")
+        if args.correspondence and Path(args.correspondence).suffix.lower() != ".npz":
+            raise UsageError(f"--correspondence {args.correspondence}: must end in .npz")
+        _check_axis(args)
+        _check_outputs([("-o", out), ("--correspondence", args.correspondence), ("--png", args.png)],
+                       [args.mesh, *_checkpoint_files(args)])
+        v, f = load_mesh(args.mesh)
+        model = _model(args)
+        try:
+            reg = register(model, v, f, scale=args.scale, up=args.up, model_up=_model_up(args) if args.up else "y",
+                           config=RegisterConfig(seed=args.seed))
+        except ValueError as exc:
+            raise UsageError(f"{args.mesh}: {exc}") from None
+        save_mesh(out, reg.vertices, reg.faces)
+        if args.correspondence:
+            with atomic_write(args.correspondence) as fh:
+                np.savez(fh, **reg.correspondence())
+        how = "its own registration (the template's topology)" if reg.same_topology else (
+            f"residual mean {reg.residual_mm['mean']:.2f} mm, p90 {reg.residual_mm['p90']:.2f} mm")
+        print(f"registered {args.mesh} ({len(v)} vertices) onto the template ({model.num_vertices} vertices) in "
+              f"{reg.seconds:.1f} s: {how} -> {out}" + (f", {args.correspondence}" if args.correspondence else ""))
+        if args.png:
+            from .checkpoint import read_checkpoint
+            from .render import registration_figure
+            from .render.camera import VIEWS
+
+            name = str(read_checkpoint(args.checkpoint).get("dataset", {}).get("name", ""))
+            _png(Path(args.png), lambda path: registration_figure(
+                (reg.to_model(v)).astype(np.float32), f, reg.canonical, reg.faces, reg.residuals_mm, path,
+                view=VIEWS.get(name)))
 
     return _run_cli(p, body, argv)
 

@@ -114,14 +114,20 @@ def _shuffled_noisy(vertices: np.ndarray, faces: np.ndarray, noise: float, rng) 
 
 def _simplified(vertices: np.ndarray, faces: np.ndarray, target_faces: int) -> tuple[np.ndarray, np.ndarray]:
     """Quadric simplification to about ``target_faces`` faces, without the fins it can leave where a thin
-    part collapses (a face and its reverse on the same three vertices, which make their edges
-    non-manifold), removed as a user would repair them, nor the vertices no face uses any more."""
+    part collapses (a face and its reverse on the same three vertices, or more faces on one edge: edges
+    that are not manifold), whose faces are removed as a user would repair them, nor the vertices no
+    face uses any more."""
     import fast_simplification
 
     vs, fs = fast_simplification.simplify(np.asarray(vertices, np.float64), np.asarray(faces, np.int64),
                                           target_count=int(target_faces))
-    _, inverse, counts = np.unique(np.sort(fs, axis=1), axis=0, return_inverse=True, return_counts=True)
-    fs = fs[counts[inverse.reshape(-1)] == 1]
+    while True:  # removing a fin can leave another edge with too many faces only where fins touch
+        e = np.sort(np.concatenate([fs[:, [0, 1]], fs[:, [1, 2]], fs[:, [2, 0]]]), axis=1)
+        _, inverse, counts = np.unique(e, axis=0, return_inverse=True, return_counts=True)
+        bad = (counts[inverse.reshape(-1)] > 2).reshape(3, -1).any(axis=0)
+        if not bad.any():
+            break
+        fs = fs[~bad]
     used = np.unique(fs)
     renumber = np.full(len(vs), -1, dtype=np.int64)
     renumber[used] = np.arange(len(used))

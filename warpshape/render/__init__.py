@@ -13,6 +13,7 @@ Figures (after the paper's):
 - :func:`interpolation_strip` (Fig. 6): one or more rows of meshes along a latent path.
 - :func:`retrieval_rows` (Fig. 4): each query, then its nearest neighbours.
 - :func:`mesh_row`: any meshes side by side (each with its own topology).
+- :func:`registration_figure`: an input mesh, the template registered onto it, residual colours.
 - :func:`training_curves`: the losses of ``metrics.jsonl`` per epoch.
 
 Conventions: vertices ``(..., V, 3)`` in metres (arrays or tensors), faces ``(F, 3)`` integers.
@@ -28,7 +29,7 @@ command), :mod:`.style` (colours and sizes), :mod:`.checks` (input checks).
 from .camera import VIEWS, View
 from .cli import main
 from .curves import training_curves
-from .figures import interpolation_strip, mesh_row, pose_transfer_grid, retrieval_rows
+from .figures import interpolation_strip, mesh_row, pose_transfer_grid, registration_figure, retrieval_rows
 from .model_grid import grid_indices, model_pose_transfer_grid, transfer_cells
 from .raster import Drawn, render_mesh
 from .style import DPI, MARGIN_COLOR, PANEL_COLOR, PANEL_INCHES, RESULT_COLOR, SOURCE_COLOR
@@ -45,6 +46,7 @@ __all__ = [
     "transfer_cells",
     "interpolation_strip",
     "retrieval_rows",
+    "registration_figure",
     "training_curves",
     "main",
     "DPI",

@@ -5,6 +5,8 @@
 - :func:`interpolation_strip` (Fig. 6): one or more rows of meshes along a latent path.
 - :func:`retrieval_rows` (Fig. 4): each query, then its nearest neighbours.
 - :func:`mesh_row`: any meshes side by side (each with its own topology).
+- :func:`registration_figure`: an input mesh, the template registered onto it, and the input coloured
+  by its distance to the registration.
 """
 
 from __future__ import annotations
@@ -215,4 +217,42 @@ def retrieval_rows(queries, results, faces, path, distances=None, *, query_title
         for k in range(K):
             caption = f"#{k + 1}" + ("" if d is None else f"  d = {d[i, k]:.3g}")
             render_mesh(res[i, k], f, sheet.panel(i, k + 1, caption), view, window=window(res[i, k]))
+    return sheet.save(path)
+
+
+def registration_figure(input_vertices, input_faces, registered_vertices, template_faces, residuals_mm, path, *,
+                        title: str | None = None, view=None, vmax_mm: float | None = None) -> Path:
+    """A registration in three panels: the input (source colour), the template registered onto it, and the
+    input coloured by each vertex's distance to the registered mesh (mm, shared colour bar).
+
+    Args:
+        input_vertices: ``(N, 3)`` metres; input_faces: ``(M, 3)``, the input's own topology.
+        registered_vertices: ``(V, 3)`` metres, the registered template; template_faces: ``(F, 3)``.
+        residuals_mm: ``(N,)`` per input vertex (:attr:`warpshape.register.Registration.residuals_mm`).
+        path: the PNG to write (parent folders are created; written atomically).
+        title: a line above the panels. view: a :class:`View` or preset name (default the quadruped's).
+        vmax_mm: top of the colour scale (default the 99th percentile of the residuals).
+
+    Returns:
+        ``path`` as a ``Path``. The panels share one metric scale.
+    """
+    view = resolve_view(view)
+    v_in = check_meshes(input_vertices, "input_vertices", ())
+    f_in = check_faces(input_faces, len(v_in), name="input_faces")
+    v_reg = check_meshes(registered_vertices, "registered_vertices", ())
+    f_reg = check_faces(template_faces, len(v_reg), name="template_faces")
+    res = as_array(residuals_mm, "residuals_mm")
+    if res.shape != (len(v_in),) or not np.all(np.isfinite(res)):
+        raise ValueError(f"residuals_mm: expected {len(v_in)} finite values, got shape {res.shape}")
+    vmax = float(vmax_mm) if vmax_mm is not None else max(float(np.percentile(res, 99)), 1e-6)
+    window = Windows([v_in, v_reg], view, "shared")
+    sheet = Sheet(1, 3, window.shared, title=title, colorbar=True)
+    render_mesh(v_in, f_in, sheet.panel(0, 0, f"input, {len(v_in)} vertices"), view, color=SOURCE_COLOR,
+                window=window(v_in), background=MARGIN_COLOR)
+    render_mesh(v_reg, f_reg, sheet.panel(0, 1, f"registered template, {len(v_reg)}"), view, color=RESULT_COLOR,
+                window=window(v_reg))
+    drawn = render_mesh(v_in, f_in, sheet.panel(0, 2, f"residual: mean {res.mean():.1f} mm, p90 "
+                                                      f"{np.percentile(res, 90):.1f}"),
+                        view, vertex_values=res, vmin=0.0, vmax=vmax, window=window(v_in))
+    sheet.colorbar(drawn.mappable, "distance to the registration (mm)", "max" if float(res.max()) > vmax else "neither")
     return sheet.save(path)
