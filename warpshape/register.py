@@ -300,8 +300,8 @@ def _check_input(vertices, faces, scale: float, template_radius: float):
     if not (1 / SIZE_RATIO_LIMIT <= ratio <= SIZE_RATIO_LIMIT):
         raise ValueError(
             f"the input is {ratio:.3g} times the size of the model's template (RMS radius {radius:.3g} against "
-            f"{template_radius:.3g} m, at scale {scale:g}); give its unit with scale / --scale (0.001 for "
-            "millimetres, 0.01 for centimetres)")
+            f"{template_radius:.3g} m, at scale {scale:g}); give its unit with --scale (scale= in Python): "
+            "0.001 for millimetres, 0.01 for centimetres")
     return p, f
 
 
