@@ -68,7 +68,12 @@ class RegisterConfig:
         fit_iterations: Adam steps of codes and rigid motion together.
         refine_iterations: closest-point iterations of the ARAP refinement (0: none).
         arap_iterations: ARAP iterations (local + global step) per refinement iteration.
+        anchor_share_start: share of the confident vertices anchored in the first refinement iteration;
+            it grows geometrically to all of them in the last, so the mesh first moves as a whole, as
+            rigidly as ARAP keeps it, and only at the end is every confident vertex held at its target.
         fit_points: input vertices (at most; a seeded random subset of larger inputs) the fit measures.
+        template_points: template vertices (at most, likewise) whose distance to the input it measures.
+        rigid_points: input and template vertices (at most) the rigid stage measures.
         prior_weight: weight of the code prior ``mean((z - z0)^2)`` against the squared distances,
             which are measured in units of the template's RMS radius.
         lr_codes, lr_rotation, lr_translation: Adam step sizes (code units, radians, template radii).
@@ -82,21 +87,23 @@ class RegisterConfig:
     keep: int = 2
     rigid_iterations: int = 40
     encode_iterations: int = 3
-    fit_iterations: int = 150
-    refine_iterations: int = 8
-    arap_iterations: int = 2
-    fit_points: int = 2000
+    fit_iterations: int = 120
+    refine_iterations: int = 20
+    arap_iterations: int = 3
+    fit_points: int = 1000
+    template_points: int = 1000
+    rigid_points: int = 500
     prior_weight: float = 1e-3
     lr_codes: float = 0.03
     lr_rotation: float = 0.02
     lr_translation: float = 0.01
-    anchor_share_start: float = 1.0
+    anchor_share_start: float = 0.05
     confident_distance: float = 3.0
     confident_normal: float = 0.5
     seed: int = 0
 
     def __post_init__(self):
-        for name in ("keep", "fit_points"):
+        for name in ("keep", "fit_points", "template_points", "rigid_points"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"RegisterConfig.{name} must be >= 1, got {getattr(self, name)}")
         for name in ("rigid_iterations", "encode_iterations", "fit_iterations", "refine_iterations", "arap_iterations"):
@@ -106,6 +113,8 @@ class RegisterConfig:
             v = float(getattr(self, name))
             if not (math.isfinite(v) and v >= 0):
                 raise ValueError(f"RegisterConfig.{name} must be a finite number >= 0, got {v}")
+        if not 0 < self.anchor_share_start <= 1:
+            raise ValueError(f"RegisterConfig.anchor_share_start must lie in (0, 1], got {self.anchor_share_start}")
 
 
 @dataclass
@@ -313,6 +322,16 @@ def _surface_centroid(p: np.ndarray, f: np.ndarray, areas: np.ndarray) -> np.nda
     return (areas[:, None] * p[f].mean(axis=1)).sum(0) / areas.sum()
 
 
+def _subset(n: int, k: int, weights: torch.Tensor, seed) -> tuple[torch.Tensor, torch.Tensor]:
+    """``k`` of ``n`` indices (all where ``n <= k``), seeded, and their ``weights`` normalised to sum 1."""
+    if n > k:
+        idx = torch.as_tensor(np.sort(np.random.default_rng(seed).choice(n, k, replace=False)), device=weights.device)
+    else:
+        idx = torch.arange(n, device=weights.device)
+    w = weights[idx]
+    return idx, w / w.sum()
+
+
 def _radius(x: np.ndarray) -> float:
     return math.sqrt(float(((x - x.mean(0)) ** 2).sum(1).mean()))
 
@@ -320,7 +339,7 @@ def _radius(x: np.ndarray) -> float:
 # --------------------------------------------------------------------------------------------------
 # the pipeline
 # --------------------------------------------------------------------------------------------------
-def register(model, vertices, faces, *, scale: float = 1.0, up=None, model_up="y",
+def register(model, vertices, faces, *, scale: float = 1.0, up=None, model_up="y", oriented: bool = False,
              config: RegisterConfig | None = None, known_correspondence: bool = True) -> Registration:
     """Register a triangle mesh of any topology onto ``model``'s template (see the module docstring).
 
@@ -331,6 +350,10 @@ def register(model, vertices, faces, *, scale: float = 1.0, up=None, model_up="y
         scale: factor from the input's units to metres (``0.001`` for millimetres).
         up: the input's vertical axis (``"z"``, ``"-y"`` or a 3-vector) when it is upright; ``None``:
             any orientation. model_up: the template's vertical axis (the same forms).
+        oriented: the input is oriented as the model's meshes are (the training data's frame, as meshes
+            from the same source in another topology are): the fit starts from that orientation, and the
+            model's frame is the input's, centred, instead of the turn the fit found (which trades off
+            against the pose code: ``benchmarks/RESULTS.md``). ``up`` is then ignored.
         config: :class:`RegisterConfig` (defaults if ``None``).
         known_correspondence: an input with the template's topology is its own registration (only the
             similarity to the model's frame is estimated); ``False`` runs the general pipeline on it.
@@ -352,9 +375,9 @@ def register(model, vertices, faces, *, scale: float = 1.0, up=None, model_up="y
     up_vec = None if up is None else _axis(up, "up")
     model_up_vec = _axis(model_up, "model_up")
     if known_correspondence and len(p) == model.num_vertices and f.shape == tfaces.shape and np.array_equal(f, tfaces):
-        out = _own_registration(model, p, float(scale), config)
+        out = _own_registration(model, p, float(scale), config, oriented)
     else:
-        out = _Fit(model, p, f, float(scale), up_vec, model_up_vec, config).run()
+        out = _Fit(model, p, f, float(scale), up_vec, model_up_vec, config, oriented).run()
     out.seconds = time.perf_counter() - start_clock
     return out
 
@@ -370,14 +393,14 @@ def _axis(value, what: str) -> np.ndarray:
     return v / np.linalg.norm(v)
 
 
-def _own_registration(model, p: np.ndarray, scale: float, config: RegisterConfig) -> Registration:
+def _own_registration(model, p: np.ndarray, scale: float, config: RegisterConfig, oriented: bool) -> Registration:
     """A mesh of the template's topology is its own registration; its frame in the model's comes from
     Kabsch onto the mean mesh, refined by fitting the codes and the rigid motion together to its
     vertices (the correspondence is known: no closest points), so that a bent pose is not taken for a
     turn of the whole body as far as the model can tell them apart."""
     device = model.data_mean.device
     mean = model.template.detach().double().cpu().numpy()
-    r, t = kabsch(p, mean)
+    r = np.eye(3) if oriented else kabsch(p, mean)[0]
     centre = p.mean(0)
     x = torch.as_tensor((p - centre) @ r.T, dtype=torch.float32, device=device)  # Kabsch-aligned, centred
     w = torch.zeros(3, device=device, requires_grad=True)
@@ -389,7 +412,7 @@ def _own_registration(model, p: np.ndarray, scale: float, config: RegisterConfig
     radius = _radius(mean)
     opt = torch.optim.Adam([{"params": [beta, theta], "lr": config.lr_codes}, {"params": [w], "lr": config.lr_rotation},
                             {"params": [shift], "lr": config.lr_translation * radius}])
-    for _ in range(config.fit_iterations):
+    for _ in range(0 if oriented else config.fit_iterations):
         y = x @ axis_angle_matrix(w).T + shift
         loss = ((model.decode(beta, theta)[0] - y) ** 2).sum(-1).mean() / radius**2
         opt.zero_grad()
@@ -426,8 +449,8 @@ def _own_registration(model, p: np.ndarray, scale: float, config: RegisterConfig
 class _Fit:
     """The state of one general registration: the input on the model's device, its BVH, the starts."""
 
-    def __init__(self, model, p, f, scale, up, model_up, config: RegisterConfig):
-        self.model, self.config, self.scale = model, config, scale
+    def __init__(self, model, p, f, scale, up, model_up, config: RegisterConfig, oriented: bool = False):
+        self.model, self.config, self.scale, self.oriented = model, config, scale, oriented
         self.device = model.data_mean.device
         dev = self.device
         self.p_np, self.f_np = p, f
@@ -438,26 +461,33 @@ class _Fit:
         self.input_normals = face_normals(self.p, self.f)
         area = vertex_areas(self.p, self.f)
         self.c = _surface_centroid(p, f, _face_areas(p, f))
-        # The input vertices the fit measures: all of them, or a seeded subset of large inputs.
-        n = len(p)
-        if n > config.fit_points:
-            rng = np.random.default_rng([config.seed, 31])
-            self.sample = torch.as_tensor(np.sort(rng.choice(n, config.fit_points, replace=False)), device=dev)
-        else:
-            self.sample = torch.arange(n, device=dev)
-        w = area[self.sample]
-        self.sample_w = w / w.sum()
+        # The input vertices the fit measures (all, or a seeded subset of large inputs), and fewer for
+        # the rigid stage, which only needs to find the coarse alignment.
+        self.sample, self.sample_w = _subset(len(p), config.fit_points, area, [config.seed, 31])
+        self.rigid_sample, self.rigid_sample_w = _subset(len(p), config.rigid_points, area, [config.seed, 32])
         with torch.no_grad():
             self.z0 = [z.detach() for z in model.encode(model.template[None])]
             mean_mesh = model.decode(*self.z0)[0]
         self.t_areas = vertex_areas(mean_mesh.double(), self.tfaces).float()
         self.t_w = self.t_areas / self.t_areas.sum()
+        V = model.num_vertices
+        self.t_sample, self.t_sample_w = _subset(V, config.template_points, self.t_areas, [config.seed, 37])
+        self.rigid_t_sample, self.rigid_t_sample_w = _subset(V, config.rigid_points, self.t_areas, [config.seed, 38])
         mm = mean_mesh.double().cpu().numpy()
         self.radius = _radius(mm)
         self.t_centroid = (self.t_w.double().cpu().numpy() @ mm)
         a = vertex_areas(torch.as_tensor(p), torch.as_tensor(f)).numpy()
         self.rotations = rotation_candidates(p - self.c, a, mm - self.t_centroid, self.t_w.double().cpu().numpy(),
                                              up, model_up)
+        # An upright input turns about the vertical only: one angle per start instead of an axis-angle.
+        self.vertical = None if up is None else torch.as_tensor(model_up, dtype=torch.float32, device=dev)
+        if oriented:
+            self.rotations, self.vertical = np.eye(3)[None], None
+
+    def _turn(self, w: torch.Tensor) -> torch.Tensor:
+        """``(B, 3, 3)`` the fit's correction of each start's rotation, from ``w`` ``(B, 3)`` (axis-angle) or
+        ``(B, 1)`` (an angle about the vertical)."""
+        return axis_angle_matrix(w if self.vertical is None else w * self.vertical)
 
     # -- transforms ----------------------------------------------------------------------------------
     def _to_input(self, x, r, t):
@@ -468,20 +498,35 @@ class _Fit:
     # -- the symmetric distance ----------------------------------------------------------------------
     def distance(self, y, bvh: SurfaceBVH, max_dist: float):
         """``(B,)`` area-weighted mean squared distances (template radii^2): the sampled input points to
-        the meshes ``y (B, V, 3)`` and ``y``'s vertices to the input, correspondences fixed (no gradient
-        through the queries), differentiable in ``y``."""
+        the meshes ``y (B, V, 3)`` and the sampled vertices of ``y`` to the input, correspondences fixed
+        (no gradient through the queries), differentiable in ``y``."""
         bvh.update(y)
         q = self.p[self.sample]
         fi, bary = bvh.closest(q, max_dist)
-        hit = fi >= 0
         on_y = surface_points(y, self.tfaces, fi.clamp_min(0), bary)
-        d_in = ((q[None] - on_y) ** 2).sum(-1) * hit  # (B, S)
+        d_in = ((q[None] - on_y) ** 2).sum(-1) * (fi >= 0)  # (B, S)
+        to_input = self._to_input_distance(y[:, self.t_sample], self.t_sample_w, max_dist)
+        return ((d_in * self.sample_w).sum(-1) + to_input) / self.radius**2
+
+    def _to_input_distance(self, y, weights, max_dist: float):
+        """``(B,)`` ``weights``-weighted sum of the squared distances of template points ``y (B, T, 3)``
+        (input's frame) to the input's surface, differentiable in ``y``."""
         fj, bary_j = self.input_bvh.closest(y, max_dist)
-        hit_j = fj >= 0
         on_p = surface_points(self.p[None].expand(len(y), -1, -1), self.f, fj.clamp_min(0), bary_j)
-        d_out = ((y - on_p.detach()) ** 2).sum(-1) * hit_j  # (B, V)
-        r2 = self.radius ** 2
-        return ((d_in * self.sample_w).sum(-1) + (d_out * self.t_w).sum(-1)) / r2
+        return (((y - on_p.detach()) ** 2).sum(-1) * (fj >= 0) * weights).sum(-1)
+
+    def rigid_distance(self, x0_bvh: SurfaceBVH, x0, r, t, max_dist: float):
+        """:meth:`distance` for one fixed mesh ``x0 (V, 3)`` (model frame) under the rigid motions ``r (B, 3,
+        3)``, ``t (B, 3)``: the input's points are moved into the model's frame instead, so that one tree
+        of ``x0`` serves every start and no tree is refitted; differentiable in ``r``, ``t``."""
+        c = torch.as_tensor(self.c, dtype=x0.dtype, device=x0.device)
+        q = (self.p[self.rigid_sample] - c) @ r.transpose(1, 2) + t[:, None, :]  # (B, S, 3) model frame
+        fi, bary = x0_bvh.closest(q, max_dist)
+        on_x = surface_points(x0[None].expand(len(q), -1, -1), self.tfaces, fi.clamp_min(0), bary)
+        d_in = ((q - on_x) ** 2).sum(-1) * (fi >= 0)
+        y = self._to_input(x0[self.rigid_t_sample][None].expand(len(q), -1, -1), r, t)
+        to_input = self._to_input_distance(y, self.rigid_t_sample_w, max_dist)
+        return ((d_in * self.rigid_sample_w).sum(-1) + to_input) / self.radius**2
 
     def run(self) -> Registration:
         cfg, model = self.config, self.model
@@ -490,35 +535,42 @@ class _Fit:
         clock = time.perf_counter()
         B = len(self.rotations)
         r0 = torch.as_tensor(self.rotations, dtype=torch.float32, device=dev)
-        w = torch.zeros(B, 3, device=dev, requires_grad=True)
+        dof = 3 if self.vertical is None else 1
+        w = torch.zeros(B, dof, device=dev, requires_grad=True)
         t = torch.as_tensor(np.tile(self.t_centroid, (B, 1)), dtype=torch.float32, device=dev).requires_grad_(True)
         with torch.no_grad():
-            x0 = model.decode(*self.z0).expand(B, -1, -1)
-        bvh = SurfaceBVH(self._to_input(x0, r0, t.detach()), self.tfaces)
+            x0 = model.decode(*self.z0)[0]
+        x0_bvh = SurfaceBVH(x0, self.tfaces)
         # Stage 1: the rigid motion alone, from every start.
         opt = torch.optim.Adam([{"params": [w], "lr": cfg.lr_rotation},
                                 {"params": [t], "lr": cfg.lr_translation * self.radius}])
-        loss = None
         for _ in range(cfg.rigid_iterations):
-            r = axis_angle_matrix(w) @ r0
-            loss = self.distance(self._to_input(x0, r, t), bvh, 2.0 * self.radius)
+            r = self._turn(w) @ r0
+            loss = self.rigid_distance(x0_bvh, x0, r, t, 2.0 * self.radius)
             opt.zero_grad()
             loss.sum().backward()
             opt.step()
         with torch.no_grad():
-            r = axis_angle_matrix(w) @ r0
-            loss = self.distance(self._to_input(x0, r, t), bvh, 2.0 * self.radius)
+            r = self._turn(w) @ r0
+            loss = self.rigid_distance(x0_bvh, x0, r, t, 2.0 * self.radius)
         stages["rigid_seconds"] = time.perf_counter() - clock
         stages["rigid_loss"] = loss.detach().cpu().numpy().tolist()
-        keep = torch.argsort(loss.detach())[: min(cfg.keep, B)]
+        # Codes for every start from the encoders; the starts are ranked with them, since the mean shape
+        # alone tells a turned body from the right one less well than a shape in the input's pose does.
+        r, t = r.detach(), t.detach()
+        beta, theta = self.encode_projections(self.z0[0].expand(B, -1), self.z0[1].expand(B, -1), r, t)
+        with torch.no_grad():
+            x = model.decode(beta, theta)
+            ranked = self.distance(self._to_input(x, r, t), SurfaceBVH(x, self.tfaces), 2.0 * self.radius)
+        stages["projected_loss"] = ranked.cpu().numpy().tolist()
+        keep = torch.argsort(ranked)[: min(cfg.keep, B)]
         # Stage 2: codes and rigid motion together, from the best starts.
         K = len(keep)
-        r_keep = r.detach()[keep].clone()
-        w = torch.zeros(K, 3, device=dev, requires_grad=True)
-        t = t.detach()[keep].clone().requires_grad_(True)
-        beta, theta = self.encode_projections(self.z0[0].expand(K, -1), self.z0[1].expand(K, -1), r_keep, t.detach())
-        beta, theta = beta.clone().requires_grad_(True), theta.clone().requires_grad_(True)
-        bvh = SurfaceBVH(self._to_input(x0[:K], r_keep, t.detach()), self.tfaces)
+        r_keep = r[keep].clone()
+        w = torch.zeros(K, dof, device=dev, requires_grad=True)
+        t = t[keep].clone().requires_grad_(True)
+        beta, theta = beta[keep].clone().requires_grad_(True), theta[keep].clone().requires_grad_(True)
+        bvh = SurfaceBVH(x[keep], self.tfaces)
         opt = torch.optim.Adam([{"params": [beta, theta], "lr": cfg.lr_codes},
                                 {"params": [w], "lr": cfg.lr_rotation},
                                 {"params": [t], "lr": cfg.lr_translation * self.radius}])
@@ -527,7 +579,7 @@ class _Fit:
         max_dist = 2.0 * self.radius
         for it in range(cfg.fit_iterations):
             x = model.decode(beta, theta)
-            r = axis_angle_matrix(w) @ r_keep
+            r = self._turn(w) @ r_keep
             dist = self.distance(self._to_input(x, r, t), bvh, max_dist)
             prior = ((beta - b0) ** 2).mean(-1) + ((theta - th0) ** 2).mean(-1)
             loss = dist + cfg.prior_weight * prior
@@ -538,7 +590,7 @@ class _Fit:
             max_dist = max(0.1 * self.radius, min(max_dist, 8.0 * math.sqrt(float(dist.detach().min())) * self.radius))
         with torch.no_grad():
             x = model.decode(beta, theta)
-            r = axis_angle_matrix(w) @ r_keep
+            r = self._turn(w) @ r_keep
             dist = self.distance(self._to_input(x, r, t), bvh, 2.0 * self.radius)
         stages["fit_seconds"] = time.perf_counter() - clock
         stages["fit_loss"] = dist.cpu().numpy().tolist()
@@ -642,6 +694,8 @@ class _Fit:
         on_p = surface_points(self.p[None], self.f, fj, bary_j)[0]
         res_t = ((y - on_p).norm(dim=-1) * 1000.0).cpu().numpy()
         yv = y.double().cpu().numpy()
+        if self.oriented:  # the input's own frame is the model's
+            rot, trans = np.eye(3), self.c.copy()
         # x_in = (x_model - t) @ R + c, so x_model = R (x_in - c) + t; centre the canonical mesh.
         canonical = (yv - self.c) @ rot.T + trans
         shift = canonical.mean(0)
