@@ -63,7 +63,7 @@ def has_template_topology(vertices: np.ndarray, faces: np.ndarray, model) -> boo
     return len(vertices) == model.num_vertices and faces.shape == expect.shape and np.array_equal(faces, expect)
 
 
-def read_model_mesh(path, model, scale: float = 1.0, up=None, model_up="y", config=None):
+def read_model_mesh(path, model, scale: float = 1.0, up=None, model_up="y", config=None, oriented: bool = False):
     """A mesh file as the model takes it: ``(V, 3)`` float32 in the model's frame, and how it was made.
 
     A mesh of the template's topology is centred and used as it is (:func:`read_template_mesh`); any
@@ -71,8 +71,8 @@ def read_model_mesh(path, model, scale: float = 1.0, up=None, model_up="y", conf
     registered template, in the model's frame, stands in for it.
 
     Args:
-        path: the mesh file; scale: factor from its units to metres; up, model_up, config: as for
-            :func:`~warpshape.register.register` (used for meshes of another topology only).
+        path: the mesh file; scale: factor from its units to metres; up, model_up, config, oriented: as
+            for :func:`~warpshape.register.register` (used for meshes of another topology only).
 
     Returns:
         ``(mesh, registration)``: the ``(V, 3)`` float32 mesh (centred, metres) and the
@@ -88,7 +88,7 @@ def read_model_mesh(path, model, scale: float = 1.0, up=None, model_up="y", conf
         v = v * np.float32(scale)
         return v - v.mean(axis=0, keepdims=True), None
     try:
-        reg = register(model, v, f, scale=scale, up=up, model_up=model_up, config=config)
+        reg = register(model, v, f, scale=scale, up=up, model_up=model_up, config=config, oriented=oriented)
     except ValueError as exc:
         raise ValueError(f"{path}: {exc}") from None
     return reg.canonical, reg
@@ -190,6 +190,9 @@ def _add_registration_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--up", default=None,
                    help="meshes of another topology are upright with this axis up (x, y, z, -x, ...): only turns "
                         "about the vertical are searched when registering them (default: any orientation)")
+    p.add_argument("--oriented", action="store_true",
+                   help="meshes of another topology are oriented as the model's training meshes (from the same "
+                        "source, say): their orientation is kept as the model's frame instead of searched")
 
 
 def _model_up(args) -> str:
@@ -213,7 +216,8 @@ def _check_axis(args) -> None:
 
 def _read(path, model, args):
     """:func:`read_model_mesh` with the command line's --scale and --up."""
-    return read_model_mesh(path, model, args.scale, args.up, _model_up(args) if args.up else "y")
+    return read_model_mesh(path, model, args.scale, args.up, _model_up(args) if args.up else "y",
+                           oriented=args.oriented)
 
 
 def _checkpoint_files(args) -> list[Path]:
@@ -452,7 +456,7 @@ def register_main(argv=None) -> int:
         model = _model(args)
         try:
             reg = register(model, v, f, scale=args.scale, up=args.up, model_up=_model_up(args) if args.up else "y",
-                           config=RegisterConfig(seed=args.seed))
+                           oriented=args.oriented, config=RegisterConfig(seed=args.seed))
         except ValueError as exc:
             raise UsageError(f"{args.mesh}: {exc}") from None
         save_mesh(out, reg.vertices, reg.faces)
