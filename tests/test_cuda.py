@@ -96,3 +96,27 @@ def test_a_training_step_runs_on_cuda(tmp_path, mesh):
     timings = dict.fromkeys(("data", "forward", "arap", "backward", "optimizer"), 0.0)
     losses = trainer.step(idx, torch.Generator(device="cuda").manual_seed(0), timings)
     assert all(np.isfinite(x) for x in losses.values())
+
+
+def test_closest_points_and_a_registration_match_the_cpu(mesh):
+    """The BVH queries on CUDA answer as on the CPU, and a registration runs there with the same outcome
+    (the fit's float32 reductions differ in the last bits, so the results agree to a fraction of a mm)."""
+    from warpshape.model import ModelConfig, ShapePoseAutoencoder
+    from warpshape.register import RegisterConfig, register
+    from warpshape.surface import SurfaceBVH, surface_points
+    from warpshape.synthetic import remeshed
+
+    v, f = mesh
+    x = torch.as_tensor(v, dtype=torch.float32)
+    q = torch.randn(2, 500, 3, generator=torch.Generator().manual_seed(0))
+    cpu, gpu = SurfaceBVH(x, f), SurfaceBVH(x.cuda(), f)
+    pc = surface_points(cpu.points.expand(2, -1, -1), cpu.faces, *cpu.closest(q))
+    pg = surface_points(gpu.points.expand(2, -1, -1), gpu.faces, *gpu.closest(q.cuda()))
+    torch.testing.assert_close(pc, pg.cpu(), atol=1e-5, rtol=0)
+    torch.manual_seed(0)
+    model = ShapePoseAutoencoder(v, f, ModelConfig(shape_dim=4, pose_dim=8)).eval()
+    rv, rf = remeshed(v, f, seed=0)
+    config = RegisterConfig(fit_iterations=20, refine_iterations=3)
+    a = register(model, rv, rf, config=config)
+    b = register(model.cuda(), rv, rf, config=config)
+    assert np.linalg.norm(a.vertices - b.vertices, axis=1).mean() < 1e-3 * np.ptp(v)

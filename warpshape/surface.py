@@ -49,8 +49,12 @@ class SurfaceBVH:
         indices = _warp.to_warp(self._indices)
         # Each tree reads its mesh's row of ``points`` in place (zero-copy views); the tensors stay
         # alive as long as this object, so no tree reads freed memory.
-        self.meshes = [wp.Mesh(points=_warp.to_warp(self.points[b], dtype=wp.vec3f), indices=indices)
-                       for b in range(self.points.shape[0])]
+        # Built and refitted on torch's stream (a no-op on the CPU), after the copy above and before the
+        # queries, which run there too.
+        self.stream = _warp.stream_of(self.points)
+        with wp.ScopedStream(self.stream):
+            self.meshes = [wp.Mesh(points=_warp.to_warp(self.points[b], dtype=wp.vec3f), indices=indices)
+                           for b in range(self.points.shape[0])]
         self._ids = torch.as_tensor(np.array([m.id for m in self.meshes], dtype=np.uint64).view(np.int64),
                                     device=v.device)
 
@@ -79,11 +83,12 @@ class SurfaceBVH:
         v = self._check(vertices, self.num_vertices)
         if v.shape[0] != self.batch:
             raise ValueError(f"vertices: a batch of {v.shape[0]}, the trees hold {self.batch}")
+        import warp as wp
+
         self.points.copy_(v.detach())
-        if self.device.type == "cuda":
-            torch.cuda.current_stream(self.device).synchronize()  # the refit runs on Warp's stream
-        for m in self.meshes:
-            m.refit()
+        with wp.ScopedStream(self.stream):
+            for m in self.meshes:
+                m.refit()
 
     def closest(self, points: torch.Tensor, max_dist: float = float("inf")) -> tuple[torch.Tensor, torch.Tensor]:
         """The closest point on mesh ``b`` to every ``points[b, i]``, as a face and barycentric coordinates.
