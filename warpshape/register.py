@@ -475,6 +475,9 @@ class _Fit:
         self.rigid_t_sample, self.rigid_t_sample_w = _subset(V, config.rigid_points, self.t_areas, [config.seed, 38])
         mm = mean_mesh.double().cpu().numpy()
         self.radius = _radius(mm)
+        a_in = area.double().cpu().numpy()
+        self.size_ratio = math.sqrt(float((a_in @ ((p - self.c) ** 2).sum(1)) / a_in.sum())) / math.sqrt(
+            float((self.t_w.double().cpu().numpy() @ ((mm - mm.mean(0)) ** 2).sum(1))))
         self.t_centroid = (self.t_w.double().cpu().numpy() @ mm)
         a = vertex_areas(torch.as_tensor(p), torch.as_tensor(f)).numpy()
         self.rotations = rotation_candidates(p - self.c, a, mm - self.t_centroid, self.t_w.double().cpu().numpy(),
@@ -490,10 +493,12 @@ class _Fit:
         return axis_angle_matrix(w if self.vertical is None else w * self.vertical)
 
     # -- transforms ----------------------------------------------------------------------------------
-    def _to_input(self, x, r, t):
-        """Decoded meshes ``x (B, V, 3)`` (model frame) -> input frame: ``R^T (x - t) + c``."""
+    def _to_input(self, x, r, t, s=None):
+        """Decoded meshes ``x (B, V, 3)`` (model frame) -> input frame: ``s R^T (x - t) + c`` (``s (B,)``, the
+        rigid stage's size factor, default 1)."""
         c = torch.as_tensor(self.c, dtype=x.dtype, device=x.device)
-        return (x - t[:, None, :]) @ r + c
+        y = (x - t[:, None, :]) @ r
+        return (y if s is None else s[:, None, None] * y) + c
 
     # -- the symmetric distance ----------------------------------------------------------------------
     def distance(self, y, bvh: SurfaceBVH, max_dist: float):
@@ -515,16 +520,17 @@ class _Fit:
         on_p = surface_points(self.p[None].expand(len(y), -1, -1), self.f, fj.clamp_min(0), bary_j)
         return (((y - on_p.detach()) ** 2).sum(-1) * (fj >= 0) * weights).sum(-1)
 
-    def rigid_distance(self, x0_bvh: SurfaceBVH, x0, r, t, max_dist: float):
-        """:meth:`distance` for one fixed mesh ``x0 (V, 3)`` (model frame) under the rigid motions ``r (B, 3,
-        3)``, ``t (B, 3)``: the input's points are moved into the model's frame instead, so that one tree
-        of ``x0`` serves every start and no tree is refitted; differentiable in ``r``, ``t``."""
+    def rigid_distance(self, x0_bvh: SurfaceBVH, x0, r, t, s, max_dist: float):
+        """:meth:`distance` for one fixed mesh ``x0 (V, 3)`` (model frame) under the motions ``r (B, 3, 3)``,
+        ``t (B, 3)`` and size factors ``s (B,)``: the input's points are moved into the model's frame
+        instead, so that one tree of ``x0`` serves every start and no tree is refitted; differentiable in
+        ``r``, ``t``, ``s``."""
         c = torch.as_tensor(self.c, dtype=x0.dtype, device=x0.device)
-        q = (self.p[self.rigid_sample] - c) @ r.transpose(1, 2) + t[:, None, :]  # (B, S, 3) model frame
-        fi, bary = x0_bvh.closest(q, max_dist)
+        q = (self.p[self.rigid_sample] - c) @ r.transpose(1, 2) / s[:, None, None] + t[:, None, :]  # model frame
+        fi, bary = x0_bvh.closest(q, max_dist / float(s.detach().min()))
         on_x = surface_points(x0[None].expand(len(q), -1, -1), self.tfaces, fi.clamp_min(0), bary)
-        d_in = ((q - on_x) ** 2).sum(-1) * (fi >= 0)
-        y = self._to_input(x0[self.rigid_t_sample][None].expand(len(q), -1, -1), r, t)
+        d_in = ((q - on_x) ** 2).sum(-1) * (fi >= 0) * s[:, None] ** 2  # in the input's units
+        y = self._to_input(x0[self.rigid_t_sample][None].expand(len(q), -1, -1), r, t, s)
         to_input = self._to_input_distance(y, self.rigid_t_sample_w, max_dist)
         return ((d_in * self.rigid_sample_w).sum(-1) + to_input) / self.radius**2
 
@@ -538,27 +544,32 @@ class _Fit:
         dof = 3 if self.vertical is None else 1
         w = torch.zeros(B, dof, device=dev, requires_grad=True)
         t = torch.as_tensor(np.tile(self.t_centroid, (B, 1)), dtype=torch.float32, device=dev).requires_grad_(True)
+        # The size of the mean shape is fitted too, in this stage only: the shape code carries size, and
+        # the encoders find it once the mean shape, scaled, is projected onto the input.
+        log_s = torch.full((B,), math.log(self.size_ratio), device=dev, requires_grad=True)
         with torch.no_grad():
             x0 = model.decode(*self.z0)[0]
         x0_bvh = SurfaceBVH(x0, self.tfaces)
-        # Stage 1: the rigid motion alone, from every start.
+        # Stage 1: the rigid motion (and size) alone, from every start.
         opt = torch.optim.Adam([{"params": [w], "lr": cfg.lr_rotation},
-                                {"params": [t], "lr": cfg.lr_translation * self.radius}])
+                                {"params": [t], "lr": cfg.lr_translation * self.radius},
+                                {"params": [log_s], "lr": cfg.lr_translation}])
         for _ in range(cfg.rigid_iterations):
             r = self._turn(w) @ r0
-            loss = self.rigid_distance(x0_bvh, x0, r, t, 2.0 * self.radius)
+            loss = self.rigid_distance(x0_bvh, x0, r, t, log_s.exp(), 2.0 * self.radius)
             opt.zero_grad()
             loss.sum().backward()
             opt.step()
         with torch.no_grad():
             r = self._turn(w) @ r0
-            loss = self.rigid_distance(x0_bvh, x0, r, t, 2.0 * self.radius)
+            loss = self.rigid_distance(x0_bvh, x0, r, t, log_s.exp(), 2.0 * self.radius)
         stages["rigid_seconds"] = time.perf_counter() - clock
         stages["rigid_loss"] = loss.detach().cpu().numpy().tolist()
         # Codes for every start from the encoders; the starts are ranked with them, since the mean shape
         # alone tells a turned body from the right one less well than a shape in the input's pose does.
-        r, t = r.detach(), t.detach()
-        beta, theta = self.encode_projections(self.z0[0].expand(B, -1), self.z0[1].expand(B, -1), r, t)
+        size = log_s.detach().exp()
+        r, t = r.detach(), t.detach() * size[:, None]  # the model's frame at the input's size
+        beta, theta = self.encode_projections(self.z0[0].expand(B, -1), self.z0[1].expand(B, -1), r, t, size)
         with torch.no_grad():
             x = model.decode(beta, theta)
             ranked = self.distance(self._to_input(x, r, t), SurfaceBVH(x, self.tfaces), 2.0 * self.radius)
@@ -606,13 +617,14 @@ class _Fit:
         return out
 
     @torch.no_grad()
-    def encode_projections(self, beta, theta, r, t):
+    def encode_projections(self, beta, theta, r, t, s=None):
         """Codes from the encoders, several times: decode, move every vertex to its closest point on the
         input, take the result back to the model's frame and encode it. The encoders were trained on the
-        template's meshes; a projection is one, with the input's pose and shape where the decoded mesh
+        template's meshes; a projection is one, with the input's pose and shape (and size: the first
+        decoding is scaled by the rigid stage's ``s``, the projection is not) where the decoded mesh
         lay near the right part of the input."""
-        for _ in range(self.config.encode_iterations):
-            y = self._to_input(self.model.decode(beta, theta), r, t)
+        for k in range(self.config.encode_iterations):
+            y = self._to_input(self.model.decode(beta, theta), r, t, s if k == 0 else None)
             fj, bary = self.input_bvh.closest(y)
             on_p = surface_points(self.p[None].expand(len(y), -1, -1), self.f, fj, bary)
             c = torch.as_tensor(self.c, dtype=y.dtype, device=y.device)
