@@ -125,7 +125,7 @@ def test_a_remeshed_mesh_registers(trained, decoded, registered):
     reg = registered
     assert not reg.same_topology and reg.vertices.shape == truth.shape and np.array_equal(reg.faces, model.faces.numpy())
     err = np.linalg.norm(reg.vertices - truth, axis=1).mean() * 1000
-    rigid = register(model, v, f, config=RegisterConfig(fit_iterations=0, encode_iterations=0, refine_iterations=0))
+    rigid = register(model, v, f, config=RegisterConfig(fit_iterations=0, encode_depths=(), refine_iterations=0))
     with torch.no_grad():
         mean_shape = rigid.to_input(model.decode(*model.encode(model.template[None]))[0].numpy())
     start = np.linalg.norm(rigid.vertices - truth, axis=1).mean() * 1000

@@ -64,7 +64,10 @@ class RegisterConfig:
     Attributes:
         keep: starts that go from the rigid stage on to the full latent fit (the best by distance).
         rigid_iterations: Adam steps of the rigid motion alone, every start.
-        encode_iterations: encoder projections (:meth:`_Fit.encode_projections`) that start the codes.
+        encode_depths: the codes after each of these numbers of encoder projections
+            (:meth:`_Fit.encode_projections`) are starts of the fit (each rigid start times each depth;
+            empty: the mean mesh's codes). The fit ends in another minimum from each now and then, and
+            the best by distance is kept.
         fit_iterations: Adam steps of codes and rigid motion together.
         refine_iterations: closest-point iterations of the ARAP refinement (0: none).
         arap_iterations: ARAP iterations (local + global step) per refinement iteration.
@@ -74,6 +77,7 @@ class RegisterConfig:
         fit_points: input vertices (at most; a seeded random subset of larger inputs) the fit measures.
         template_points: template vertices (at most, likewise) whose distance to the input it measures.
         rigid_points: input and template vertices (at most) the rigid stage measures.
+        refine_points: input vertices (at most) whose closest points pull the template in the refinement.
         prior_weight: weight of the code prior ``mean((z - z0)^2)`` against the squared distances,
             which are measured in units of the template's RMS radius.
         lr_codes, lr_rotation, lr_translation: Adam step sizes (code units, radians, template radii).
@@ -85,14 +89,15 @@ class RegisterConfig:
     """
 
     keep: int = 2
-    rigid_iterations: int = 40
-    encode_iterations: int = 3
-    fit_iterations: int = 120
-    refine_iterations: int = 20
+    rigid_iterations: int = 30
+    encode_depths: tuple[int, ...] = (3, 6)
+    fit_iterations: int = 80
+    refine_iterations: int = 15
     arap_iterations: int = 3
     fit_points: int = 1000
     template_points: int = 1000
     rigid_points: int = 500
+    refine_points: int = 4000
     prior_weight: float = 1e-3
     lr_codes: float = 0.03
     lr_rotation: float = 0.02
@@ -103,10 +108,13 @@ class RegisterConfig:
     seed: int = 0
 
     def __post_init__(self):
-        for name in ("keep", "fit_points", "template_points", "rigid_points"):
+        for name in ("keep", "fit_points", "template_points", "rigid_points", "refine_points"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"RegisterConfig.{name} must be >= 1, got {getattr(self, name)}")
-        for name in ("rigid_iterations", "encode_iterations", "fit_iterations", "refine_iterations", "arap_iterations"):
+        self.encode_depths = tuple(sorted({int(d) for d in self.encode_depths}))
+        if any(d < 1 for d in self.encode_depths):
+            raise ValueError(f"RegisterConfig.encode_depths must be >= 1, got {self.encode_depths}")
+        for name in ("rigid_iterations", "fit_iterations", "refine_iterations", "arap_iterations"):
             if int(getattr(self, name)) < 0:
                 raise ValueError(f"RegisterConfig.{name} must be >= 0, got {getattr(self, name)}")
         for name in ("prior_weight", "lr_codes", "lr_rotation", "lr_translation", "confident_distance"):
@@ -465,6 +473,12 @@ class _Fit:
         # the rigid stage, which only needs to find the coarse alignment.
         self.sample, self.sample_w = _subset(len(p), config.fit_points, area, [config.seed, 31])
         self.rigid_sample, self.rigid_sample_w = _subset(len(p), config.rigid_points, area, [config.seed, 32])
+        # The refinement's pulls from the input: its vertices, or a subset of a large input, each standing
+        # for its share of the surface (so the pulls weigh as the template's own closest points do).
+        self.refine_sample, share = _subset(len(p), config.refine_points, area, [config.seed, 33])
+        self.refine_sample_w = share * area.sum()
+        vn = torch.zeros_like(self.p).index_add_(0, self.f.reshape(-1), self.input_normals.repeat_interleave(3, 0))
+        self.input_vertex_normals = torch.nn.functional.normalize(vn, dim=-1)
         with torch.no_grad():
             self.z0 = [z.detach() for z in model.encode(model.template[None])]
             mean_mesh = model.decode(*self.z0)[0]
@@ -570,6 +584,9 @@ class _Fit:
         size = log_s.detach().exp()
         r, t = r.detach(), t.detach() * size[:, None]  # the model's frame at the input's size
         beta, theta = self.encode_projections(self.z0[0].expand(B, -1), self.z0[1].expand(B, -1), r, t, size)
+        D = len(beta) // B  # every rigid start once per depth
+        r, t = r.repeat(D, 1, 1), t.repeat(D, 1)
+        B = len(r)
         with torch.no_grad():
             x = model.decode(beta, theta)
             ranked = self.distance(self._to_input(x, r, t), SurfaceBVH(x, self.tfaces), 2.0 * self.radius)
@@ -622,15 +639,25 @@ class _Fit:
         input, take the result back to the model's frame and encode it. The encoders were trained on the
         template's meshes; a projection is one, with the input's pose and shape (and size: the first
         decoding is scaled by the rigid stage's ``s``, the projection is not) where the decoded mesh
-        lay near the right part of the input."""
-        for k in range(self.config.encode_iterations):
+        lay near the right part of the input.
+
+        Returns:
+            ``beta``, ``theta`` ``(D * B, dim)``: the codes after each of the ``D`` depths of
+            ``config.encode_depths``, depth-major (the mean mesh's codes, ``D = 1``, if there are none).
+        """
+        depths = self.config.encode_depths
+        betas, thetas = ([beta], [theta]) if not depths else ([], [])
+        for k in range(max(depths, default=0)):
             y = self._to_input(self.model.decode(beta, theta), r, t, s if k == 0 else None)
             fj, bary = self.input_bvh.closest(y)
             on_p = surface_points(self.p[None].expand(len(y), -1, -1), self.f, fj, bary)
             c = torch.as_tensor(self.c, dtype=y.dtype, device=y.device)
             x = (on_p - c) @ r.transpose(1, 2) + t[:, None, :]
             beta, theta = self.model.encode(x - x.mean(dim=1, keepdim=True))
-        return beta, theta
+            if k + 1 in depths:
+                betas.append(beta)
+                thetas.append(theta)
+        return torch.cat(betas), torch.cat(thetas)
 
     @torch.no_grad()
     def targets(self, y: torch.Tensor, bvh: SurfaceBVH):
@@ -650,17 +677,16 @@ class _Fit:
         weight = a_t * hit_j
         pull = pull * hit_j[:, None]
         # The input's vertices pull the corners of the face their closest point lies on.
-        fi, bary = bvh.closest(self.p, 0.5 * self.radius)
+        q = self.p[self.refine_sample]
+        fi, bary = bvh.closest(q, 0.5 * self.radius)
         hit = (fi >= 0)[0]
         on_y = surface_points(y, self.tfaces, fi.clamp_min(0), bary)[0]
-        a_in = vertex_areas(self.p, self.f) * hit
+        a_in = self.refine_sample_w * hit
         corners = self.tfaces[fi[0].clamp_min(0)]  # (N, 3)
-        n_in = self.input_normals  # face normals; vertex normals of the input
-        vn_in = torch.zeros_like(self.p).index_add_(0, self.f.reshape(-1), n_in.repeat_interleave(3, 0))
-        vn_in = torch.nn.functional.normalize(vn_in, dim=-1)
-        ok = ((vn_in[:, None, :] * normals[corners]).sum(-1) >= cfg.confident_normal)  # (N, 3)
+        ok = ((self.input_vertex_normals[self.refine_sample][:, None, :] * normals[corners]).sum(-1)
+              >= cfg.confident_normal)  # (N, 3)
         contrib = bary[0] * a_in[:, None] * ok  # (N, 3)
-        d = self.p - on_y  # (N, 3)
+        d = q - on_y  # (N, 3)
         pull.index_add_(0, corners.reshape(-1), (contrib[..., None] * d[:, None, :]).reshape(-1, 3))
         weight = weight.index_add(0, corners.reshape(-1), contrib.reshape(-1))
         move = pull / weight.clamp_min(1e-30)[:, None]
