@@ -37,7 +37,6 @@ import time
 import warnings
 
 import numpy as np
-import warpshape  # noqa: F401  (before torch: it sets torch's OpenMP wait policy, warpshape/__init__.py)
 import torch
 
 from warpshape.synthetic import closed_mesh, deformed_batch, random_anchors

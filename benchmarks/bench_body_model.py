@@ -77,7 +77,6 @@ def write_tree(data: Path, sequences: int, frames: int, vertices: int) -> None:
 
 
 def child_load(args) -> None:
-    import warpshape  # noqa: F401  (before torch)
     import torch  # noqa: F401  (what every warpshape process has imported)
 
     from warpshape.datasets import load
@@ -95,7 +94,6 @@ def child_load(args) -> None:
 def child_step(args) -> None:
     import numpy as np
 
-    import warpshape  # noqa: F401  (before torch)
     import torch
 
     from warpshape.datasets import load

@@ -40,7 +40,6 @@ import numpy as np
 import scipy.linalg as la
 import scipy.sparse as sp
 import scipy.sparse.linalg as sla
-import warpshape  # noqa: F401  (before torch: it sets torch's OpenMP wait policy, warpshape/__init__.py)
 import torch
 
 from warpshape.arap import reference_operators, reference_rhs, reference_rotations

@@ -25,7 +25,6 @@ import os
 import warnings
 
 import numpy as np
-import warpshape  # noqa: F401  (before torch: it sets torch's OpenMP wait policy, warpshape/__init__.py)
 import torch
 
 from warpshape.arap import ARAPSolver

@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import argparse
 
-import warpshape  # noqa: F401  (before torch: it sets torch's OpenMP wait policy, warpshape/__init__.py)
 import torch
 
 from warpshape.nn import SpiralConv

@@ -50,7 +50,6 @@ def child(args) -> None:
     """Run one configuration and print one JSON line of results."""
     import numpy as np
 
-    import warpshape  # noqa: F401  (before torch: it sets torch's OpenMP wait policy)
     import torch
 
     from warpshape.model import ModelConfig, ShapePoseAutoencoder

@@ -29,7 +29,6 @@ from __future__ import annotations
 import argparse
 import sys
 
-import warpshape  # noqa: F401  (before torch: it sets torch's OpenMP wait policy)
 from torch import nn
 from warpshape.model import ModelConfig
 from warpshape.nn import SpiralConv

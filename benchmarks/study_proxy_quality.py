@@ -24,7 +24,6 @@ from __future__ import annotations
 import argparse
 
 import numpy as np
-import warpshape  # noqa: F401  (before torch: it sets torch's OpenMP wait policy, warpshape/__init__.py)
 import torch
 
 

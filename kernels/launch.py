@@ -22,17 +22,34 @@ the other and each one costs a few nanoseconds of its own (it copies the launch'
 is :data:`CPU_GRAIN`, which pays for itself on CSR rows of a few nonzeros (measured in
 ``benchmarks/RESULTS.md``). On CUDA it is 1, a thread per item, the mapping the device wants.
 Every item is still computed by the same code, so the grain never changes a result.
+
+**torch's OpenMP threads.** torch runs its CPU ops on an OpenMP thread pool, and GNU OpenMP (libgomp,
+which torch's Linux wheels ship) lets an idle worker spin for a while after every parallel op before it
+sleeps (``GOMP_SPINCOUNT``, 300,000 turns by default, a few milliseconds). A Warp launch nearly always
+follows a torch op, so its chunks found torch's workers spinning on the cores they were handed, and
+waited for the scheduler instead of running side by side. The environment variables that stop this
+(``OMP_WAIT_POLICY=PASSIVE``) are read once, when torch loads its OpenMP runtime, so they depended on
+whatever the program imported first. libgomp also shortens every spin to 100 turns (libgomp's manual,
+``GOMP_SPINCOUNT``) while it manages more threads than the process has CPUs: before the first launch
+that it splits, :func:`launch` therefore starts a small team of OpenMP threads on a thread of its own,
+which sleep at once and stay asleep, so that the count stays above the CPUs, whatever the import order.
+A policy the user chose (``OMP_WAIT_POLICY`` or ``GOMP_SPINCOUNT`` in the environment) is left as it
+is. An OpenMP runtime that cannot be told so (LLVM's or Intel's, in some torch builds) gets one warning
+that says which variable to set before Python starts.
 """
 
 from __future__ import annotations
 
+import ctypes
 import os
+import sys
 import threading
+import warnings
 from concurrent.futures import ThreadPoolExecutor
 
 import warp as wp
 
-__all__ = ["START", "STOP", "GRAIN", "CPU_GRAIN", "launch", "chunks"]
+__all__ = ["START", "STOP", "GRAIN", "CPU_GRAIN", "launch", "chunks", "quiet_openmp", "openmp_runtimes"]
 
 
 class _Placeholder:
@@ -93,6 +110,113 @@ def _executor(workers: int) -> ThreadPoolExecutor:
             _pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="warpshape-launch")
             _pool_size = workers
         return _pool
+
+
+# --------------------------------------------------------------------------------------------------
+# OpenMP runtimes whose idle threads spin (see the module docstring)
+# --------------------------------------------------------------------------------------------------
+# How a user chooses the way OpenMP threads wait: with any of these set, the runtime is left alone.
+WAIT_POLICY_VARIABLES = ("OMP_WAIT_POLICY", "GOMP_SPINCOUNT", "KMP_BLOCKTIME")
+# File names of the OpenMP runtimes torch builds link: GNU's (``libgomp.so.1``, or renamed with a hash in
+# torch's wheels), LLVM's and Intel's.
+OPENMP_RUNTIMES = ("libgomp", "libomp", "libiomp5")
+
+_openmp_lock = threading.Lock()
+_openmp_extra = 0  # sleeping OpenMP threads started so far, over all idle teams
+_openmp_ok_from: float = float("inf")  # launches of this many threads or more need nothing more done
+_openmp_saw_torch = False  # whether torch was loaded when the runtimes were last looked at
+_openmp_warned = False
+_openmp_teams: list = []  # (runtime path, team size, thread) of every idle team
+
+
+@ctypes.CFUNCTYPE(None, ctypes.c_void_p)
+def _nothing(_data) -> None:
+    """The body of the idle teams' one parallel region."""
+
+
+def openmp_runtimes() -> list[str]:
+    """Paths of the OpenMP runtimes loaded into this process, from ``/proc/self/maps`` (empty where it
+    cannot be read, e.g. on macOS or Windows)."""
+    try:
+        with open("/proc/self/maps") as fh:
+            paths = {fields[5].strip() for fields in (line.split(None, 5) for line in fh) if len(fields) == 6}
+    except OSError:
+        return []
+    return sorted(p for p in paths if os.path.basename(p).startswith(OPENMP_RUNTIMES))
+
+
+def _available_cpus() -> int:
+    """The CPUs this process may run on, as libgomp counts them (its affinity mask)."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        return os.cpu_count() or 1
+
+
+def _start_idle_team(runtime: str, size: int) -> bool:
+    """Start ``size`` OpenMP threads of ``runtime`` (libgomp) on a thread of their own, and return once
+    they have run their (empty) parallel region; ``size - 1`` of them are new and sleep from then on.
+
+    The team is libgomp's thread pool of that thread, so the thread stays alive, parked, for the rest of
+    the process; the GIL is released while it waits.
+    """
+    try:
+        parallel = ctypes.CDLL(runtime).GOMP_parallel  # GCC's entry point of ``#pragma omp parallel``
+    except (OSError, AttributeError):
+        return False
+    parallel.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_uint, ctypes.c_uint]
+    parallel.restype = None
+    ready = threading.Event()
+
+    def hold() -> None:
+        parallel(ctypes.cast(_nothing, ctypes.c_void_p), None, size, 0)
+        ready.set()
+        threading.Event().wait()
+
+    thread = threading.Thread(target=hold, name="warpshape-openmp-idle", daemon=True)
+    thread.start()
+    _openmp_teams.append((runtime, size, thread))
+    return ready.wait(30.0)
+
+
+def quiet_openmp(threads: int) -> None:
+    """Before a CPU launch split over ``threads`` threads: see that the OpenMP runtimes' idle threads do
+    not spin on the cores its chunks need (module docstring). Cheap after the first call.
+
+    For libgomp, its manual's rule: idle threads spin 100 turns instead of 300,000 while libgomp manages
+    more threads than there are CPUs. It manages the initial thread, torch's ``threads - 1`` workers and
+    the workers of other threads' teams, so ``cpus - threads + 1`` sleeping workers make the difference.
+    Nothing is done where the user set a wait policy (:data:`WAIT_POLICY_VARIABLES`).
+    """
+    global _openmp_extra, _openmp_ok_from, _openmp_saw_torch, _openmp_warned
+    torch_loaded = "torch" in sys.modules
+    if threads >= _openmp_ok_from and torch_loaded == _openmp_saw_torch:
+        return
+    with _openmp_lock:
+        if torch_loaded != _openmp_saw_torch:
+            _openmp_saw_torch, _openmp_ok_from = torch_loaded, float("inf")  # a runtime may have come with it
+        if threads >= _openmp_ok_from:
+            return
+        if any(v in os.environ for v in WAIT_POLICY_VARIABLES):
+            _openmp_ok_from = 0
+            return
+        runtimes = openmp_runtimes()
+        gnu = [r for r in runtimes if os.path.basename(r).startswith("libgomp")]
+        other = [r for r in runtimes if r not in gnu]
+        if other and not _openmp_warned:
+            _openmp_warned = True
+            warnings.warn(
+                f"the OpenMP runtime {os.path.basename(other[0])} keeps its idle threads spinning after every "
+                "parallel op, on the cores that warpshape's threaded CPU launches need, and cannot be told "
+                "otherwise once loaded: set KMP_BLOCKTIME=0 (or OMP_WAIT_POLICY=PASSIVE) in the environment "
+                "before Python starts", RuntimeWarning, stacklevel=4)
+        missing = _available_cpus() - threads + 1 - _openmp_extra
+        if gnu and missing > 0:
+            # Every libgomp loaded counts its own threads; torch's is the one whose workers spin here.
+            for runtime in gnu:
+                _start_idle_team(runtime, missing + 1)
+            _openmp_extra += missing
+        _openmp_ok_from = threads
 
 
 def chunks(n: int, parts: int) -> list[tuple[int, int]]:
@@ -198,6 +322,7 @@ def launch(kernel, dim, inputs, outputs=(), device=None, stream=None, threads: i
             run(*r, slot=k)
         _warm.add(key)
         return
+    quiet_openmp(int(threads))
     pool = _executor(len(ranges) - 1)
     futures = [pool.submit(run, *r, k + 1) for k, r in enumerate(ranges[1:])]
     run(*ranges[0], slot=0)

@@ -7,7 +7,6 @@ import os
 import numpy as np
 import pytest
 
-import warpshape  # noqa: F401  (before torch, as every warpshape command: see warpshape/__init__.py)
 
 
 def pytest_configure(config):

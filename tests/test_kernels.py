@@ -168,48 +168,118 @@ def test_per_call_matrices_are_not_kept_as_static_views():
     assert len(W._STATIC) == before
 
 
-@pytest.mark.parametrize("given, expected", [(None, "GOMP_SPINCOUNT = '0'"), ("ACTIVE", "OMP_WAIT_POLICY = 'ACTIVE'")])
-def test_importing_warpshape_first_makes_torchs_openmp_threads_passive(given, expected):
-    """Spinning OpenMP threads hold the cores the threaded Warp launches need (warpshape/__init__.py):
-    imported before torch, warpshape makes them passive (they spin 0 times, where GNU OpenMP's default
-    is 300,000), unless the user chose a policy. Read back from the OpenMP runtime (``OMP_DISPLAY_ENV``)."""
+def test_importing_warpshape_leaves_the_environment_alone():
+    """warpshape changes no environment variable of the process, imported before torch or after, nor
+    when it launches (the OpenMP settings it once wrote are now handled at the first threaded launch)."""
     import os
     import subprocess
     import sys
 
     env = {k: v for k, v in os.environ.items() if k not in ("OMP_WAIT_POLICY", "GOMP_SPINCOUNT", "KMP_BLOCKTIME")}
-    if given is not None:
-        env["OMP_WAIT_POLICY"] = given
-    env["OMP_DISPLAY_ENV"] = "VERBOSE"
-    code = "import warpshape, torch; torch.ones(4).sum()"
-    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
+    code = ("import os\nbefore = dict(os.environ)\n"
+            "import warpshape, torch, warpshape.ops, warpshape.arap, warpshape.model, warpshape.train.trainer\n"
+            "from warpshape.ops import spiral_gather\n"
+            "torch.set_num_threads(2)\n"
+            "spiral_gather(torch.randn(4, 3000, 8), torch.randint(0, 3000, (3000, 9)))\n"
+            "print(sorted(set(os.environ.items()) ^ set(before.items())))\n")
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stderr
-    shown = out.stderr + out.stdout
-    if "GOMP_SPINCOUNT" not in shown:
-        pytest.skip("this torch build does not use GNU OpenMP, or it does not display its settings")
-    assert expected in shown
+    assert out.stdout.strip() == "[]"
+
+
+# Run in a fresh process: the CPU time that threads other than the main one burn in the pauses after a
+# small parallel torch op (an OpenMP worker that spins is busy for milliseconds after each op; one that
+# sleeps, for microseconds), before and after the first threaded Warp launch. CPU time, not wall time:
+# the spin is a fixed number of turns, so the figure does not depend on the machine's load.
+_SPIN_PROBE = """
+import sys, time
+first = sys.argv[1]
+if first == "torch":
+    import torch
+    import warpshape
+else:
+    import warpshape
+    import torch
+torch.set_num_threads(2)
+from warpshape.kernels import launch as L
+from warpshape.ops import spiral_gather
+
+def spin_ms(ops=15, pause=0.03):
+    x = torch.randn(1 << 20)
+    x.add_(1)
+    t0 = time.process_time() - time.thread_time()
+    for _ in range(ops):
+        x.add_(1)
+        time.sleep(pause)
+    return (time.process_time() - time.thread_time() - t0) / ops * 1e3
+
+before = spin_ms()
+L.MIN_CHUNK_WORK = 1
+x = torch.randn(4, 3000, 8)
+table = torch.randint(0, 3000, (3000, 9))
+for _ in range(3):
+    spiral_gather(x, table)  # the first launch builds the module; the later ones are split
+print(before, spin_ms(), len(L._openmp_teams))
+"""
 
 
 @pytest.mark.parametrize("first", ["torch", "warpshape"])
-def test_the_trainer_says_when_torch_came_first_and_its_threads_spin(first):
-    """Imported after torch, warpshape cannot make torch's threads passive: the trainer's check says so
-    once per process; imported first, it says nothing."""
+def test_torchs_idle_openmp_threads_stop_spinning_whatever_the_import_order(first):
+    """torch's OpenMP workers (GNU OpenMP) spin for milliseconds after every op, on the cores a threaded
+    Warp launch needs; from the first such launch on they sleep at once, whichever of torch and warpshape
+    was imported first, without any environment variable (kernels/launch.py)."""
+    import os
+    import subprocess
+    import sys
+
+    from warpshape.kernels.launch import _available_cpus
+
+    if _available_cpus() < 2:
+        pytest.skip("one CPU: torch has no OpenMP workers to spin")
+    env = {k: v for k, v in os.environ.items() if k not in ("OMP_WAIT_POLICY", "GOMP_SPINCOUNT", "KMP_BLOCKTIME")}
+    out = subprocess.run([sys.executable, "-c", _SPIN_PROBE, first], env=env, capture_output=True, text=True,
+                         timeout=300)
+    assert out.returncode == 0, out.stderr
+    before, after, teams = out.stdout.split()
+    before, after = float(before), float(after)
+    if before < 0.5:
+        pytest.skip(f"torch's OpenMP workers do not spin here ({before:.3f} ms of CPU after an op): not GNU "
+                    "OpenMP, or another policy")
+    assert int(teams) >= 1
+    assert after < before / 4, f"other threads' CPU time per op: {before:.3f} ms before, {after:.3f} ms after"
+
+
+def test_a_wait_policy_the_user_chose_is_kept():
+    """With OMP_WAIT_POLICY (or GOMP_SPINCOUNT, KMP_BLOCKTIME) in the environment, the launches leave the
+    OpenMP runtime as the user set it: no idle team is started."""
     import os
     import subprocess
     import sys
 
     env = {k: v for k, v in os.environ.items() if k not in ("OMP_WAIT_POLICY", "GOMP_SPINCOUNT", "KMP_BLOCKTIME")}
-    other = "warpshape" if first == "torch" else "torch"
-    code = (f"import warnings, {first}, {other}, torch\n"
-            "torch.set_num_threads(2)\n"
-            "from warpshape.train.trainer import _warn_if_torch_threads_spin\n"
-            "with warnings.catch_warnings(record=True) as w:\n"
-            "    warnings.simplefilter('always')\n"
-            "    _warn_if_torch_threads_spin(); _warn_if_torch_threads_spin()\n"
-            "print(len(w), *[str(x.message) for x in w])\n")
-    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
+    env["GOMP_SPINCOUNT"] = "10000"
+    code = _SPIN_PROBE.replace("before = spin_ms()", "before = 0.0").replace("spin_ms(), len", "0.0, len")
+    out = subprocess.run([sys.executable, "-c", code, "torch"], env=env, capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stderr
-    if first == "torch":
-        assert out.stdout.startswith("1 ") and "import warpshape first" in out.stdout  # once, not twice
-    else:
-        assert out.stdout.strip() == "0"
+    assert out.stdout.split()[2] == "0"
+
+
+def test_an_openmp_runtime_that_cannot_be_quietened_is_named_once(monkeypatch):
+    """LLVM's and Intel's OpenMP runtimes read their spin time only at start: one warning says which
+    variable to set, the first time a launch is split, and never again."""
+    import warnings
+
+    from warpshape.kernels import launch as L
+
+    for var in L.WAIT_POLICY_VARIABLES:
+        monkeypatch.delenv(var, raising=False)
+    monkeypatch.setattr(L, "openmp_runtimes", lambda: ["/opt/lib/libiomp5.so"])
+    monkeypatch.setattr(L, "_openmp_ok_from", float("inf"))
+    monkeypatch.setattr(L, "_openmp_warned", False)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        L.quiet_openmp(2)
+        monkeypatch.setattr(L, "_openmp_ok_from", float("inf"))  # as if a smaller launch came later
+        L.quiet_openmp(1)
+    assert len(caught) == 1 and "libiomp5.so" in str(caught[0].message)
+    assert "KMP_BLOCKTIME=0" in str(caught[0].message)

@@ -12,7 +12,6 @@ import dataclasses
 import json
 import os
 import time
-import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -159,8 +158,6 @@ class Trainer:
         if config.batch_size < self.world:
             raise ValueError(f"batch size {config.batch_size} is smaller than the number of processes ({self.world})")
         self.model = model.to(self.device)
-        if self.device.type == "cpu":
-            _warn_if_torch_threads_spin()
         self.train_set, self.val_set = train_set, val_set
         # "resolved": every option of the data with its defaults, so that the data a run trained on can
         # be checked and rebuilt even after a default changes (warpshape.checkpoint.check_data).
@@ -501,24 +498,6 @@ def default_device() -> torch.device:
     if dist.is_initialized() and torch.cuda.is_available():
         return torch.device("cuda", int(os.environ.get("LOCAL_RANK", 0)))
     return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-
-
-_warned_spin = False
-
-
-def _warn_if_torch_threads_spin() -> None:
-    """Once per process: torch was imported before warpshape, so its OpenMP threads spin between ops
-    (``warpshape/__init__.py``) and keep the Warp launches' chunks waiting for a core."""
-    global _warned_spin
-    import warpshape
-
-    if _warned_spin or not warpshape._TORCH_THREADS_SPIN or torch.get_num_threads() < 2:
-        return
-    _warned_spin = True
-    warnings.warn("torch was imported before warpshape, so torch's OpenMP threads spin between ops on the "
-                  "cores the Warp kernels need (a training step took 1.3x as long on 2 cores): import "
-                  "warpshape first, or set OMP_WAIT_POLICY=PASSIVE before Python starts", RuntimeWarning,
-                  stacklevel=3)
 
 
 def _sync(device: torch.device) -> None:
