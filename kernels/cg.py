@@ -17,20 +17,35 @@ One CG iteration is two launches over the whole batch, with no host round trip:
 * :func:`cg_update` takes the step ``alpha = (r . z) / (p . q)``, updates ``x``, ``r``, ``z`` and
   accumulates ``r . z`` and ``r . r`` for the next iteration.
 
-Scalars live in history arrays ``(max_iter + 1, B)`` of vec3 (row ``k`` = iteration ``k``), zeroed once per
-solve, so no launch has to clear an accumulator that another launch is still reading. A system whose
-residual is at or below ``tol`` relative to its right-hand side takes zero steps from then on (its
-``alpha`` is 0), and a mesh whose three systems have all converged is skipped; the host only looks at
-the history every few iterations to stop early.
+**Layout.** A launch is ``(blocks * B, T)``: each mesh's vertices are cut into ``blocks`` contiguous row
+blocks (a number that depends on ``V`` only, see :func:`row_blocks`), and the cells are numbered block
+first, ``c = block * B + b``, so a contiguous range of cells, which is what a CPU thread gets
+(``kernels/launch.py``), holds the same rows of every mesh. Meshes stop at different iterations (each
+has its own anchors), and a converged mesh's cells return at once: split this way every thread keeps
+its share of every mesh still iterating, where a split over meshes left one core idle while the other
+finished its slowest mesh (most felt at the training's small batches). Within a cell, ``T`` threads
+visit its rows ``lo + t, lo + t + T, ...`` (consecutive threads, consecutive vertices: coalesced on
+CUDA). ``T`` and ``blocks`` are launch widths, not semantic choices: on the CPU ``T = 1`` and one kernel
+thread sweeps a block in memory order; on CUDA ``blocks = 1`` and ``T`` fills the device (thousands of
+threads per mesh).
 
-Reductions: a launch is ``(B, T)`` with ``T`` threads per mesh; thread ``t`` visits vertices
-``t, t + T, t + 2T, ...`` (consecutive threads, consecutive vertices: coalesced on CUDA) and adds its
-partial sum with a single ``atomic_add``, ``T`` atomics per mesh and launch instead of ``V``. ``T`` is
-a launch width, not a semantic choice: enough to fill the device (thousands on a GPU), 1 on the CPU,
-where one kernel thread then sweeps a mesh in memory order (measured faster than ``T = 256`` there) and
-the launch is split over meshes between CPU threads instead (``kernels/launch.py``). With ``T = 1`` a
-mesh's sums have one fixed order, so CPU results do not depend on the thread count; with ``T > 1``
-(CUDA) the ``T`` partial sums arrive by ``atomic_add`` in any order and differ in the last bits.
+**Reductions.** Every cell adds its partial sums of ``r . z``, ``r . r``, ``p . q`` (and ``||f||^2``) by
+``atomic_add`` into its own slot of a ``(2, B, blocks)`` array, and the launch that needs a mesh's total
+sums its ``blocks`` slots in block order (:func:`block_total`); the host sums them the same way, so it
+sees the same bits. A mesh's totals of each iteration are kept in history arrays ``(max_iter + 1, B)``
+(written, by the mesh's first cell, in :func:`cg_direction_matvec`), for the host's reports and for
+``beta``. The partial arrays alternate between two slots, iteration ``k`` in slot ``k % 2``; each launch
+clears the slot that the next one fills (no launch clears a slot that another cell of the same launch
+still reads), so nothing is zeroed per iteration from the host. With ``T = 1`` (the CPU) each slot
+receives exactly one sum, computed by one kernel thread in row order, and the totals are summed in
+block order: the results do not depend on how many CPU threads share the launch. With ``T > 1``
+(CUDA) the ``T`` partial sums of a cell arrive by ``atomic_add`` in any order and differ in the last
+bits.
+
+A system whose residual is at or below ``tol`` relative to its right-hand side takes zero steps from
+then on (its ``alpha`` is 0), and a mesh whose three systems have all converged is skipped (its slots
+stay 0, so its totals stay 0 and keep it inactive); the host only looks at the residuals every few
+iterations to stop early.
 """
 
 from __future__ import annotations
@@ -43,6 +58,22 @@ import warp as wp
 # Neighbours per vertex held in the fixed-width (unrolled) part of the CG's adjacency: closed triangle
 # meshes have mean degree ~6 and few vertices above 8; those spill into an overflow CSR.
 ELL_WIDTH = wp.constant(8)
+
+
+# Rows of a CPU row block: small enough that a batch of 8 cuts into many cells per thread (balance),
+# large enough that summing a mesh's block totals stays a small share of a cell's work. At most
+# MAX_ROW_BLOCKS blocks a mesh, for the same reason.
+ROWS_PER_BLOCK = 256
+MAX_ROW_BLOCKS = 32
+
+
+def row_blocks(num_vertices: int, threads_per_mesh: int) -> int:
+    """Row blocks per mesh of the CG launches: ``ceil(V / ROWS_PER_BLOCK)`` up to ``MAX_ROW_BLOCKS`` where
+    one kernel thread sweeps a block (``threads_per_mesh == 1``, the CPU), else 1 (the ``T`` threads of a
+    mesh spread its rows already, and each would sum every block's partials)."""
+    if threads_per_mesh > 1:
+        return 1
+    return max(1, min(MAX_ROW_BLOCKS, -(-int(num_vertices) // ROWS_PER_BLOCK)))
 
 
 def ell_adjacency(indptr: np.ndarray, indices: np.ndarray, width: int = int(ELL_WIDTH)):
@@ -91,10 +122,40 @@ def active_systems(rr: Any, bb: Any, tol2: Any):
 def mesh_converged(active: Any):
     """True when all three systems of a mesh have converged: its threads then skip the iteration.
 
-    The skipped mesh's history rows stay 0, which keeps it inactive (``0 <= tol^2 ||f||^2``) in every
+    A skipped mesh's partial sums stay 0, which keeps it inactive (``0 <= tol^2 ||f||^2``) in every
     later iteration; its iteration count and residual are read at the row where it converged.
     """
     return active[0] == active.dtype(0.0) and active[1] == active.dtype(0.0) and active[2] == active.dtype(0.0)
+
+
+@wp.func
+def block_total(part: wp.array3d(dtype=Any), slot: int, b: int):
+    """Mesh ``b``'s total of slot ``slot``: its ``blocks`` partial sums added in block order."""
+    acc = part[slot, b, 0]
+    j = int(1)
+    while j < part.shape[2]:
+        acc += part[slot, b, j]
+        j += 1
+    return acc
+
+
+@wp.func
+def block_total_2d(part: wp.array2d(dtype=Any), b: int):
+    """:func:`block_total` of a ``(B, blocks)`` array (``||f||^2``, one slot)."""
+    acc = part[b, 0]
+    j = int(1)
+    while j < part.shape[1]:
+        acc += part[b, j]
+        j += 1
+    return acc
+
+
+@wp.func
+def block_cell(c: int, batch: int, blocks: int, num_vertices: int):
+    """``(b, block, lo, hi)`` of cell ``c = block * B + b``: rows ``lo .. hi - 1`` of mesh ``b``."""
+    blk = c / batch
+    b = c - blk * batch
+    return b, blk, (blk * num_vertices) / blocks, ((blk + 1) * num_vertices) / blocks
 
 
 @wp.kernel(enable_backward=False)
@@ -110,24 +171,24 @@ def cg_initial_residual(
     z: wp.array2d(dtype=Any),
     p: wp.array2d(dtype=Any),
     q: wp.array2d(dtype=Any),
-    rz: wp.array2d(dtype=Any),
-    rr: wp.array2d(dtype=Any),
-    bb: wp.array(dtype=Any),
+    rz_part: wp.array3d(dtype=Any),
+    rr_part: wp.array3d(dtype=Any),
+    bb_part: wp.array2d(dtype=Any),
 ):
     """Residual ``r = f - L_ff x_f`` of the warm start ``x``, ``z = r / deg``; zeroes ``p`` and ``q``.
 
-    Accumulates into row 0 of ``rz``, ``rr`` and into ``bb = ||f||^2`` with ``f = rhs_f + A_fd x_d``, the
-    effective right-hand side against which convergence is judged.
+    Accumulates into slot 0 of ``rz_part``, ``rr_part`` and into ``bb_part = ||f||^2`` with ``f = rhs_f +
+    A_fd x_d``, the effective right-hand side against which convergence is judged (all zero before).
     """
-    b, t = wp.tid()
-    b = b + start  # the first mesh of this launch chunk (kernels/launch.py)
+    c, t = wp.tid()
+    b, blk, lo, hi = block_cell(c + start, x.shape[0], rz_part.shape[2], x.shape[1])  # kernels/launch.py: start
     zero = x[b, 0] - x[b, 0]
     acc_rz = zero
     acc_rr = zero
     acc_bb = zero
     # ``while`` loops, not ``range`` (whose any-sign step costs on the CPU; kernels/sparse.py).
-    i = t
-    while i < x.shape[1]:
+    i = lo + t
+    while i < hi:
         # Zero everywhere, anchors included: iteration 0 reads beta * p and beta * q with beta = 0.
         p[b, i] = zero
         q[b, i] = zero
@@ -155,9 +216,9 @@ def cg_initial_residual(
             acc_rr += wp.cw_mul(ri, ri)
             acc_bb += wp.cw_mul(f, f)
         i += threads
-    wp.atomic_add(rz, 0, b, acc_rz)
-    wp.atomic_add(rr, 0, b, acc_rr)
-    wp.atomic_add(bb, b, acc_bb)
+    wp.atomic_add(rz_part, 0, b, blk, acc_rz)
+    wp.atomic_add(rr_part, 0, b, blk, acc_rr)
+    wp.atomic_add(bb_part, b, blk, acc_bb)
 
 
 @wp.kernel(enable_backward=False)
@@ -169,18 +230,23 @@ def cg_direction_matvec(
     ell_diag: wp.array(dtype=wp.int32),
     extra_indptr: wp.array(dtype=wp.int32),
     extra_indices: wp.array(dtype=wp.int32),
-    rz: wp.array2d(dtype=Any),
-    rr: wp.array2d(dtype=Any),
-    bb: wp.array(dtype=Any),
+    bb_part: wp.array2d(dtype=Any),
     tol2: Any,
     k: int,
     threads: int,
     p: wp.array2d(dtype=Any),
     q: wp.array2d(dtype=Any),
-    pq: wp.array2d(dtype=Any),
+    rz_part: wp.array3d(dtype=Any),
+    rr_part: wp.array3d(dtype=Any),
+    pq_part: wp.array3d(dtype=Any),
+    rz_hist: wp.array2d(dtype=Any),
+    rr_hist: wp.array2d(dtype=Any),
 ):
     """``p = z + beta p`` and ``q = L_ff p = L_ff z + beta q`` in place (``beta = rz[k] / rz[k-1]``, 0 at
-    ``k = 0``); ``pq[k] += p . q``.
+    ``k = 0``); ``pq_part[k % 2] += p . q``.
+
+    Sums the mesh's ``r . z`` and ``r . r`` of iteration ``k`` from ``rz_part``, ``rr_part`` slot ``k % 2``
+    into ``rz_hist[k]``, ``rr_hist[k]`` and clears the other slot, which :func:`cg_update` fills next.
 
     Using ``L_ff (z + beta p) = L_ff z + beta q`` needs the neighbours of ``z`` only: one gather per
     iteration instead of two, and ``p``, ``q`` are updated in place (no thread reads another's ``p``).
@@ -193,18 +259,28 @@ def cg_direction_matvec(
     unrolled gather measured faster than a CSR row loop on the CPU, and ``(ELL_WIDTH, V)`` keeps the
     index loads coalesced on CUDA.
     """
-    b, t = wp.tid()
-    b = b + start  # the first mesh of this launch chunk (kernels/launch.py)
-    active = active_systems(rr[k, b], bb[b], tol2)
+    c, t = wp.tid()
+    b, blk, lo, hi = block_cell(c + start, z.shape[0], pq_part.shape[2], z.shape[1])  # kernels/launch.py: start
+    slot = k % 2
+    rz = block_total(rz_part, slot, b)
+    rr = block_total(rr_part, slot, b)
+    zero = type(rz)()  # not rz - rz, which is NaN where a sum overflowed
+    if t == 0:
+        # The other slot was last read by the previous launch; cg_update accumulates into it next.
+        rz_part[1 - slot, b, blk] = zero
+        rr_part[1 - slot, b, blk] = zero
+        if blk == 0:
+            rz_hist[k, b] = rz
+            rr_hist[k, b] = rr
+    active = active_systems(rr, block_total_2d(bb_part, b), tol2)
     if mesh_converged(active):
         return
-    zero = z[b, 0] - z[b, 0]
     beta = zero
     if k > 0:
-        beta = guarded_ratio(rz[k, b], rz[k - 1, b], active)
+        beta = guarded_ratio(rz, rz_hist[k - 1, b], active)
     acc = zero
-    i = t
-    while i < z.shape[1]:  # ``while``, not ``range``: see cg_initial_residual
+    i = lo + t
+    while i < hi:  # ``while``, not ``range``: see cg_initial_residual
         if inv_diag[b, i] != inv_diag.dtype(0.0):
             zi = z[b, i]
             # Dirichlet neighbours have z = 0, so the sum runs over free neighbours only.
@@ -223,7 +299,7 @@ def cg_direction_matvec(
             q[b, i] = qi
             acc += wp.cw_mul(pi, qi)
         i += threads
-    wp.atomic_add(pq, k, b, acc)
+    wp.atomic_add(pq_part, slot, b, blk, acc)
 
 
 @wp.kernel(enable_backward=False)
@@ -232,29 +308,38 @@ def cg_update(
     p: wp.array2d(dtype=Any),
     q: wp.array2d(dtype=Any),
     inv_diag: wp.array2d(dtype=Any),
-    rz: wp.array2d(dtype=Any),
-    rr: wp.array2d(dtype=Any),
-    pq: wp.array2d(dtype=Any),
-    bb: wp.array(dtype=Any),
+    rz_hist: wp.array2d(dtype=Any),
+    rr_hist: wp.array2d(dtype=Any),
+    bb_part: wp.array2d(dtype=Any),
     tol2: Any,
     k: int,
     threads: int,
     x: wp.array2d(dtype=Any),
     r: wp.array2d(dtype=Any),
     z: wp.array2d(dtype=Any),
+    rz_part: wp.array3d(dtype=Any),
+    rr_part: wp.array3d(dtype=Any),
+    pq_part: wp.array3d(dtype=Any),
 ):
-    """``x += alpha p``, ``r -= alpha q``, ``z = r / deg`` with ``alpha = rz[k] / pq[k]``; fills row ``k + 1``."""
-    b, t = wp.tid()
-    b = b + start  # the first mesh of this launch chunk (kernels/launch.py)
-    active = active_systems(rr[k, b], bb[b], tol2)
+    """``x += alpha p``, ``r -= alpha q``, ``z = r / deg`` with ``alpha = rz[k] / pq[k]``; accumulates
+    ``r . z`` and ``r . r`` of iteration ``k + 1`` into slot ``(k + 1) % 2``, and clears that slot of
+    ``pq_part``, which :func:`cg_direction_matvec` fills next."""
+    c, t = wp.tid()
+    b, blk, lo, hi = block_cell(c + start, x.shape[0], pq_part.shape[2], x.shape[1])  # kernels/launch.py: start
+    slot = k % 2
+    pq = block_total(pq_part, slot, b)
+    zero = type(pq)()
+    if t == 0:
+        pq_part[1 - slot, b, blk] = zero
+    rz = rz_hist[k, b]
+    active = active_systems(rr_hist[k, b], block_total_2d(bb_part, b), tol2)
     if mesh_converged(active):
         return
-    zero = x[b, 0] - x[b, 0]
-    alpha = guarded_ratio(rz[k, b], pq[k, b], active)
+    alpha = guarded_ratio(rz, pq, active)
     acc_rz = zero
     acc_rr = zero
-    i = t
-    while i < x.shape[1]:  # ``while``, not ``range``: see cg_initial_residual
+    i = lo + t
+    while i < hi:  # ``while``, not ``range``: see cg_initial_residual
         d = inv_diag[b, i]
         if d != inv_diag.dtype(0.0):
             x[b, i] = x[b, i] + wp.cw_mul(alpha, p[b, i])
@@ -265,24 +350,36 @@ def cg_update(
             acc_rz += wp.cw_mul(ri, zi)
             acc_rr += wp.cw_mul(ri, ri)
         i += threads
-    wp.atomic_add(rz, k + 1, b, acc_rz)
-    wp.atomic_add(rr, k + 1, b, acc_rr)
+    wp.atomic_add(rz_part, 1 - slot, b, blk, acc_rz)
+    wp.atomic_add(rr_part, 1 - slot, b, blk, acc_rr)
 
 
 # Both precisions, declared: Warp builds the module without a first launch, and
 # ``wp.compile_aot_module`` builds it for CUDA on a machine without a GPU (tests/test_kernels.py).
 for _scalar, _vec in ((wp.float32, wp.vec3f), (wp.float64, wp.vec3d)):
     _pts, _hist, _diag = wp.array2d(dtype=_vec), wp.array2d(dtype=_vec), wp.array2d(dtype=_scalar)
+    _part, _bb = wp.array3d(dtype=_vec), wp.array2d(dtype=_vec)
     _idx = wp.array(dtype=wp.int32)
     wp.overload(cg_initial_residual, {
         "start": int, "x": _pts, "rhs": _pts, "inv_diag": _diag, "indptr": _idx, "indices": _idx,
-        "threads": int, "r": _pts, "z": _pts, "p": _pts, "q": _pts, "rz": _hist, "rr": _hist,
-        "bb": wp.array(dtype=_vec)})
+        "threads": int, "r": _pts, "z": _pts, "p": _pts, "q": _pts, "rz_part": _part, "rr_part": _part,
+        "bb_part": _bb})
     wp.overload(cg_direction_matvec, {
         "start": int, "z": _pts, "inv_diag": _diag, "ell": wp.array2d(dtype=wp.int32), "ell_diag": _idx,
-        "extra_indptr": _idx, "extra_indices": _idx, "rz": _hist, "rr": _hist, "bb": wp.array(dtype=_vec),
-        "tol2": _scalar, "k": int, "threads": int, "p": _pts, "q": _pts, "pq": _hist})
+        "extra_indptr": _idx, "extra_indices": _idx, "bb_part": _bb, "tol2": _scalar, "k": int, "threads": int,
+        "p": _pts, "q": _pts, "rz_part": _part, "rr_part": _part, "pq_part": _part, "rz_hist": _hist,
+        "rr_hist": _hist})
     wp.overload(cg_update, {
-        "start": int, "p": _pts, "q": _pts, "inv_diag": _diag, "rz": _hist, "rr": _hist, "pq": _hist,
-        "bb": wp.array(dtype=_vec), "tol2": _scalar, "k": int, "threads": int, "x": _pts, "r": _pts,
-        "z": _pts})
+        "start": int, "p": _pts, "q": _pts, "inv_diag": _diag, "rz_hist": _hist, "rr_hist": _hist,
+        "bb_part": _bb, "tol2": _scalar, "k": int, "threads": int, "x": _pts, "r": _pts, "z": _pts,
+        "rz_part": _part, "rr_part": _part, "pq_part": _part})
+
+
+def host_block_total(part) -> "np.ndarray":
+    """:func:`block_total` on the host: ``(..., blocks, 3)`` partial sums -> ``(..., 3)``, added in block
+    order in their own dtype, so the host's totals are the kernels' bits."""
+    part = np.asarray(part)
+    acc = part[..., 0, :].copy()
+    for j in range(1, part.shape[-2]):
+        acc += part[..., j, :]
+    return acc

@@ -297,15 +297,23 @@ def test_bad_input_raises(sphere, backend):
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 @pytest.mark.parametrize("batch", [1, 3, 5])
-def test_result_does_not_depend_on_the_thread_count(capsule, dtype, batch, monkeypatch):
-    """CPU launches split over meshes/cells (kernels/launch.py): any thread count gives the same bits,
-    for B = 1, B not divisible by the threads and more threads than meshes; iterations too."""
+@pytest.mark.parametrize("rows_per_block", [None, 37])
+def test_result_does_not_depend_on_the_thread_count(capsule, dtype, batch, rows_per_block, monkeypatch):
+    """CPU launches split over cells (kernels/launch.py; the CG's over (row block, mesh), kernels/cg.py):
+    any thread count gives the same bits, for B = 1, B not divisible by the threads, more threads than
+    meshes, and row blocks of the default size or of 37 rows (blocks of unequal length, cells not
+    divisible by the threads); CG iterations too."""
+    from warpshape.kernels import cg as C
     from warpshape.kernels import launch as L
 
     monkeypatch.setattr(L, "MIN_CHUNK_WORK", 1)  # split even these small launches
+    if rows_per_block:
+        monkeypatch.setattr(C, "ROWS_PER_BLOCK", rows_per_block)
     rest, guess, faces, _ = _batch(capsule, dtype, kinds=("bend", "twist", "noise", "bend", "twist")[:batch])
     anchors = _anchors(rest.shape[1], batch, True)
     solver = ARAPSolver(faces, rest.shape[1])
+    assert solver.row_blocks(batch) == (-(-rest.shape[1] // rows_per_block) if rows_per_block else
+                                        C.row_blocks(rest.shape[1], 1))
     threads = torch.get_num_threads()
     runs = []
     try:
@@ -318,6 +326,25 @@ def test_result_does_not_depend_on_the_thread_count(capsule, dtype, batch, monke
     for out, its in runs[1:]:
         assert torch.equal(out, runs[0][0])
         assert np.array_equal(its, runs[0][1])
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_row_blocks_change_only_the_rounding(capsule, dtype, monkeypatch):
+    """The CG's row blocks change the order of its sums, not its answer: one block per mesh and blocks
+    of 29 rows give the same meshes to the CG's tolerance, each converged."""
+    from warpshape.kernels import cg as C
+
+    rest, guess, faces, _ = _batch(capsule, dtype, kinds=("bend", "twist", "noise"))
+    anchors = _anchors(rest.shape[1], 3, True)
+    outs = []
+    for rows in (10**9, 29):
+        monkeypatch.setattr(C, "ROWS_PER_BLOCK", rows)
+        solver = ARAPSolver(faces, rest.shape[1])
+        outs.append(solver(rest, guess, anchors, tol=1e-7 if dtype == torch.float64 else 1e-5))
+        assert solver.last_stats.converged
+    assert ARAPSolver(faces, rest.shape[1]).row_blocks(3) > 1
+    scale = float((rest.amax(1) - rest.amin(1)).norm(dim=-1).max())
+    assert float((outs[0] - outs[1]).abs().max()) < (1e-5 if dtype == torch.float64 else 1e-3) * scale
 
 
 def _two_spheres(sphere):

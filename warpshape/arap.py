@@ -144,7 +144,8 @@ class ARAPSolver:
         device: torch device of the meshes this solver will see (``"cpu"``, ``"cuda:0"``, ...).
         threads_per_mesh: launch width per mesh of the CG kernels (see ``kernels/cg.py``); default: enough
             threads to fill the device for the batch at hand (``2048`` per SM over ``B`` on CUDA), 1 on
-            the CPU, where the launch is split over meshes instead (``kernels/launch.py``).
+            the CPU, where each mesh is cut into row blocks instead (:meth:`row_blocks`) and the launch
+            is split over (block, mesh) cells between CPU threads (``kernels/launch.py``).
         check_every: the host looks at the residual history every this many CG iterations to stop
             early; converged systems take zero steps in between, so this only costs idle launches.
         fused_local_step: compute ``S_i`` and ``R_i`` in one kernel without storing ``S`` (faster).
@@ -199,6 +200,12 @@ class ARAPSolver:
         """CG cap when none is given: generous for a graph Laplacian, whose CG needs O(diameter) steps."""
         return max(200, 20 * math.isqrt(self.num_vertices))
 
+    def row_blocks(self, batch: int) -> int:
+        """Row blocks per mesh of the CG launches for a batch of ``batch`` meshes (``kernels/cg.py``)."""
+        from warpshape.kernels.cg import row_blocks
+
+        return row_blocks(self.num_vertices, self.threads(batch))
+
     def buffers(self, batch: int, dtype: torch.dtype, max_iter: int) -> dict:
         """Work arrays for ``batch`` meshes of ``dtype`` and ``max_iter`` CG iterations, kept between calls."""
         key = (batch, dtype)
@@ -211,11 +218,14 @@ class ARAPSolver:
             dev = _warp.device_of(torch.empty(0, device=self.device))
             shape = (batch, self.num_vertices)
             rows = max(max_iter + 1, w["history"] if w else 0)
+            blocks = self.row_blocks(batch)
             w = {"history": rows, "covariances": None}  # only the unfused local step stores S
             w.update({k: wp.empty(shape, dtype=mat, device=dev) for k in ("rotations",)})
             w.update({k: wp.empty(shape, dtype=vec, device=dev) for k in ("rhs", "r", "z", "p", "q")})
-            w.update({k: wp.empty((rows, batch), dtype=vec, device=dev) for k in ("rz", "rr", "pq")})
-            w["bb"] = wp.empty(batch, dtype=vec, device=dev)
+            # Per-mesh totals of every iteration, and the two alternating slots of per-block partial sums.
+            w.update({k: wp.empty((rows, batch), dtype=vec, device=dev) for k in ("rz", "rr")})
+            w.update({k: wp.empty((2, batch, blocks), dtype=vec, device=dev) for k in ("rz_part", "rr_part", "pq_part")})
+            w["bb_part"] = wp.empty((batch, blocks), dtype=vec, device=dev)
             self._buffers[key] = w
         return w
 
@@ -294,6 +304,7 @@ class ARAPWorkspace:
         self.dev = _warp.device_of(self.y)
         self.cpu_threads = torch.get_num_threads()
         self.T = solver.threads(B)
+        self.blocks = solver.row_blocks(B)
         idx = self.anchors
         comps = solver.components
         # Anchors on vertices no face uses hold nothing, so even a connected mesh can be unanchored.
@@ -384,32 +395,45 @@ class ARAPWorkspace:
         self._phase("rhs")
 
     def cg_begin(self) -> None:
-        """Zero the histories; residual of the warm start ``y``; iteration 0 is next."""
+        """Clear the partial sums; residual of the warm start ``y``; iteration 0 is next."""
         from warpshape.kernels import cg as C
         from warpshape.kernels.launch import START
 
         s, w = self.solver, self.w
-        for a in (w["rz"], w["rr"], w["pq"], w["bb"]):
+        for a in (w["rz_part"], w["rr_part"], w["pq_part"], w["bb_part"]):
             a.zero_()
-        self._launch(C.cg_initial_residual, (self.batch, self.T),
+        self._launch(C.cg_initial_residual, self._cg_dims,
                      [START, self.y_w, w["rhs"], self.inv_diag, s.indptr, s.indices, self.T],
-                     [w["r"], w["z"], w["p"], w["q"], w["rz"], w["rr"], w["bb"]], self._sweep)
+                     [w["r"], w["z"], w["p"], w["q"], w["rz_part"], w["rr_part"], w["bb_part"]], self._sweep)
         self._bb = None
         self._phase("cg: initial residual")
 
     @property
+    def _cg_dims(self) -> tuple[int, int]:
+        return (self.blocks * self.batch, self.T)  # cells (row block, mesh) x threads per cell
+
+    @property
     def _sweep(self) -> int:
-        return max(1, self.solver.num_vertices // self.T)  # vertices one CG kernel thread visits
+        return max(1, -(-self.solver.num_vertices // (self.blocks * self.T)))  # vertices one CG kernel thread visits
 
     def _bb_host(self) -> np.ndarray:
         """``(B, 3)`` float64 ``||f||^2`` of every system, read from the device once per solve."""
         if self._bb is None:
-            self._bb = self.w["bb"].numpy().astype(np.float64)
+            from warpshape.kernels.cg import host_block_total
+
+            self._bb = host_block_total(self.w["bb_part"].numpy()).astype(np.float64)
         return self._bb
 
+    def _rr_host(self, k: int) -> np.ndarray:
+        """``(B, 3)`` ``||r||^2`` of every system at iteration ``k`` (the next one to run), from its partial
+        sums, as the kernels of iteration ``k`` will total them."""
+        from warpshape.kernels.cg import host_block_total
+
+        return host_block_total(self.w["rr_part"].numpy()[k % 2])
+
     def cg_done(self, k: int) -> bool:
-        """Whether every system met the tolerance at iteration ``k`` (reads the history on the host)."""
-        done = bool(np.all(self.w["rr"][k].numpy() <= float(self.tol2) * self._bb_host()))
+        """Whether every system met the tolerance at iteration ``k`` (reads the residuals on the host)."""
+        done = bool(np.all(self._rr_host(k) <= float(self.tol2) * self._bb_host()))
         self._phase("cg: convergence checks (host)")
         return done
 
@@ -418,17 +442,17 @@ class ARAPWorkspace:
         from warpshape.kernels import cg as C
         from warpshape.kernels.launch import START
 
-        w, dims = self.w, (self.batch, self.T)
-        common = [w["rz"], w["rr"]]
+        w, dims = self.w, self._cg_dims
+        parts = [w["rz_part"], w["rr_part"], w["pq_part"]]
         # p = z + beta p, q = L_ff p, p . q
         self._launch(C.cg_direction_matvec, dims,
-                     [START, w["z"], self.inv_diag, *self.solver.ell, *common, w["bb"], self.tol2, k, self.T],
-                     [w["p"], w["q"], w["pq"]], self._sweep)
+                     [START, w["z"], self.inv_diag, *self.solver.ell, w["bb_part"], self.tol2, k, self.T],
+                     [w["p"], w["q"], *parts, w["rz"], w["rr"]], self._sweep)
         self._phase("cg: direction + matvec")
         # x += alpha p, r -= alpha q, z = r / deg, r . z, r . r
         self._launch(C.cg_update, dims,
-                     [START, w["p"], w["q"], self.inv_diag, *common, w["pq"], w["bb"], self.tol2, k, self.T],
-                     [self.y_w, w["r"], w["z"]], self._sweep)
+                     [START, w["p"], w["q"], self.inv_diag, w["rz"], w["rr"], w["bb_part"], self.tol2, k, self.T],
+                     [self.y_w, w["r"], w["z"], *parts], self._sweep)
         self._phase("cg: update")
 
     def cg_finish(self, k: int) -> tuple[np.ndarray, np.ndarray]:
@@ -437,7 +461,7 @@ class ARAPWorkspace:
         A system's count is the first iteration at which it met the tolerance (it took no steps after);
         a mesh whose iterate is not finite (float32 overflow, say) gets residual ``inf``, never converged.
         """
-        hist = self.w["rr"].numpy()[: k + 1]  # (k + 1, B, 3)
+        hist = np.concatenate([self.w["rr"].numpy()[:k], self._rr_host(k)[None]])  # (k + 1, B, 3)
         return _cg_report(hist, self._bb_host(), float(self.tol2), self.y)
 
     def solve(self, iterations: int = 1) -> torch.Tensor:
