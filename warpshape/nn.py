@@ -25,8 +25,9 @@ def _csr_buffer(module: nn.Module, prefix: str, shape, dtype: torch.dtype | None
     """The CSR held in ``module``'s buffers, its values in ``dtype``: a cast is made once and kept until
     the buffer changes (``load_state_dict``, ``.to``), not in every forward pass."""
     values = getattr(module, f"{prefix}_values")
-    if dtype is not None and values.dtype != dtype and values.is_inference():
-        values = values.to(dtype)  # inference tensors have no version counter to key a cache on
+    if dtype is not None and values.dtype != dtype and (torch.compiler.is_compiling() or values.is_inference()):
+        # Inference tensors have no version counter to key a cache on; a compiled graph casts in the graph.
+        values = values.to(dtype)
     elif dtype is not None and values.dtype != dtype:
         cache = module.__dict__.setdefault("_cast_values", {})
         hit = cache.get((prefix, dtype))

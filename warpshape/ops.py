@@ -1,11 +1,17 @@
 """Torch ops backed by Warp kernels: the spiral gather and batched sparse products (pooling).
 
-Each public op checks its inputs, then calls a private ``torch.autograd.Function`` that views the
-tensors as Warp arrays without copying (``wp.from_torch``), launches on the tensors' device (on the
-current torch stream on CUDA; on the CPU over ``torch.get_num_threads()`` threads, so
-``OMP_NUM_THREADS`` and ``torch.set_num_threads`` govern the Warp kernels as they govern torch's) and
-returns torch tensors. ``backend="torch"`` runs the same op with plain
-torch (``index_select`` / ``torch.sparse.mm``): the reference in tests and a switch for users.
+Each public op checks its inputs, then calls a ``torch.library`` custom op (``warpshape::spiral_gather``,
+``warpshape::sparse_matmul``) that views the tensors as Warp arrays without copying (``wp.from_torch``),
+launches on the tensors' device (on the current torch stream on CUDA; on the CPU over
+``torch.get_num_threads()`` threads, so ``OMP_NUM_THREADS`` and ``torch.set_num_threads`` govern the Warp
+kernels as they govern torch's) and returns torch tensors. ``backend="torch"`` runs the same op with
+plain torch (``index_select`` / ``torch.sparse.mm``): the reference in tests and a switch for users.
+
+The custom ops carry a fake (meta) kernel, which gives the output's shape and dtype without running
+anything, and their autograd formula (each op's backward is the other op, or itself with the transposed
+matrix, so they differentiate twice as well). ``torch.compile`` and ``torch.export`` therefore trace
+through a model built of them as through any torch op, without a graph break: the Warp launch stays one
+opaque call, and the torch work around it (Linear layers, activations, losses) can be fused.
 """
 
 from __future__ import annotations
@@ -137,17 +143,36 @@ def _spmm_warp(a: CSR, x: torch.Tensor) -> torch.Tensor:
     return out
 
 
-class _SparseMatmul(torch.autograd.Function):
-    @staticmethod
-    def forward(ctx, x, a: CSR, a_t: CSR):
-        ctx.a_t = a_t
-        ctx.a = a
-        return _spmm_warp(a, x)
+@torch.library.custom_op("warpshape::sparse_matmul", mutates_args=())
+def _sparse_matmul_op(x: torch.Tensor, indptr: torch.Tensor, indices: torch.Tensor, values: torch.Tensor,
+                      t_indptr: torch.Tensor, t_indices: torch.Tensor, t_values: torch.Tensor,
+                      num_cols: int, static: bool) -> torch.Tensor:
+    """``A @ x[b]`` by the Warp CSR kernel: ``x (B, N, C)``, ``A (R, N)`` as ``indptr (R + 1,)`` int32,
+    ``indices``/``values (nnz,)``; ``A^T (N, R)`` in ``t_*`` (its backward); ``static``: long-lived
+    matrices, whose Warp views are cached. Returns ``(B, R, C)``."""
+    return _spmm_warp(CSR(indptr, indices, values, (indptr.shape[0] - 1, num_cols), static), x)
 
-    @staticmethod
-    def backward(ctx, grad_out):
-        # d(A x)/dx applied to g is A^T g; running it through the same Function keeps double backward.
-        return _SparseMatmul.apply(grad_out, ctx.a_t, ctx.a), None, None
+
+@_sparse_matmul_op.register_fake
+def _(x, indptr, indices, values, t_indptr, t_indices, t_values, num_cols, static):
+    return x.new_empty((x.shape[0], indptr.shape[0] - 1, x.shape[2]))
+
+
+def _sparse_matmul_context(ctx, inputs, output):
+    _, indptr, indices, values, t_indptr, t_indices, t_values, num_cols, static = inputs
+    ctx.save_for_backward(indptr, indices, values, t_indptr, t_indices, t_values)
+    ctx.num_rows, ctx.static = indptr.shape[0] - 1, static
+
+
+def _sparse_matmul_backward(ctx, grad_out):
+    # d(A x)/dx applied to g is A^T g; the same op with the matrices swapped, so it differentiates again.
+    indptr, indices, values, t_indptr, t_indices, t_values = ctx.saved_tensors
+    grad_x = _sparse_matmul_op(grad_out.contiguous(), t_indptr, t_indices, t_values, indptr, indices, values,
+                               ctx.num_rows, ctx.static)
+    return grad_x, None, None, None, None, None, None, None, None
+
+
+_sparse_matmul_op.register_autograd(_sparse_matmul_backward, setup_context=_sparse_matmul_context)
 
 
 def sparse_matmul(x: torch.Tensor, a: CSR, a_t: CSR | None = None, backend: str = "warp") -> torch.Tensor:
@@ -174,7 +199,8 @@ def sparse_matmul(x: torch.Tensor, a: CSR, a_t: CSR | None = None, backend: str 
         return out.reshape(a.shape[0], b, c).permute(1, 0, 2).contiguous()
     if a_t is None:
         a_t = a.transpose()
-    return _SparseMatmul.apply(x, a, a_t)
+    return _sparse_matmul_op(x, a.indptr, a.indices, a.values, a_t.indptr, a_t.indices, a_t.values,
+                             a.shape[1], a.static and a_t.static)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -262,37 +288,55 @@ def spiral_index(spirals, dtype=torch.float32, num_vertices: int | None = None) 
     return SpiralIndex(s.to(torch.int32), inverse.to(s.device), gather.to(s.device))
 
 
-class _SpiralGather(torch.autograd.Function):
-    @staticmethod
-    def forward(ctx, x, index: SpiralIndex):
-        from .kernels import spiral as kspiral
-        from .kernels.sparse import vector_width
+@torch.library.custom_op("warpshape::spiral_gather", mutates_args=())
+def _spiral_gather_op(x: torch.Tensor, spirals: torch.Tensor, inv_indptr: torch.Tensor, inv_indices: torch.Tensor,
+                      inv_values: torch.Tensor, g_indptr: torch.Tensor, g_indices: torch.Tensor,
+                      g_values: torch.Tensor, static: bool) -> torch.Tensor:
+    """The Warp gather: ``x (B, V, C)``, ``spirals (R, L)`` int32 -> ``(B, R, L*C)``. The inverse gather
+    ``(V, R*L)`` (``inv_*``) and the gather ``(R*L, V)`` (``g_*``) as CSR are its backward and the
+    backward's backward; ``static``: long-lived tables, whose Warp views are cached."""
+    from .kernels import spiral as kspiral
+    from .kernels.sparse import vector_width
 
-        x = x.contiguous()
-        b, v, c = x.shape
-        out = torch.empty((b, index.num_rows, index.length * c), dtype=x.dtype, device=x.device)
-        width = vector_width(c)
-        kspiral.gather(
-            _feature_view(x, width),
-            (_warp.static_view if index.static else _warp.to_warp)(index.spirals),
-            _feature_view(out, width),
-            batch=b,
-            num_channels=c // width,
-            stream=_warp.stream_of(x),
-            threads=torch.get_num_threads(),
-            num_inputs=v,
-        )
-        ctx.index = index
-        ctx.channels = c
-        return out
+    x = x.contiguous()
+    b, v, c = x.shape
+    out = torch.empty((b, spirals.shape[0], spirals.shape[1] * c), dtype=x.dtype, device=x.device)
+    width = vector_width(c)
+    kspiral.gather(
+        _feature_view(x, width),
+        (_warp.static_view if static else _warp.to_warp)(spirals),
+        _feature_view(out, width),
+        batch=b,
+        num_channels=c // width,
+        stream=_warp.stream_of(x),
+        threads=torch.get_num_threads(),
+        num_inputs=v,
+    )
+    return out
 
-    @staticmethod
-    def backward(ctx, grad_out):
-        index = ctx.index
-        b, r, _ = grad_out.shape
-        rows = grad_out.contiguous().view(b, r * index.length, ctx.channels)
-        # The inverse gather is a sparse product with the transposed selection; differentiable again.
-        return sparse_matmul(rows, index.inverse, index.gather), None
+
+@_spiral_gather_op.register_fake
+def _(x, spirals, inv_indptr, inv_indices, inv_values, g_indptr, g_indices, g_values, static):
+    return x.new_empty((x.shape[0], spirals.shape[0], spirals.shape[1] * x.shape[2]))
+
+
+def _spiral_gather_context(ctx, inputs, output):
+    x, spirals, *csr, static = inputs
+    ctx.save_for_backward(*csr)
+    ctx.shape, ctx.length, ctx.static = (x.shape[0], spirals.shape[0], x.shape[2]), spirals.shape[1], static
+
+
+def _spiral_gather_backward(ctx, grad_out):
+    inv_indptr, inv_indices, inv_values, g_indptr, g_indices, g_values = ctx.saved_tensors
+    b, r, c = ctx.shape
+    rows = grad_out.contiguous().view(b, r * ctx.length, c)
+    # The inverse gather is a sparse product with the transposed selection; differentiable again.
+    grad_x = _sparse_matmul_op(rows, inv_indptr, inv_indices, inv_values, g_indptr, g_indices, g_values,
+                               r * ctx.length, ctx.static)
+    return grad_x, None, None, None, None, None, None, None, None
+
+
+_spiral_gather_op.register_autograd(_spiral_gather_backward, setup_context=_spiral_gather_context)
 
 
 def spiral_gather(x: torch.Tensor, spirals, backend: str = "warp") -> torch.Tensor:
@@ -327,4 +371,6 @@ def spiral_gather(x: torch.Tensor, spirals, backend: str = "warp") -> torch.Tens
         index = spiral_index(table, x.dtype)
     elif index.spirals.device != x.device or index.inverse.values.dtype != x.dtype:
         index = index.to(x.device, x.dtype)
-    return _SpiralGather.apply(x, index)
+    inv, gat = index.inverse, index.gather
+    return _spiral_gather_op(x, index.spirals, inv.indptr, inv.indices, inv.values, gat.indptr, gat.indices,
+                             gat.values, index.static and inv.static and gat.static)
