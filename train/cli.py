@@ -62,6 +62,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="shape code size (default 16; 4 for data with expression classes, e.g. faces)")
     t.add_argument("--pose-dim", type=int_at_least(1), default=None,
                    help="pose code size (default 112; 4 for data with expression classes, e.g. faces)")
+    t.add_argument("--compile", action="store_true",
+                   help="run the step's network work (forward and backward of the losses) through torch.compile "
+                        "(inductor; on the CPU it needs a C++ compiler); a compile of its own at the first step; "
+                        "off by default (benchmarks/RESULTS.md has what it measured)")
     t.add_argument("--val-pairs", type=int_at_least(0), default=64, help="held-out pose-transfer pairs per epoch")
     t.add_argument("--quiet", action="store_true", help="no progress bar")
     return p
@@ -101,6 +105,14 @@ def _refusal(out: Path, args) -> str | None:
     return None
 
 
+def _cpp_compiler() -> str | None:
+    """The C++ compiler inductor would use on the CPU ($CXX, else g++, c++ or clang++ on PATH), or None."""
+    import shutil
+
+    names = [os.environ["CXX"]] if os.environ.get("CXX") else ["g++", "c++", "clang++"]
+    return next((shutil.which(n) for n in names if shutil.which(n)), None)
+
+
 def _agree(ok: bool) -> bool:
     """Whether every process is ``ok`` (so that one refusing does not leave the others waiting)."""
     import torch
@@ -122,6 +134,9 @@ def _run(args, parser) -> int:
         device = parse_device(args.device) if args.device else None
     except ValueError as exc:
         parser.error(str(exc))
+    if args.compile and (device or default_device()).type == "cpu" and not _cpp_compiler():
+        parser.error("--compile: torch.compile's CPU code needs a C++ compiler (g++, clang++ or $CXX), and none "
+                     "is on PATH; install one or leave out --compile")
     out = _out_dir(args, parser)
     world = int(os.environ.get("WORLD_SIZE", "1"))
     if world > 1 and not dist.is_initialized():
@@ -156,7 +171,7 @@ def _run(args, parser) -> int:
             info = {"name": str(args.dataset), "options": kept}
             try:
                 trainer = Trainer(model, train_set, val_set, config, out, device=device, dataset_info=info,
-                                  quiet=args.quiet)
+                                  quiet=args.quiet, compile=args.compile)
                 if args.resume:
                     # Without --epochs a run ends as it was started: a preset that trains longer now
                     # would extend it with a restarted cosine, which no fresh run of the preset has.

@@ -139,10 +139,13 @@ class Trainer:
         device: torch device (default: CUDA if torch sees one, else CPU; per rank under torchrun).
         dataset_info: ``{"name": ..., "options": ...}`` saved with checkpoints, checked on resume.
         quiet: no progress bar.
+        compile: run the step's network work (the proxy's decoding, the losses' forward and backward)
+            through ``torch.compile(fullgraph=True)``: the same values to float rounding, after a compile
+            of its own at the first step (and at a batch of a new size); not saved with the run.
     """
 
     def __init__(self, model, train_set, val_set, config: TrainConfig, out_dir, device=None,
-                 dataset_info: dict | None = None, quiet: bool = False):
+                 dataset_info: dict | None = None, quiet: bool = False, compile: bool = False):
         self.config = config
         self.out_dir = Path(out_dir)
         self.quiet = quiet
@@ -170,6 +173,11 @@ class Trainer:
         self._sizes = (torch.cat([mesh_size(x) for x in self.data.split(1024)])
                        if config.scale_augmentation == "size" else None)
         self.loss_module = ConsistencyLoss(self.model)
+        self._transfer = self.model.transfer  # the proxy's decoding, without gradient
+        if compile:
+            # The Warp ops are torch.library custom ops (warpshape/ops.py): one graph each, no break.
+            self.loss_module = torch.compile(self.loss_module, fullgraph=True)
+            self._transfer = torch.compile(self.model.transfer, fullgraph=True)
         if self.world > 1:
             ids = [self.device.index] if self.device.type == "cuda" else None
             self.loss_module = torch.nn.parallel.DistributedDataParallel(self.loss_module, device_ids=ids)
@@ -225,9 +233,8 @@ class Trainer:
             ds = self.train_set
             mesh = ds.generate(ds.shape_params[idx[:, 2]], ds.pose_params[idx[:, 1]])
             return torch.as_tensor(mesh, device=self.device)
-        m = self.model
         with torch.no_grad():
-            proxy = m.decode(m.encode_shape(x3), m.encode_pose(self._augment(x2, generator)))
+            proxy = self._transfer(x3, self._augment(x2, generator))
             if not bool(torch.isfinite(proxy).all()):
                 # Parameters are the same on every rank, so every rank stops here together.
                 raise TrainingDiverged(f"the decoded proxy is not finite at epoch {self.epoch + 1}; stopping, "
