@@ -20,13 +20,18 @@ they change every batch). Every peer solves the same problem from the same input
   time is SuperLU's, not CHOLMOD's.
 * ``libigl``: ``igl.arap_precomputation`` + ``igl.arap_solve`` with ``max_iter = 1``, precomputed per
   sample (the anchors change per sample), and the variant that reuses one precomputation (fixed
-  anchors, not what training needs). libigl uses cotangent weights, so its result differs from the
-  uniform-weight ARAP of the paper; only its time is compared.
+  anchors, not what training needs), timed two ways: with its one precomputation inside the timing
+  (spread over the batch, an eighth of one per mesh at B = 8) and with it outside, as a user with fixed
+  anchors pays it once ("precomputation not timed"). libigl uses cotangent weights, so its result
+  differs from the uniform-weight ARAP of the paper; only its time is compared.
 
 Prints milliseconds per mesh, ratios, the per-kernel split of the Warp step and the CG iterations.
 warpshape's float32 rows run at 1 thread and at torch's default thread count (``--threads`` to
 choose), so the line ``threads 1 -> N`` is the CPU scaling of the solver; NumPy/SciPy/libigl do not
-thread these operations. ``--device cuda`` runs the warpshape rows on a GPU (the peers stay on the CPU).
+thread these operations. On the CPU each of those rows runs twice: with the CG's row blocks (the
+default: a launch splits over (row block, mesh) cells, ``kernels/cg.py``) and with one block a mesh
+("split over meshes", the layout before the row blocks), in turn, call by call, so that both meet the
+same load. ``--device cuda`` runs the warpshape rows on a GPU (the peers stay on the CPU).
 """
 
 from __future__ import annotations
@@ -116,6 +121,29 @@ def libigl_reuse(rest, guess, faces, anchors):
     return out
 
 
+def libigl_prepared(rest, faces, anchors):
+    """libigl's precomputation for the first sample's anchors, made once (outside any timing)."""
+    import igl
+
+    data = igl.ARAPData()
+    data.max_iter = 1
+    a = np.ascontiguousarray(anchors[0], dtype=np.int32)
+    igl.arap_precomputation(rest[0], faces, 3, a, data)
+    return data, a
+
+
+def libigl_solves(guess, prepared):
+    """One ``igl.arap_solve`` per mesh on a precomputation made beforehand: what a user with fixed
+    anchors pays per batch once the precomputation is paid."""
+    import igl
+
+    data, a = prepared
+    out = np.empty_like(guess)
+    for b in range(guess.shape[0]):
+        out[b] = igl.arap_solve(np.ascontiguousarray(guess[b, a]), data, guess[b])
+    return out
+
+
 def warp_optim_cg(rest, guess, faces, anchors, meshes: int = 2):
     """``warp.optim.linear.cg`` (Jacobi) on the same global-step systems, per mesh and coordinate.
 
@@ -197,31 +225,44 @@ def main(argv=None):
     warp_runs = {}
     dev = torch.device(args.device)
     sync = torch.cuda.synchronize if dev.type == "cuda" else (lambda: None)
-    configs = [(torch.float32, 1e-6, n) for n in thread_counts]
-    configs += [(torch.float64, 1e-6, default_threads), (torch.float32, 1e-4, default_threads)]
-    for dtype, tol, threads in configs:
+    # (dtype, tol, threads, rows per CG block): the default row blocks, and on the CPU one block a mesh
+    # (the launches split over meshes only, as before the row blocks) beside it.
+    layouts = [None, 10**9] if dev.type == "cpu" else [None]
+    configs = [(torch.float32, 1e-6, n, rows) for n in thread_counts for rows in layouts]
+    configs += [(torch.float64, 1e-6, default_threads, None), (torch.float32, 1e-4, default_threads, None)]
+    solvers = []
+    for dtype, tol, threads, rows in configs:
         torch.set_num_threads(threads)
-        solver = ARAPSolver(f, V, dev)
+        solver = ARAPSolver(f, V, dev, rows_per_block=rows)
         x, y, a = rest.to(dev, dtype), guess.to(dev, dtype), anchors.to(dev)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # the warm-up is a 2-mesh batch (compiles the kernels)
             solver(x[:2], y[:2], a[:2], tol=tol)
-
-        def run():
+        name = f"warpshape warp {str(dtype).split('.')[-1]} tol={tol:g} threads={threads}"
+        solvers.append((name + (", split over meshes" if rows else ""), threads, solver, (x, y, a, tol)))
+    # In turn, round by round: every configuration meets the machine's load alike; the best of each counts.
+    best: dict = {}
+    for _ in range(args.repeats):
+        for name, threads, solver, (x, y, a, tol) in solvers:
+            torch.set_num_threads(threads)
+            t = time.perf_counter()
             out = solver(x, y, a, tol=tol)
             sync()
-            return out
-
-        sec, out = timed(run, args.repeats)
-        name = f"warpshape warp {str(dtype).split('.')[-1]} tol={tol:g} threads={threads}"
+            sec = time.perf_counter() - t
+            if sec < best.get(name, (math.inf,))[0]:
+                best[name] = (sec, out.cpu(), solver.last_stats)
+    for name, (sec, out, stats) in best.items():
         rows.append((name, sec))
-        warp_runs[name] = (out.cpu(), solver.last_stats)
+        warp_runs[name] = (out, stats)
     torch.set_num_threads(default_threads)
     if len(thread_counts) > 1 and dev.type == "cpu":
         one = dict(rows)[f"warpshape warp float32 tol=1e-06 threads={thread_counts[0]}"]
+        by_mesh = dict(rows)[f"warpshape warp float32 tol=1e-06 threads={thread_counts[0]}, split over meshes"]
         for n in thread_counts[1:]:
             print(f"threads {thread_counts[0]} -> {n}: "
-                  f"{one / dict(rows)[f'warpshape warp float32 tol=1e-06 threads={n}']:.2f}x (float32, tol 1e-6)")
+                  f"{one / dict(rows)[f'warpshape warp float32 tol=1e-06 threads={n}']:.2f}x (float32, tol 1e-6); "
+                  f"split over meshes only: "
+                  f"{by_mesh / dict(rows)[f'warpshape warp float32 tol=1e-06 threads={n}, split over meshes']:.2f}x")
 
     # Per-kernel split of the default configuration (float32, tol 1e-6), unfused local step.
     solver = ARAPSolver(f, V, dev, fused_local_step=False)
@@ -250,26 +291,29 @@ def main(argv=None):
             rows.append(("libigl, precomputation per sample", sec))
             sec, _ = timed(lambda: libigl_reuse(r_np, g_np, f, a_np), args.repeats)
             rows.append(("libigl, one precomputation reused", sec))
+            prepared = libigl_prepared(r_np, f, a_np)
+            sec, _ = timed(lambda: libigl_solves(g_np, prepared), args.repeats)
+            rows.append(("libigl, reused, precomputation not timed", sec))
         except ImportError:
             print("libigl not installed (pip install libigl): skipped")
         optim_sec, optim_its = warp_optim_cg(r_np, g_np, f, a_np)
 
     per_mesh = {name: 1e3 * sec / B for name, sec in rows}
-    print(f"\n{'peer':48s} {'ms/mesh':>9s}")
+    print(f"\n{'peer':68s} {'ms/mesh':>9s}")
     for name, ms in per_mesh.items():
-        print(f"{name:48s} {ms:9.2f}")
+        print(f"{name:68s} {ms:9.2f}")
     print("\nratios (peer time / warpshape time, per mesh):")
     peers = [n for n in per_mesh if not n.startswith("warpshape")]
     ours = [n for n in per_mesh if n.startswith("warpshape")]
-    print(f"{'':48s} " + " ".join(f"{n.split('warp ')[1]:>30s}" for n in ours))
-    for p in peers:
-        print(f"{p:48s} " + " ".join(f"{per_mesh[p] / per_mesh[o]:29.1f}x" for o in ours))
+    # One line per warpshape row: a table of several such columns would not fit a terminal.
+    for o in ours:
+        print(f"  against {o.split('warp ')[1]}: " + ", ".join(f"{p} {per_mesh[p] / per_mesh[o]:.2f}x" for p in peers))
 
     print("\nwarpshape accuracy against the reference (max vertex distance / bbox diagonal) and CG iterations:")
     for name, (out, st) in warp_runs.items():
         err = float((out.double() - ref).norm(dim=-1).max()) / diag
         it = st.cg_iterations
-        print(f"  {name:48s} err {err:.2e}   CG iterations min/mean/max {it.min()}/{it.mean():.1f}/{it.max()}"
+        print(f"  {name:66s} err {err:.2e}   CG iterations min/mean/max {it.min()}/{it.mean():.1f}/{it.max()}"
               f"   worst residual {st.residuals.max():.2e}")
 
     if not args.skip_slow:
