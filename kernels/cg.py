@@ -67,13 +67,15 @@ ROWS_PER_BLOCK = 256
 MAX_ROW_BLOCKS = 32
 
 
-def row_blocks(num_vertices: int, threads_per_mesh: int) -> int:
-    """Row blocks per mesh of the CG launches: ``ceil(V / ROWS_PER_BLOCK)`` up to ``MAX_ROW_BLOCKS`` where
-    one kernel thread sweeps a block (``threads_per_mesh == 1``, the CPU), else 1 (the ``T`` threads of a
-    mesh spread its rows already, and each would sum every block's partials)."""
+def row_blocks(num_vertices: int, threads_per_mesh: int, rows_per_block: int | None = None) -> int:
+    """Row blocks per mesh of the CG launches: ``ceil(V / rows_per_block)`` (default
+    :data:`ROWS_PER_BLOCK`) up to :data:`MAX_ROW_BLOCKS` where one kernel thread sweeps a block
+    (``threads_per_mesh == 1``, the CPU), else 1 (the ``T`` threads of a mesh spread its rows already, and
+    each would sum every block's partials)."""
     if threads_per_mesh > 1:
         return 1
-    return max(1, min(MAX_ROW_BLOCKS, -(-int(num_vertices) // ROWS_PER_BLOCK)))
+    rows = ROWS_PER_BLOCK if rows_per_block is None else max(1, int(rows_per_block))
+    return max(1, min(MAX_ROW_BLOCKS, -(-int(num_vertices) // rows)))
 
 
 def ell_adjacency(indptr: np.ndarray, indices: np.ndarray, width: int = int(ELL_WIDTH)):

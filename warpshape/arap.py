@@ -149,6 +149,9 @@ class ARAPSolver:
         check_every: the host looks at the residual history every this many CG iterations to stop
             early; converged systems take zero steps in between, so this only costs idle launches.
         fused_local_step: compute ``S_i`` and ``R_i`` in one kernel without storing ``S`` (faster).
+        rows_per_block: rows of a CG row block on the CPU (default ``kernels.cg.ROWS_PER_BLOCK``; at
+            least ``V`` gives one block a mesh, the launches then split over meshes only); a launch width,
+            the result does not depend on it beyond rounding.
 
     Call it with ``rest``, ``guess`` ``(B, V, 3)`` (or ``(V, 3)``) and ``anchors`` ``(K,)`` or ``(B, K)``;
     see :func:`arap`. ``last_stats`` holds the :class:`ARAPStats` of the latest call; with
@@ -158,7 +161,7 @@ class ARAPSolver:
     """
 
     def __init__(self, faces, num_vertices: int, device="cpu", threads_per_mesh: int | None = None,
-                 check_every: int = 4, fused_local_step: bool = True):
+                 check_every: int = 4, fused_local_step: bool = True, rows_per_block: int | None = None):
         _warp.init()  # before the kernel modules are imported, so Warp starts quietly
         import warpshape.kernels.arap  # noqa: F401
         import warpshape.kernels.cg  # noqa: F401
@@ -169,6 +172,7 @@ class ARAPSolver:
         self.threads_per_mesh = threads_per_mesh
         self.check_every = max(1, int(check_every))
         self.fused_local_step = bool(fused_local_step)
+        self.rows_per_block = rows_per_block
         self.profile = False
         self.last_stats: ARAPStats | None = None
         t = self.template
@@ -204,7 +208,7 @@ class ARAPSolver:
         """Row blocks per mesh of the CG launches for a batch of ``batch`` meshes (``kernels/cg.py``)."""
         from warpshape.kernels.cg import row_blocks
 
-        return row_blocks(self.num_vertices, self.threads(batch))
+        return row_blocks(self.num_vertices, self.threads(batch), self.rows_per_block)
 
     def buffers(self, batch: int, dtype: torch.dtype, max_iter: int) -> dict:
         """Work arrays for ``batch`` meshes of ``dtype`` and ``max_iter`` CG iterations, kept between calls."""
