@@ -1,4 +1,4 @@
-"""The Warp ops as torch.library custom ops: torch's own checks, and torch.compile through a whole model.
+"""The Warp ops as torch.library custom ops: torch's own checks, torch.compile and torch.export of a whole model.
 
 ``torch.compile(..., fullgraph=True)`` raises at the first graph break, so a compiled forward and
 backward that runs at all ran as one graph; the values are compared with eager execution. The model-wide
@@ -81,6 +81,20 @@ def test_a_compiled_model_runs_as_one_graph_with_eager_values(mesh):
     torch.testing.assert_close(y1, y0, rtol=1e-5, atol=1e-6)
     for a, b in zip(g1, g0):
         torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-6)
+
+
+def test_a_model_exports_with_the_warp_ops_in_its_graph(mesh):
+    """``torch.export`` captures the autoencoder with the Warp ops as nodes of its graph (custom ops, not
+    a Python fallback), and the exported program computes what the model does."""
+    v, f = mesh
+    torch.manual_seed(0)
+    model = ShapePoseAutoencoder(v, f, TINY)
+    x = _batch(v)
+    program = torch.export.export(model, (x,))
+    ops = {str(n.target) for n in program.graph.nodes if n.op == "call_function"}
+    assert {"warpshape.spiral_gather.default", "warpshape.sparse_matmul.default"} <= ops
+    with torch.no_grad():
+        torch.testing.assert_close(program.module()(x), model(x), rtol=1e-6, atol=1e-7)
 
 
 def test_the_trainer_compiles_its_losses(tmp_path, monkeypatch):
