@@ -228,18 +228,18 @@ def main(argv=None):
     # (dtype, tol, threads, rows per CG block): the default row blocks, and on the CPU one block a mesh
     # (the launches split over meshes only, as before the row blocks) beside it.
     layouts = [None, 10**9] if dev.type == "cpu" else [None]
-    configs = [(torch.float32, 1e-6, n, rows) for n in thread_counts for rows in layouts]
+    configs = [(torch.float32, 1e-6, n, block) for n in thread_counts for block in layouts]
     configs += [(torch.float64, 1e-6, default_threads, None), (torch.float32, 1e-4, default_threads, None)]
     solvers = []
-    for dtype, tol, threads, rows in configs:
+    for dtype, tol, threads, block in configs:
         torch.set_num_threads(threads)
-        solver = ARAPSolver(f, V, dev, rows_per_block=rows)
+        solver = ARAPSolver(f, V, dev, rows_per_block=block)
         x, y, a = rest.to(dev, dtype), guess.to(dev, dtype), anchors.to(dev)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # the warm-up is a 2-mesh batch (compiles the kernels)
             solver(x[:2], y[:2], a[:2], tol=tol)
         name = f"warpshape warp {str(dtype).split('.')[-1]} tol={tol:g} threads={threads}"
-        solvers.append((name + (", split over meshes" if rows else ""), threads, solver, (x, y, a, tol)))
+        solvers.append((name + (", split over meshes" if block else ""), threads, solver, (x, y, a, tol)))
     # In turn, round by round: every configuration meets the machine's load alike; the best of each counts.
     best: dict = {}
     for _ in range(args.repeats):
