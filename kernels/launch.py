@@ -213,9 +213,9 @@ def quiet_openmp(threads: int) -> None:
         missing = _available_cpus() - threads + 1 - _openmp_extra
         if gnu and missing > 0:
             # Every libgomp loaded counts its own threads; torch's is the one whose workers spin here.
-            for runtime in gnu:
-                _start_idle_team(runtime, missing + 1)
-            _openmp_extra += missing
+            started = [_start_idle_team(runtime, missing + 1) for runtime in gnu]
+            if any(started):  # a libgomp without GOMP_PARALLEL (older than GCC 4.9) is not tried again
+                _openmp_extra += missing
         _openmp_ok_from = threads
 
 
