@@ -214,7 +214,7 @@ def quiet_openmp(threads: int) -> None:
         if gnu and missing > 0:
             # Every libgomp loaded counts its own threads; torch's is the one whose workers spin here.
             started = [_start_idle_team(runtime, missing + 1) for runtime in gnu]
-            if any(started):  # a libgomp without GOMP_PARALLEL (older than GCC 4.9) is not tried again
+            if any(started):  # a libgomp without GOMP_parallel (before GCC 4.9) is not tried again
                 _openmp_extra += missing
         _openmp_ok_from = threads
 
