@@ -17,7 +17,9 @@ Three configurations (``--kernels``), each in a fresh subprocess:
         --interleave --profile 10
 
 ``--interleave`` runs the configurations in one process, one step of each in turn, so that a machine
-shared with other jobs slows them alike; ``--profile N`` then profiles N more steps of each
+shared with other jobs slows them alike (the column ``CPU ms``, the process's CPU time per step, all its
+threads together, is the work a step does: at ``--threads 1`` on a loaded machine it is the figure
+closest to an idle machine's wall time); ``--profile N`` then profiles N more steps of each
 (``torch.profiler``) and prints the self CPU time per step of the Warp ops, the dense products, the
 optimiser, the compiled code and the rest of torch's ops: where the step's time goes, and so what
 compiling can reach.
@@ -157,7 +159,7 @@ def child(args) -> None:
                 for idx in batches[1:warm]:
                     trainer.step(idx, gen, dict.fromkeys(KEYS, 0.0))
             runs[name] = {"trainer": trainer, "batches": batches[warm:], "gen": gen, "first": first,
-                          "vertices": vertices, "timings": [], "rss_setup": _rss_mib()}
+                          "vertices": vertices, "timings": [], "cpu": [], "rss_setup": _rss_mib()}
         if device.type == "cuda":
             torch.cuda.reset_peak_memory_stats(device)
         with warnings.catch_warnings():
@@ -165,7 +167,9 @@ def child(args) -> None:
             for k in range(args.steps):  # round-robin: the machine's load falls on every configuration alike
                 for run in runs.values():
                     timings = dict.fromkeys(KEYS, 0.0)
+                    cpu = time.process_time()
                     run["trainer"].step(run["batches"][k], run["gen"], timings)
+                    run["cpu"].append(time.process_time() - cpu)
                     run["timings"].append(timings)
             for run in runs.values():
                 if args.profile:
@@ -178,6 +182,7 @@ def child(args) -> None:
             "kernels": name, "model": args.model, "batch": args.batch, "vertices": run["vertices"],
             "device": str(device), "interleaved": len(runs) > 1,
             "first_step_s": run["first"], "median_s": med, "total_s": total,
+            "cpu_s": float(np.median(run["cpu"])),
             "min_total_s": float(min(sum(r.values()) for r in steps)),
             "max_total_s": float(max(sum(r.values()) for r in steps)),
             "meshes_per_s": args.batch / total, "arap_share": med["arap"] / total,
@@ -231,12 +236,12 @@ def main() -> None:
         results += [json.loads(x[len("RESULT "):]) for x in lines]
     base = results[0]
     print(f"\n{'kernels':20s} " + " ".join(f"{k + ' ms':>12s}" for k in KEYS)
-          + f" {'total ms':>10s} {'spread ms':>15s} {'meshes/s':>9s} {'ARAP %':>7s} {'first step s':>13s}")
+          + f" {'total ms':>10s} {'spread ms':>15s} {'CPU ms':>7s} {'meshes/s':>9s} {'ARAP %':>7s} {'first step s':>13s}")
     for r in results:
         med = r["median_s"]
         spread = f"{1e3 * r['min_total_s']:.0f}-{1e3 * r['max_total_s']:.0f}"
         print(f"{r['kernels']:20s} " + " ".join(f"{1e3 * med[k]:12.0f}" for k in KEYS)
-              + f" {1e3 * r['total_s']:10.0f} {spread:>15s}"
+              + f" {1e3 * r['total_s']:10.0f} {spread:>15s} {1e3 * r['cpu_s']:7.0f}"
               f" {r['meshes_per_s']:9.2f} {100 * r['arap_share']:7.1f} {r['first_step_s']:13.1f}")
     for r in results[1:]:
         print(f"\n{base['kernels']} vs {r['kernels']}: {r['total_s'] / base['total_s']:.2f}x the throughput "

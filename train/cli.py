@@ -63,9 +63,10 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--pose-dim", type=int_at_least(1), default=None,
                    help="pose code size (default 112; 4 for data with expression classes, e.g. faces)")
     t.add_argument("--compile", action="store_true",
-                   help="run the step's network work (forward and backward of the losses) through torch.compile "
-                        "(inductor; on the CPU it needs a C++ compiler); a compile of its own at the first step; "
-                        "off by default (benchmarks/RESULTS.md has what it measured)")
+                   help="run the step's network work (the proxy's decoding, forward and backward of the losses) "
+                        "through torch.compile (inductor; on the CPU it needs a C++ compiler) and AdamW's fused "
+                        "kernel; a compile of its own at the first step; off by default (benchmarks/RESULTS.md "
+                        "has what it measured)")
     t.add_argument("--val-pairs", type=int_at_least(0), default=64, help="held-out pose-transfer pairs per epoch")
     t.add_argument("--quiet", action="store_true", help="no progress bar")
     return p

@@ -140,8 +140,9 @@ class Trainer:
         dataset_info: ``{"name": ..., "options": ...}`` saved with checkpoints, checked on resume.
         quiet: no progress bar.
         compile: run the step's network work (the proxy's decoding, the losses' forward and backward)
-            through ``torch.compile(fullgraph=True)``: the same values to float rounding, after a compile
-            of its own at the first step (and at a batch of a new size); not saved with the run.
+            through ``torch.compile(fullgraph=True)``, and AdamW's fused kernel: the same values to float
+            rounding, after a compile of its own at the first step (and at a batch of a new size); not
+            saved with the run.
     """
 
     def __init__(self, model, train_set, val_set, config: TrainConfig, out_dir, device=None,
@@ -181,7 +182,10 @@ class Trainer:
         if self.world > 1:
             ids = [self.device.index] if self.device.type == "cuda" else None
             self.loss_module = torch.nn.parallel.DistributedDataParallel(self.loss_module, device_ids=ids)
-        self.optimizer = torch.optim.AdamW(self.model.parameters(), lr=config.lr, weight_decay=0.0)
+        # Compiled, the step also takes AdamW's fused kernel (one pass over all parameters, not a few ops
+        # per tensor); a resumed run keeps the optimiser its checkpoint holds.
+        self.optimizer = torch.optim.AdamW(self.model.parameters(), lr=config.lr, weight_decay=0.0,
+                                           **({"fused": True} if compile else {}))
         steps = self.steps_per_epoch
         period = (config.restart_epochs or config.epochs) * steps
         self.scheduler = torch.optim.lr_scheduler.CosineAnnealingWarmRestarts(
