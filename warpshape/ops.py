@@ -11,7 +11,11 @@ The custom ops carry a fake (meta) kernel, which gives the output's shape and dt
 anything, and their autograd formula (each op's backward is the other op, or itself with the transposed
 matrix, so they differentiate twice as well). ``torch.compile`` and ``torch.export`` therefore trace
 through a model built of them as through any torch op, without a graph break: the Warp launch stays one
-opaque call, and the torch work around it (Linear layers, activations, losses) can be fused.
+opaque call, and the torch work around it (Linear layers, activations, losses) can be fused. Run eagerly
+(not traced: ``torch.compiler.is_compiling()`` is false), the same kernels are called through a plain
+``torch.autograd.Function`` with the same formulas instead: a custom op's dispatch (its Python autograd
+layer and the dispatcher's round trips) cost tens of microseconds a call more, and a training step makes
+dozens of these calls.
 """
 
 from __future__ import annotations
@@ -175,6 +179,20 @@ def _sparse_matmul_backward(ctx, grad_out):
 _sparse_matmul_op.register_autograd(_sparse_matmul_backward, setup_context=_sparse_matmul_context)
 
 
+class _SparseMatmul(torch.autograd.Function):
+    """``_sparse_matmul_op``'s eager twin (module docstring): the same kernel and backward."""
+
+    @staticmethod
+    def forward(ctx, x, a: CSR, a_t: CSR):
+        ctx.a, ctx.a_t = a, a_t
+        return _spmm_warp(a, x)
+
+    @staticmethod
+    def backward(ctx, grad_out):
+        # d(A x)/dx applied to g is A^T g; running it through the same Function keeps double backward.
+        return _SparseMatmul.apply(grad_out, ctx.a_t, ctx.a), None, None
+
+
 def sparse_matmul(x: torch.Tensor, a: CSR, a_t: CSR | None = None, backend: str = "warp") -> torch.Tensor:
     """Batched sparse product ``A @ x[b]``, differentiable in ``x``.
 
@@ -199,6 +217,8 @@ def sparse_matmul(x: torch.Tensor, a: CSR, a_t: CSR | None = None, backend: str 
         return out.reshape(a.shape[0], b, c).permute(1, 0, 2).contiguous()
     if a_t is None:
         a_t = a.transpose()
+    if not torch.compiler.is_compiling():
+        return _SparseMatmul.apply(x, a, a_t)
     return _sparse_matmul_op(x, a.indptr, a.indices, a.values, a_t.indptr, a_t.indices, a_t.values,
                              a.shape[1], a.static and a_t.static)
 
@@ -295,6 +315,10 @@ def _spiral_gather_op(x: torch.Tensor, spirals: torch.Tensor, inv_indptr: torch.
     """The Warp gather: ``x (B, V, C)``, ``spirals (R, L)`` int32 -> ``(B, R, L*C)``. The inverse gather
     ``(V, R*L)`` (``inv_*``) and the gather ``(R*L, V)`` (``g_*``) as CSR are its backward and the
     backward's backward; ``static``: long-lived tables, whose Warp views are cached."""
+    return _gather_warp(x, spirals, static)
+
+
+def _gather_warp(x: torch.Tensor, spirals: torch.Tensor, static: bool) -> torch.Tensor:
     from .kernels import spiral as kspiral
     from .kernels.sparse import vector_width
 
@@ -339,6 +363,23 @@ def _spiral_gather_backward(ctx, grad_out):
 _spiral_gather_op.register_autograd(_spiral_gather_backward, setup_context=_spiral_gather_context)
 
 
+class _SpiralGather(torch.autograd.Function):
+    """``_spiral_gather_op``'s eager twin (module docstring): the same kernel and backward."""
+
+    @staticmethod
+    def forward(ctx, x, index: SpiralIndex):
+        ctx.index, ctx.channels = index, x.shape[2]
+        return _gather_warp(x, index.spirals, index.static)
+
+    @staticmethod
+    def backward(ctx, grad_out):
+        index = ctx.index
+        b, r, _ = grad_out.shape
+        rows = grad_out.contiguous().view(b, r * index.length, ctx.channels)
+        # The inverse gather is a sparse product with the transposed selection; differentiable again.
+        return sparse_matmul(rows, index.inverse, index.gather), None
+
+
 def spiral_gather(x: torch.Tensor, spirals, backend: str = "warp") -> torch.Tensor:
     """Gather features along spirals: ``out[b, v, l*C + c] = x[b, spirals[v, l], c]``.
 
@@ -371,6 +412,8 @@ def spiral_gather(x: torch.Tensor, spirals, backend: str = "warp") -> torch.Tens
         index = spiral_index(table, x.dtype)
     elif index.spirals.device != x.device or index.inverse.values.dtype != x.dtype:
         index = index.to(x.device, x.dtype)
+    if not torch.compiler.is_compiling():
+        return _SpiralGather.apply(x, index)
     inv, gat = index.inverse, index.gather
     return _spiral_gather_op(x, index.spirals, inv.indptr, inv.indices, inv.values, gat.indptr, gat.indices,
                              gat.values, index.static and inv.static and gat.static)
