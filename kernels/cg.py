@@ -17,22 +17,24 @@ One CG iteration is two launches over the whole batch, with no host round trip:
 * :func:`cg_update` takes the step ``alpha = (r . z) / (p . q)``, updates ``x``, ``r``, ``z`` and
   accumulates ``r . z`` and ``r . r`` for the next iteration.
 
-**Layout.** A launch is ``(blocks * B, T)``: each mesh's vertices are cut into ``blocks`` contiguous row
-blocks (a number that depends on ``V`` only, see :func:`row_blocks`), and the cells are numbered block
-first, ``c = block * B + b``, so a contiguous range of cells, which is what a CPU thread gets
-(``kernels/launch.py``), holds the same rows of every mesh. Meshes stop at different iterations (each
-has its own anchors), and a converged mesh's cells return at once: split this way every thread keeps
-its share of every mesh still iterating, where a split over meshes left one core idle while the other
-finished its slowest mesh (most felt at the training's small batches). Within a cell, ``T`` threads
-visit its rows ``lo + t, lo + t + T, ...`` (consecutive threads, consecutive vertices: coalesced on
-CUDA). ``T`` and ``blocks`` are launch widths, not semantic choices: on the CPU ``T = 1`` and one kernel
-thread sweeps a block in memory order; on CUDA ``blocks = 1`` and ``T`` fills the device (thousands of
-threads per mesh).
+**Layout.** A launch is ``(B * blocks, T)``: each mesh's vertices are cut into ``blocks`` contiguous row
+blocks (a number that depends on ``V`` only, see :func:`row_blocks`), cell ``c = b * blocks + block``, so
+a contiguous range of cells, which is what a CPU thread gets (``kernels/launch.py``), is a run of whole
+meshes and at most two partial ones, in memory order. A split over meshes alone left threads idle where
+the batch is smaller than the thread count, or not a multiple of it (a single mesh ran on one core);
+split over cells, every thread gets an equal share down to ``B = 1``. (Block first, ``c = block * B +
+b``, would also give every thread its share of each mesh still iterating, but the meshes of a batch
+converge within a few iterations of each other, and the jumps between meshes cost more than that
+gained: ``benchmarks/RESULTS.md``.) Within a cell, ``T`` threads visit its rows ``lo + t, lo + t + T,
+...`` (consecutive threads, consecutive vertices: coalesced on CUDA). ``T`` and ``blocks`` are launch
+widths, not semantic choices: on the CPU ``T = 1`` and one kernel thread sweeps a block in memory order;
+on CUDA ``blocks = 1`` and ``T`` fills the device (thousands of threads per mesh).
 
 **Reductions.** Every cell adds its partial sums of ``r . z``, ``r . r``, ``p . q`` (and ``||f||^2``) by
 ``atomic_add`` into its own slot of a ``(2, B, blocks)`` array, and the launch that needs a mesh's total
 sums its ``blocks`` slots in block order (:func:`block_total`); the host sums them the same way, so it
-sees the same bits. A mesh's totals of each iteration are kept in history arrays ``(max_iter + 1, B)``
+sees the same bits (``||f||^2``, which does not change during a solve, is totalled once, in the first
+iteration). A mesh's totals of each iteration are kept in history arrays ``(max_iter + 1, B)``
 (written, by the mesh's first cell, in :func:`cg_direction_matvec`), for the host's reports and for
 ``beta``. The partial arrays alternate between two slots, iteration ``k`` in slot ``k % 2``; each launch
 clears the slot that the next one fills (no launch clears a slot that another cell of the same launch
@@ -60,11 +62,11 @@ import warp as wp
 ELL_WIDTH = wp.constant(8)
 
 
-# Rows of a CPU row block: small enough that a batch of 8 cuts into many cells per thread (balance),
-# large enough that summing a mesh's block totals stays a small share of a cell's work. At most
-# MAX_ROW_BLOCKS blocks a mesh, for the same reason.
+# Rows of a CPU row block: small enough that a chunk boundary inside a mesh leaves the threads' shares
+# within a block of each other, large enough that summing a mesh's block totals stays a small share of a
+# cell's work. At most MAX_ROW_BLOCKS blocks a mesh, for the same reason.
 ROWS_PER_BLOCK = 256
-MAX_ROW_BLOCKS = 32
+MAX_ROW_BLOCKS = 16
 
 
 def row_blocks(num_vertices: int, threads_per_mesh: int, rows_per_block: int | None = None) -> int:
@@ -153,10 +155,10 @@ def block_total_2d(part: wp.array2d(dtype=Any), b: int):
 
 
 @wp.func
-def block_cell(c: int, batch: int, blocks: int, num_vertices: int):
-    """``(b, block, lo, hi)`` of cell ``c = block * B + b``: rows ``lo .. hi - 1`` of mesh ``b``."""
-    blk = c / batch
-    b = c - blk * batch
+def block_cell(c: int, blocks: int, num_vertices: int):
+    """``(b, block, lo, hi)`` of cell ``c = b * blocks + block``: rows ``lo .. hi - 1`` of mesh ``b``."""
+    b = c / blocks
+    blk = c - b * blocks
     return b, blk, (blk * num_vertices) / blocks, ((blk + 1) * num_vertices) / blocks
 
 
@@ -183,7 +185,7 @@ def cg_initial_residual(
     A_fd x_d``, the effective right-hand side against which convergence is judged (all zero before).
     """
     c, t = wp.tid()
-    b, blk, lo, hi = block_cell(c + start, x.shape[0], rz_part.shape[2], x.shape[1])  # kernels/launch.py: start
+    b, blk, lo, hi = block_cell(c + start, rz_part.shape[2], x.shape[1])  # kernels/launch.py: start
     zero = x[b, 0] - x[b, 0]
     acc_rz = zero
     acc_rr = zero
@@ -243,12 +245,14 @@ def cg_direction_matvec(
     pq_part: wp.array3d(dtype=Any),
     rz_hist: wp.array2d(dtype=Any),
     rr_hist: wp.array2d(dtype=Any),
+    bb: wp.array(dtype=Any),
 ):
     """``p = z + beta p`` and ``q = L_ff p = L_ff z + beta q`` in place (``beta = rz[k] / rz[k-1]``, 0 at
     ``k = 0``); ``pq_part[k % 2] += p . q``.
 
     Sums the mesh's ``r . z`` and ``r . r`` of iteration ``k`` from ``rz_part``, ``rr_part`` slot ``k % 2``
-    into ``rz_hist[k]``, ``rr_hist[k]`` and clears the other slot, which :func:`cg_update` fills next.
+    into ``rz_hist[k]``, ``rr_hist[k]`` and clears the other slot, which :func:`cg_update` fills next; at
+    ``k = 0`` also ``||f||^2`` from ``bb_part`` into ``bb``, which later launches read (it stays).
 
     Using ``L_ff (z + beta p) = L_ff z + beta q`` needs the neighbours of ``z`` only: one gather per
     iteration instead of two, and ``p``, ``q`` are updated in place (no thread reads another's ``p``).
@@ -262,10 +266,15 @@ def cg_direction_matvec(
     index loads coalesced on CUDA.
     """
     c, t = wp.tid()
-    b, blk, lo, hi = block_cell(c + start, z.shape[0], pq_part.shape[2], z.shape[1])  # kernels/launch.py: start
+    b, blk, lo, hi = block_cell(c + start, pq_part.shape[2], z.shape[1])  # kernels/launch.py: start
     slot = k % 2
     rz = block_total(rz_part, slot, b)
     rr = block_total(rr_part, slot, b)
+    ff = rz
+    if k == 0:
+        ff = block_total_2d(bb_part, b)
+    else:
+        ff = bb[b]
     zero = type(rz)()  # not rz - rz, which is NaN where a sum overflowed
     if t == 0:
         # The other slot was last read by the previous launch; cg_update accumulates into it next.
@@ -274,7 +283,9 @@ def cg_direction_matvec(
         if blk == 0:
             rz_hist[k, b] = rz
             rr_hist[k, b] = rr
-    active = active_systems(rr, block_total_2d(bb_part, b), tol2)
+            if k == 0:
+                bb[b] = ff
+    active = active_systems(rr, ff, tol2)
     if mesh_converged(active):
         return
     beta = zero
@@ -312,7 +323,7 @@ def cg_update(
     inv_diag: wp.array2d(dtype=Any),
     rz_hist: wp.array2d(dtype=Any),
     rr_hist: wp.array2d(dtype=Any),
-    bb_part: wp.array2d(dtype=Any),
+    bb: wp.array(dtype=Any),
     tol2: Any,
     k: int,
     threads: int,
@@ -327,14 +338,14 @@ def cg_update(
     ``r . z`` and ``r . r`` of iteration ``k + 1`` into slot ``(k + 1) % 2``, and clears that slot of
     ``pq_part``, which :func:`cg_direction_matvec` fills next."""
     c, t = wp.tid()
-    b, blk, lo, hi = block_cell(c + start, x.shape[0], pq_part.shape[2], x.shape[1])  # kernels/launch.py: start
+    b, blk, lo, hi = block_cell(c + start, pq_part.shape[2], x.shape[1])  # kernels/launch.py: start
     slot = k % 2
     pq = block_total(pq_part, slot, b)
     zero = type(pq)()
     if t == 0:
         pq_part[1 - slot, b, blk] = zero
     rz = rz_hist[k, b]
-    active = active_systems(rr_hist[k, b], block_total_2d(bb_part, b), tol2)
+    active = active_systems(rr_hist[k, b], bb[b], tol2)
     if mesh_converged(active):
         return
     alpha = guarded_ratio(rz, pq, active)
@@ -370,10 +381,10 @@ for _scalar, _vec in ((wp.float32, wp.vec3f), (wp.float64, wp.vec3d)):
         "start": int, "z": _pts, "inv_diag": _diag, "ell": wp.array2d(dtype=wp.int32), "ell_diag": _idx,
         "extra_indptr": _idx, "extra_indices": _idx, "bb_part": _bb, "tol2": _scalar, "k": int, "threads": int,
         "p": _pts, "q": _pts, "rz_part": _part, "rr_part": _part, "pq_part": _part, "rz_hist": _hist,
-        "rr_hist": _hist})
+        "rr_hist": _hist, "bb": wp.array(dtype=_vec)})
     wp.overload(cg_update, {
         "start": int, "p": _pts, "q": _pts, "inv_diag": _diag, "rz_hist": _hist, "rr_hist": _hist,
-        "bb_part": _bb, "tol2": _scalar, "k": int, "threads": int, "x": _pts, "r": _pts, "z": _pts,
+        "bb": wp.array(dtype=_vec), "tol2": _scalar, "k": int, "threads": int, "x": _pts, "r": _pts, "z": _pts,
         "rz_part": _part, "rr_part": _part, "pq_part": _part})
 
 

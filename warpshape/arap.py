@@ -230,6 +230,7 @@ class ARAPSolver:
             w.update({k: wp.empty((rows, batch), dtype=vec, device=dev) for k in ("rz", "rr")})
             w.update({k: wp.empty((2, batch, blocks), dtype=vec, device=dev) for k in ("rz_part", "rr_part", "pq_part")})
             w["bb_part"] = wp.empty((batch, blocks), dtype=vec, device=dev)
+            w["bb"] = wp.empty(batch, dtype=vec, device=dev)
             self._buffers[key] = w
         return w
 
@@ -451,11 +452,11 @@ class ARAPWorkspace:
         # p = z + beta p, q = L_ff p, p . q
         self._launch(C.cg_direction_matvec, dims,
                      [START, w["z"], self.inv_diag, *self.solver.ell, w["bb_part"], self.tol2, k, self.T],
-                     [w["p"], w["q"], *parts, w["rz"], w["rr"]], self._sweep)
+                     [w["p"], w["q"], *parts, w["rz"], w["rr"], w["bb"]], self._sweep)
         self._phase("cg: direction + matvec")
         # x += alpha p, r -= alpha q, z = r / deg, r . z, r . r
         self._launch(C.cg_update, dims,
-                     [START, w["p"], w["q"], self.inv_diag, w["rz"], w["rr"], w["bb_part"], self.tol2, k, self.T],
+                     [START, w["p"], w["q"], self.inv_diag, w["rz"], w["rr"], w["bb"], self.tol2, k, self.T],
                      [self.y_w, w["r"], w["z"], *parts], self._sweep)
         self._phase("cg: update")
 
