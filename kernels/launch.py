@@ -2,8 +2,8 @@
 
 Warp's CPU backend runs a launch on the calling thread, one kernel thread after the other, but it
 releases the GIL while the kernel runs. :func:`launch` therefore splits a CPU launch along its leading
-dimension into contiguous chunks and runs them on a persistent pool of Python threads, so ``n``
-threads keep ``n`` cores busy. On CUDA it is a single ``wp.launch``, as the device schedules threads
+dimension into contiguous chunks, prepares each chunk's recorded launch on the calling thread, and
+runs them on persistent Python threads (and the calling one), so ``n`` threads keep ``n`` cores busy. On CUDA it is a single ``wp.launch``, as the device schedules threads
 itself.
 
 A chunkable kernel takes, as one of its inputs, the index of the first item of the leading dimension
@@ -45,7 +45,6 @@ import os
 import sys
 import threading
 import warnings
-from concurrent.futures import ThreadPoolExecutor
 
 import warp as wp
 
@@ -82,18 +81,17 @@ MIN_CHUNK_WORK = 8192
 _recorded: dict = {}
 MAX_RECORDED = 4096
 
-_pool: ThreadPoolExecutor | None = None
-_pool_size = 0
-_pool_lock = threading.Lock()
+_workers: list = []  # the launch helper's threads (_Worker), made as needed and kept
+_workers_lock = threading.Lock()  # held by the one launch that uses them
 # Kernels that have launched once per (kernel, device, argument types): Warp builds and loads a module
 # on its first launch, which must not happen from several threads at once.
 _warm: set = set()
 
 
 def _forget_threads() -> None:
-    """In a forked child the pool's threads do not exist (only the parent's objects were copied)."""
-    global _pool, _pool_size, _pool_lock
-    _pool, _pool_size, _pool_lock = None, 0, threading.Lock()
+    """In a forked child the workers' threads do not exist (only the parent's objects were copied)."""
+    global _workers, _workers_lock
+    _workers, _workers_lock = [], threading.Lock()
     _recorded.clear()
 
 
@@ -101,15 +99,49 @@ if hasattr(os, "register_at_fork"):
     os.register_at_fork(after_in_child=_forget_threads)
 
 
-def _executor(workers: int) -> ThreadPoolExecutor:
-    global _pool, _pool_size
-    with _pool_lock:
-        if _pool is None or _pool_size < workers:
-            if _pool is not None:
-                _pool.shutdown(wait=True)
-            _pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="warpshape-launch")
-            _pool_size = workers
-        return _pool
+class _Worker:
+    """A thread that runs one prepared launch at a time, handed over and back by two locks.
+
+    A launch's chunks are prepared on the calling thread (:func:`_prepare`), so a worker only replays
+    one: the little Python it runs holds the GIL briefly, and no queue or future stands between the
+    hand-off and the kernel, whose wait for a core is the cost of a split launch.
+    """
+
+    def __init__(self):
+        self._go = threading.Lock()
+        self._go.acquire()
+        self._done = threading.Lock()
+        self._done.acquire()
+        self._job = None
+        self._error: BaseException | None = None
+        threading.Thread(target=self._loop, name="warpshape-launch", daemon=True).start()
+
+    def _loop(self) -> None:
+        while True:
+            self._go.acquire()
+            try:
+                self._job()
+            except BaseException as exc:  # handed to the launching thread
+                self._error = exc
+            self._job = None
+            self._done.release()
+
+    def start(self, job) -> None:
+        self._job = job
+        self._go.release()
+
+    def wait(self) -> None:
+        self._done.acquire()
+        if self._error is not None:
+            error, self._error = self._error, None
+            raise error
+
+
+def _workers_for(count: int) -> list:
+    """``count`` workers (made on first need); call with :data:`_workers_lock` held."""
+    while len(_workers) < count:
+        _workers.append(_Worker())
+    return _workers[:count]
 
 
 # --------------------------------------------------------------------------------------------------
@@ -235,9 +267,10 @@ def _signature(kernel, args) -> tuple:
     return (kernel, *((a.dtype, a.ndim) if isinstance(a, wp.array) else type(a) for a in args))
 
 
-def _invoke(kernel, dims, inputs, outputs, device, stream, slot) -> None:
-    """One ``wp.launch``; from the second call on (same kernel, device, argument types and ``slot``) a
-    recorded launch with the new arguments swapped in."""
+def _prepare(kernel, dims, inputs, outputs, device, stream, slot):
+    """The recorded launch of ``wp.launch(kernel, dims, inputs, outputs)``, ready to run with
+    ``.launch(stream)``: from the second call on (same kernel, device, argument types, ``slot`` and
+    calling thread) the recorded one with the new arguments swapped in."""
     args = inputs + outputs
     key = (_signature(kernel, args), device.alias, slot, threading.get_ident())
     cmd = _recorded.get(key)
@@ -259,7 +292,7 @@ def _invoke(kernel, dims, inputs, outputs, device, stream, slot) -> None:
                 cmd.set_param_at_index_from_ctype(i, a.__ctype__())
             else:
                 cmd.set_param_at_index(i, a)
-    cmd.launch(stream)
+    return cmd
 
 
 def launch(kernel, dim, inputs, outputs=(), device=None, stream=None, threads: int = 1,
@@ -301,7 +334,7 @@ def launch(kernel, dim, inputs, outputs=(), device=None, stream=None, threads: i
 
     grain = 1 if device.is_cuda or not at_grain else CPU_GRAIN
 
-    def run(start: int, stop: int, slot: int = 0) -> None:
+    def prepare(start: int, stop: int, slot: int = 0):
         args = list(inputs)
         for k in at:
             args[k] = start
@@ -309,22 +342,30 @@ def launch(kernel, dim, inputs, outputs=(), device=None, stream=None, threads: i
             args[k] = stop
         for k in at_grain:
             args[k] = grain
-        _invoke(kernel, (-(-(stop - start) // grain), *dims[1:]), args, outputs, device, stream, slot)
+        return _prepare(kernel, (-(-(stop - start) // grain), *dims[1:]), args, outputs, device, stream, slot)
 
     if parts == 1:
-        run(0, dims[0])
+        prepare(0, dims[0]).launch(stream)
         return
     ranges = chunks(dims[0], parts)
     key = _signature(kernel, inputs + outputs)
-    if key not in _warm:
-        # Warp builds and loads a module at its first launch: do that here, then the chunks in parallel.
+    # Warp builds and loads a module at its first launch: that one runs its chunks in turn, as does a
+    # launch made while another thread's launch holds the workers.
+    if key not in _warm or not _workers_lock.acquire(blocking=False):
         for k, r in enumerate(ranges):
-            run(*r, slot=k)
+            prepare(*r, slot=k).launch(stream)
         _warm.add(key)
         return
-    quiet_openmp(int(threads))
-    pool = _executor(len(ranges) - 1)
-    futures = [pool.submit(run, *r, k + 1) for k, r in enumerate(ranges[1:])]
-    run(*ranges[0], slot=0)
-    for f in futures:
-        f.result()
+    try:
+        quiet_openmp(int(threads))
+        cmds = [prepare(*r, slot=k) for k, r in enumerate(ranges)]
+        workers = _workers_for(len(cmds) - 1)
+        for worker, cmd in zip(workers, cmds[1:]):
+            worker.start(lambda cmd=cmd: cmd.launch(stream))
+        try:
+            cmds[0].launch(stream)
+        finally:
+            for worker in workers:
+                worker.wait()
+    finally:
+        _workers_lock.release()

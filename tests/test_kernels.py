@@ -73,8 +73,8 @@ def test_launch_without_start_argument_runs_once(monkeypatch):
 
     _warp.init()
     calls = []
-    real = L._invoke
-    monkeypatch.setattr(L, "_invoke", lambda kernel, dims, *a: (calls.append(dims), real(kernel, dims, *a)))
+    real = L._prepare
+    monkeypatch.setattr(L, "_prepare", lambda kernel, dims, *a: (calls.append(dims), real(kernel, dims, *a))[1])
     monkeypatch.setattr(L, "MIN_CHUNK_WORK", 1)
     @wp.kernel
     def fill(out: wp.array(dtype=wp.float32)):
