@@ -45,6 +45,7 @@ import os
 import sys
 import threading
 import warnings
+import weakref
 
 import warp as wp
 
@@ -267,14 +268,24 @@ def _signature(kernel, args) -> tuple:
     return (kernel, *((a.dtype, a.ndim) if isinstance(a, wp.array) else type(a) for a in args))
 
 
+def _seen(a):
+    """What :func:`_prepare` remembers of an argument it packed: a weak reference to an array, the type
+    and value of a Python number, else ``None`` (packed again every time)."""
+    if isinstance(a, wp.array):
+        return weakref.ref(a)
+    if a.__class__ in (int, float, bool):
+        return (a.__class__, a)
+    return None
+
+
 def _prepare(kernel, dims, inputs, outputs, device, stream, slot):
     """The recorded launch of ``wp.launch(kernel, dims, inputs, outputs)``, ready to run with
     ``.launch(stream)``: from the second call on (same kernel, device, argument types, ``slot`` and
     calling thread) the recorded one with the new arguments swapped in."""
     args = inputs + outputs
     key = (_signature(kernel, args), device.alias, slot, threading.get_ident())
-    cmd = _recorded.get(key)
-    if cmd is None:
+    entry = _recorded.get(key)
+    if entry is None:
         # The first launch of a signature goes through wp.launch, which checks every argument's type
         # (and picks the overload of a generic kernel) and records the packed launch for next time.
         cmd = wp.launch(kernel, dims, inputs=inputs, outputs=outputs, device=device, stream=stream, record_cmd=True)
@@ -283,15 +294,28 @@ def _prepare(kernel, dims, inputs, outputs, device, stream, slot):
         cmd.fwd_args = cmd.adj_args = None
         if len(_recorded) >= MAX_RECORDED:
             _recorded.clear()
-        _recorded[key] = cmd
-    else:
+        _recorded[key] = (cmd, [dims, *(_seen(a) for a in args)])
+        return cmd
+    cmd, seen = entry
+    if dims != seen[0]:
         cmd.set_dim(dims)
-        for i, a in enumerate(args):
-            if isinstance(a, wp.array):
-                # Same dtype and rank as the recorded argument (the key says so): its ctypes view is exact.
-                cmd.set_param_at_index_from_ctype(i, a.__ctype__())
-            else:
-                cmd.set_param_at_index(i, a)
+        seen[0] = dims
+    # Only what changed since this command's last launch is packed again (a CG iteration changes one
+    # number of its twenty arguments). An array is the same one only if it is the same object: a weak
+    # reference, so a recorded launch keeps no array alive.
+    for i, a in enumerate(args):
+        last = seen[i + 1]
+        if isinstance(a, wp.array):
+            if last.__class__ is weakref.ref and last() is a:
+                continue
+            # Same dtype and rank as the recorded argument (the key says so): its ctypes view is exact.
+            cmd.set_param_at_index_from_ctype(i, a.__ctype__())
+        elif a.__class__ in (int, float, bool) and last.__class__ is tuple and last[0] is a.__class__ \
+                and last[1] == a:
+            continue
+        else:
+            cmd.set_param_at_index(i, a)
+        seen[i + 1] = _seen(a)
     return cmd
 
 

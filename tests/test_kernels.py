@@ -112,6 +112,23 @@ def test_recorded_launches_take_the_new_arguments():
         out = wp.zeros(n, dtype=wp.float32)
         L.launch(scaled, n, [L.START, x, a], [out])
         np.testing.assert_array_equal(out.numpy(), a * np.arange(n, dtype=np.float32))
+    # Only what changed is packed again: the same arrays with new contents, the same number, an array
+    # swapped back in, and arrays freed and allocated anew (perhaps at the same address) are all seen.
+    x, y = (wp.array(np.arange(6, dtype=np.float32) + k, dtype=wp.float32) for k in (0, 100))
+    out, other = wp.zeros(6, dtype=wp.float32), wp.zeros(6, dtype=wp.float32)
+    for src, dst, a, base in ((x, out, 3.0, 0), (x, out, 3.0, 0), (y, out, 3.0, 100), (x, other, 3.0, 0),
+                              (x, other, -1.0, 0)):
+        L.launch(scaled, 6, [L.START, src, a], [dst])
+        np.testing.assert_array_equal(dst.numpy(), a * (np.arange(6, dtype=np.float32) + base))
+    x.assign(np.full(6, 7.0, dtype=np.float32))
+    L.launch(scaled, 6, [L.START, x, 2.0], [out])
+    np.testing.assert_array_equal(out.numpy(), np.full(6, 14.0, dtype=np.float32))
+    for k in range(5):
+        del x, out
+        x = wp.array(np.full(6, float(k), dtype=np.float32), dtype=wp.float32)
+        out = wp.zeros(6, dtype=wp.float32)
+        L.launch(scaled, 6, [L.START, x, 2.0], [out])
+        np.testing.assert_array_equal(out.numpy(), np.full(6, 2.0 * k, dtype=np.float32))
 
 
 
