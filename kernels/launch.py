@@ -72,7 +72,8 @@ GRAIN = _Placeholder("GRAIN")  # leading items per kernel thread
 CPU_GRAIN = 64
 
 # A chunk of less work than this (in units of the cheapest kernels' per-thread work, a few ns each)
-# costs more in dispatch (a pool hand-off, ~30 us) than it saves; such launches stay on one thread.
+# costs more in dispatch (its preparation and the hand-off to a worker) than it saves; such launches
+# stay on one thread.
 MIN_CHUNK_WORK = 8192
 
 # Recorded launches (``wp.launch(..., record_cmd=True)``) per (kernel, device, argument types, chunk,
