@@ -83,7 +83,7 @@ MIN_CHUNK_WORK = 8192
 _recorded: dict = {}
 MAX_RECORDED = 4096
 
-_workers: list = []  # the launch helper's threads (_Worker), made as needed and kept
+_workers: list = []  # the threads that run chunks of split launches (_Worker), made as needed and kept
 _workers_lock = threading.Lock()  # held by the one launch that uses them
 # Kernels that have launched once per (kernel, device, argument types): Warp builds and loads a module
 # on its first launch, which must not happen from several threads at once.
