@@ -19,7 +19,6 @@ import json
 import os
 import signal
 import time
-import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -158,6 +157,10 @@ class Trainer:
         device: torch device (default: CUDA if torch sees one, else CPU; per rank under torchrun).
         dataset_info: ``{"name": ..., "options": ...}`` saved with checkpoints, checked on resume.
         quiet: no progress bar.
+        compile: run the step's network work (the proxy's decoding, the losses' forward and backward)
+            through ``torch.compile(fullgraph=True)``, and AdamW's fused kernel: the same values to float
+            rounding, after a compile of its own at the first step (and at a batch of a new size); not
+            saved with the run.
 
     Attributes (besides the arguments):
         checkpoint_every: also write the checkpoint after every this many steps of the run (counted
@@ -174,7 +177,7 @@ class Trainer:
     saved_step: int | None = None  # step within the epoch of the checkpoint on disk (None: an epoch end)
 
     def __init__(self, model, train_set, val_set, config: TrainConfig, out_dir, device=None,
-                 dataset_info: dict | None = None, quiet: bool = False):
+                 dataset_info: dict | None = None, quiet: bool = False, compile: bool = False):
         self.config = config
         self.out_dir = Path(out_dir)
         self.quiet = quiet
@@ -192,8 +195,6 @@ class Trainer:
         if config.batch_size % self.world:
             raise ValueError(f"batch size {config.batch_size} does not divide evenly among {self.world} processes")
         self.model = model.to(self.device)
-        if self.device.type == "cpu":
-            _warn_if_torch_threads_spin()
         self.train_set, self.val_set = train_set, val_set
         # "resolved": every option of the data with its defaults, so that the data a run trained on can
         # be checked and rebuilt even after a default changes (warpshape.checkpoint.check_data).
@@ -206,10 +207,18 @@ class Trainer:
         self._sizes = (torch.cat([mesh_size(x) for x in self.data.split(1024)])
                        if config.scale_augmentation == "size" else None)
         self.loss_module = ConsistencyLoss(self.model)
+        self._transfer = self.model.transfer  # the proxy's decoding, without gradient
+        if compile:
+            # The Warp ops are torch.library custom ops (warpshape/ops.py): one graph each, no break.
+            self.loss_module = torch.compile(self.loss_module, fullgraph=True)
+            self._transfer = torch.compile(self.model.transfer, fullgraph=True)
         if self.world > 1:
             ids = [self.device.index] if self.device.type == "cuda" else None
             self.loss_module = torch.nn.parallel.DistributedDataParallel(self.loss_module, device_ids=ids)
-        self.optimizer = torch.optim.AdamW(self.model.parameters(), lr=config.lr, weight_decay=0.0)
+        # Compiled, the step also takes AdamW's fused kernel (one pass over all parameters, not a few ops
+        # per tensor); a resumed run keeps the optimiser its checkpoint holds.
+        self.optimizer = torch.optim.AdamW(self.model.parameters(), lr=config.lr, weight_decay=0.0,
+                                           **({"fused": True} if compile else {}))
         steps = self.steps_per_epoch
         period = (config.restart_epochs or config.epochs) * steps
         self.scheduler = torch.optim.lr_scheduler.CosineAnnealingWarmRestarts(
@@ -266,9 +275,8 @@ class Trainer:
             ds = self.train_set
             mesh = ds.generate(ds.shape_params[idx[:, 2]], ds.pose_params[idx[:, 1]])
             return torch.as_tensor(mesh, device=self.device)
-        m = self.model
         with torch.no_grad():
-            proxy = m.decode(m.encode_shape(x3), m.encode_pose(self._augment(x2, generator)))
+            proxy = self._transfer(x3, self._augment(x2, generator))
             if not bool(torch.isfinite(proxy).all()):
                 # Parameters are the same on every rank, so every rank stops here together.
                 raise TrainingDiverged(f"the decoded proxy is not finite at epoch {self.epoch + 1}; stopping, "
@@ -659,24 +667,6 @@ def default_device() -> torch.device:
     if dist.is_initialized() and torch.cuda.is_available():
         return torch.device("cuda", int(os.environ.get("LOCAL_RANK", 0)))
     return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-
-
-_warned_spin = False
-
-
-def _warn_if_torch_threads_spin() -> None:
-    """Once per process: torch was imported before warpshape, so its OpenMP threads spin between ops
-    (``warpshape/__init__.py``) and keep the Warp launches' chunks waiting for a core."""
-    global _warned_spin
-    import warpshape
-
-    if _warned_spin or not warpshape._TORCH_THREADS_SPIN or torch.get_num_threads() < 2:
-        return
-    _warned_spin = True
-    warnings.warn("torch was imported before warpshape, so torch's OpenMP threads spin between ops on the "
-                  "cores the Warp kernels need (a training step took 1.3x as long on 2 cores): import "
-                  "warpshape first, or set OMP_WAIT_POLICY=PASSIVE before Python starts", RuntimeWarning,
-                  stacklevel=3)
 
 
 def _sync(device: torch.device) -> None:
