@@ -249,6 +249,31 @@ def test_size_augmentation_draws_the_sizes_it_is_given():
         TrainConfig(scale_augmentation="per-mesh")
 
 
+def test_augmentation_noise_has_the_amplitude_it_is_given():
+    """``T``'s noise is uniform in [0, noise) per coordinate: none at 0, the release's 0.01 m by default,
+    and the tenth of it that data with expression classes get (their expressions move by millimetres)."""
+    from warpshape.synthetic import closed_mesh, synthetic_dataset
+    from warpshape.train.trainer import EXPRESSION_NOISE, default_noise
+
+    x = torch.randn(64, 50, 3)
+    scaled = augment(x, torch.Generator().manual_seed(1), noise=0.0)
+    s = scaled / x
+    assert torch.allclose(s, s.flatten()[0].expand_as(s))  # a pure scaling: one factor for the batch
+    for amplitude in (0.01, 0.001):
+        noise = augment(x, torch.Generator().manual_seed(1), noise=amplitude) - scaled  # the same draws
+        assert 0 <= float(noise.min()) and float(noise.max()) < amplitude
+        assert abs(float(noise.mean()) - amplitude / 2) < 0.02 * amplitude
+    assert torch.equal(augment(x, torch.Generator().manual_seed(1)),
+                       augment(x, torch.Generator().manual_seed(1), noise=0.01))
+    ds = synthetic_dataset(*closed_mesh(200), 3, 4)
+    assert default_noise(ds) == 0.01 == TrainConfig().noise
+    ds.expressions = np.zeros(len(ds), dtype=np.int64)
+    assert default_noise(ds) == EXPRESSION_NOISE == 0.001
+    for bad in (-0.001, float("inf"), float("nan")):
+        with pytest.raises(ValueError, match="noise must be a finite number >= 0"):
+            TrainConfig(noise=bad)
+
+
 def test_trainer_draws_the_pose_encoder_sizes_from_its_training_set(data, tmp_path):
     t = make_trainer(data, tmp_path, scale_augmentation="size")
     sizes = mesh_size(torch.as_tensor(data[0].vertices))

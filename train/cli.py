@@ -22,12 +22,13 @@ import sys
 import threading
 from pathlib import Path
 
-from warpshape._cli import ArgumentParser, check_writable, int_at_least, os_error_message, parse_device, positive_float
+from warpshape._cli import (ArgumentParser, check_writable, int_at_least, non_negative_float, os_error_message, parse_device,
+                            positive_float)
 
 from . import distributed
 from .rundir import RunLock, RunLocked, clear_run, holds_run
 from .trainer import (PRESET_MODELS, PRESETS, VARIANTS, TrainConfig, Trainer, TrainingDiverged, TrainingStopped,
-                      build_model, default_device)
+                      build_model, default_device, default_noise)
 
 DEFAULT_OUT = "runs"
 
@@ -53,6 +54,9 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--batch-size", type=int_at_least(1), default=None,
                    help="global batch size (default: the preset's)")
     t.add_argument("--lr", type=positive_float, default=None, help="AdamW learning rate (default 1e-3)")
+    t.add_argument("--noise", type=non_negative_float, default=None, metavar="METRES",
+                   help="amplitude of the pose encoder's uniform input noise (the augmentation T), metres "
+                        "(default 0.01, the release's; 0.001 for data with expression classes, e.g. faces)")
     t.add_argument("--device", default=None, help="cpu, cuda, cuda:1 ... (default: cuda if available)")
     t.add_argument("--seed", type=int_at_least(0), default=0, help="seed of triplets, augmentation, anchors, weights")
     run = t.add_mutually_exclusive_group()
@@ -176,6 +180,7 @@ def _run(args, parser) -> int:
         use_cuda = device.type == "cuda" if device is not None else torch.cuda.is_available()
         distributed.start("nccl" if use_cuda else "gloo")
     rank = dist.get_rank() if dist.is_initialized() else 0
+    opened = [None]  # the trainer, once made: closed before the process group ends
     try:
         if device is None:
             device = default_device()
@@ -203,8 +208,8 @@ def _run(args, parser) -> int:
             kept = {k: v for k, v in options.items() if k not in ("quiet", "cache")}  # how, not what, to read
             info = {"name": str(args.dataset), "options": kept}
             try:
-                trainer = Trainer(model, train_set, val_set, config, out, device=device, dataset_info=info,
-                                  quiet=args.quiet, compile=args.compile)
+                trainer = opened[0] = Trainer(model, train_set, val_set, config, out, device=device,
+                                              dataset_info=info, quiet=args.quiet, compile=args.compile)
                 trainer.checkpoint_every = args.checkpoint_every
                 if args.resume:
                     # Without --epochs a run ends as it was started: a preset that trains longer now
@@ -217,6 +222,8 @@ def _run(args, parser) -> int:
             if lock is not None:
                 lock.release()
     finally:
+        if opened[0] is not None:
+            opened[0].close()  # its DDP reducer before the group, or the group's end can hang (Trainer.close)
         distributed.end()
 
 
@@ -242,6 +249,7 @@ def _prepare(args, parser, rank: int, device=None):
     for key in ("epochs", "batch_size", "lr"):
         if getattr(args, key) is not None:
             schedule[key] = getattr(args, key)
+    schedule["noise"] = args.noise if args.noise is not None else default_noise(train_set)
     try:
         config = TrainConfig(**schedule, variant=args.variant, arap_backend=args.arap_backend,
                              seed=args.seed, val_pairs=args.val_pairs, preset=args.preset)

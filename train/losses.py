@@ -19,8 +19,8 @@ NOISE_AMPLITUDE = 0.01  # release: uniform noise in [0, 0.01) per coordinate (me
 
 
 def augment(x: torch.Tensor, generator: torch.Generator | None = None,
-            sizes: torch.Tensor | None = None) -> torch.Tensor:
-    """The pose encoder's augmentation ``T(x) = s x + 0.01 U[0, 1)``.
+            sizes: torch.Tensor | None = None, noise: float = NOISE_AMPLITUDE) -> torch.Tensor:
+    """The pose encoder's augmentation ``T(x) = s x + noise U[0, 1)`` (the release: ``noise`` 0.01 m).
 
     Args:
         x: ``(B, V, 3)`` meshes in metres, centred.
@@ -30,6 +30,7 @@ def augment(x: torch.Tensor, generator: torch.Generator | None = None,
             ``s``, which gives it the size of a random one of them times ``U(0.7, 1.3)``, so the pose
             encoder sees sizes distributed as the data's but independent of the subject
             (``TrainConfig.scale_augmentation = "size"``).
+        noise: the amplitude of the uniform noise, metres (``TrainConfig.noise``).
 
     Returns:
         ``(B, V, 3)``: the scaled meshes plus uniform noise per coordinate.
@@ -42,8 +43,7 @@ def augment(x: torch.Tensor, generator: torch.Generator | None = None,
         u = torch.rand((x.shape[0],), generator=generator, device=x.device, dtype=x.dtype)
         target = sizes.to(device=x.device, dtype=x.dtype)[pick] * (lo + (hi - lo) * u)
         s = (target / mesh_size(x).clamp_min(1e-12))[:, None, None]
-    noise = torch.rand(x.shape, generator=generator, device=x.device, dtype=x.dtype)
-    return x * s + NOISE_AMPLITUDE * noise
+    return x * s + noise * torch.rand(x.shape, generator=generator, device=x.device, dtype=x.dtype)
 
 
 def mesh_size(x: torch.Tensor) -> torch.Tensor:

@@ -33,7 +33,7 @@ from warpshape.datasets import TripletSampler
 from warpshape.datasets.parametric import on_device
 from warpshape.evaluation import pose_transfer_errors, pose_transfer_pairs, reconstruction_errors
 
-from .losses import ConsistencyLoss, augment, mesh_size
+from .losses import NOISE_AMPLITUDE, ConsistencyLoss, augment, mesh_size
 
 VARIANTS = ("full", "no-arap", "no-self-consistency", "supervised")
 SCALE_AUGMENTATIONS = ("batch", "size")
@@ -102,6 +102,8 @@ class TrainConfig:
         scale_augmentation: the scale of ``T``: ``"batch"`` (the release: one factor in [0.7, 1.3] per
             batch) or ``"size"`` (every mesh given the size of a random training mesh, +-30 %, so the
             pose code cannot carry the subject's size; ``docs/learning_curves.md``, round 3).
+        noise: amplitude of ``T``'s uniform noise per coordinate, metres (the release's 0.01;
+            :func:`default_noise` gives data with expression classes 0.001).
         preset: the name of the :data:`PRESETS` entry the schedule came from (``None``: set by hand).
             Recorded so that a run is not resumed under another preset: ``long`` and ``quick`` share
             a model, and a quick run continued with ``long``'s epochs would keep quick's cosine period.
@@ -119,6 +121,7 @@ class TrainConfig:
     val_pairs: int = 64
     augment_proxy: bool = True
     scale_augmentation: str = "batch"
+    noise: float = NOISE_AMPLITUDE
     preset: str | None = None
 
     def __post_init__(self):
@@ -135,6 +138,8 @@ class TrainConfig:
             raise ValueError("epochs and batch size must be >= 1 and the learning rate a finite number > 0")
         if self.seed < 0:
             raise ValueError(f"seed must be >= 0, got {self.seed}")
+        if not 0 <= self.noise < float("inf"):
+            raise ValueError(f"noise must be a finite number >= 0 (metres), got {self.noise}")
         self.anchor_fraction = tuple(float(x) for x in self.anchor_fraction)
         lo, hi = self.anchor_fraction
         if not 0 < lo <= hi <= 1:
@@ -261,7 +266,7 @@ class Trainer:
         return torch.rand((batch, v), generator=generator, device=self.device).argsort(dim=1)[:, :k]
 
     def _augment(self, x: torch.Tensor, generator) -> torch.Tensor:
-        return augment(x, generator, self._sizes)
+        return augment(x, generator, self._sizes, self.config.noise)
 
     def _proxy(self, idx: np.ndarray, x2, x3, generator, timings: dict) -> torch.Tensor | None:
         """``proxy'``: x3's shape in x2's pose (decoded, then ARAP-refined), or the ground truth."""
@@ -508,6 +513,18 @@ class Trainer:
         self.saved_step = None if position is None else int(position["step"])
         return path
 
+    def close(self) -> None:
+        """Free the DistributedDataParallel wrapper (and its reducer) now, while the process group is
+        still there. A reducer freed after ``destroy_process_group()`` holds the group's last reference,
+        and destroying the group from its deallocation, with the GIL held, joins gloo's work threads while
+        one of them waits for that GIL to free the tensors of its last collective: the process hangs at
+        exit (seen in about one torchrun run in two). The trainer cannot train after this."""
+        import gc
+
+        if isinstance(self.loss_module, torch.nn.parallel.DistributedDataParallel):
+            self.loss_module = None
+            gc.collect()  # the wrapper's reference cycles, so the reducer goes now, not at some later pass
+
     def kept(self) -> str:
         """What a run stopped now leaves behind, in words (for its last message)."""
         if self.saved_epoch is None:
@@ -663,6 +680,18 @@ def build_model(train_set, model_config=None, seed: int = 0, device=None):
     return model
 
 
+# Faces move by millimetres from one expression to the next, and the release's centimetre of noise
+# buries that in what the pose encoder sees; a tenth of it extrapolated to a held-out expression far
+# better (docs/learning_curves.md has the measurement).
+EXPRESSION_NOISE = 0.001
+
+
+def default_noise(dataset) -> float:
+    """``TrainConfig.noise`` for ``dataset``, the one rule every tool follows: data with expression
+    classes (faces, COMA-layout folders) get :data:`EXPRESSION_NOISE`, the rest the release's 0.01 m."""
+    return EXPRESSION_NOISE if getattr(dataset, "expressions", None) is not None else NOISE_AMPLITUDE
+
+
 def default_device() -> torch.device:
     if dist.is_initialized() and torch.cuda.is_available():
         return torch.device("cuda", int(os.environ.get("LOCAL_RANK", 0)))
@@ -734,5 +763,5 @@ def _tensorboard(out_dir: Path):
     return SummaryWriter(str(out_dir / "tensorboard"))
 
 
-__all__ = ["PRESETS", "PRESET_MODELS", "VARIANTS", "TrainConfig", "Trainer", "TrainingDiverged", "TrainingStopped",
-           "build_model", "check_resumable", "read_checkpoint"]
+__all__ = ["EXPRESSION_NOISE", "PRESETS", "PRESET_MODELS", "VARIANTS", "TrainConfig", "Trainer", "TrainingDiverged", "TrainingStopped",
+           "build_model", "check_resumable", "default_noise", "read_checkpoint"]

@@ -30,7 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ._cli import ArgumentParser, check_writable, int_at_least, parse_device
+from ._cli import ArgumentParser, check_writable, int_at_least, non_negative_float, parse_device
 from .cache import atomic_write
 
 DEFAULT_OUT = "experiments"
@@ -395,6 +395,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "paper-sized data unless --data-preset says otherwise)")
     p.add_argument("--epochs", type=int_at_least(1), default=None, help="epochs per run (default: the preset's)")
     p.add_argument("--batch-size", type=int_at_least(1), default=None, help="batch size (default: the preset's)")
+    p.add_argument("--noise", type=non_negative_float, default=None, metavar="METRES",
+                   help="amplitude of the pose encoder's uniform input noise, metres (default 0.01, the release's; "
+                        "0.001 for data with expression classes, e.g. faces)")
     p.add_argument("--seed", type=int_at_least(0), default=0, help="one seed for every run (default 0)")
     p.add_argument("--out", default=None,
                    help=f"folder of the runs and tables, shared by the experiments (default {DEFAULT_OUT}/<dataset>)")
@@ -416,7 +419,7 @@ def main(argv=None) -> int:
     from .cache import cache_dir
     from .datasets import check_dataset_arguments, dataset_options, load
     from .model import ModelConfig, default_code_sizes
-    from .train.trainer import PRESET_MODELS, PRESETS, TrainingDiverged, default_device
+    from .train.trainer import PRESET_MODELS, PRESETS, TrainingDiverged, default_device, default_noise
 
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -448,12 +451,14 @@ def main(argv=None) -> int:
     try:
         if args.experiment == "extrapolation":
             all_set = load(args.dataset, split="all", quiet=True, **options)
+            schedule["noise"] = args.noise if args.noise is not None else default_noise(all_set)
             shape_dim, pose_dim = default_code_sizes(all_set)
             model_config = ModelConfig(**PRESET_MODELS[args.preset], shape_dim=shape_dim, pose_dim=pose_dim)
             out = extrapolation(args, all_set, info, schedule, model_config, device, print)
         else:
             train_set = load(args.dataset, split="train", quiet=True, **options)
             val_set = load(args.dataset, split="test", quiet=True, **options)
+            schedule["noise"] = args.noise if args.noise is not None else default_noise(train_set)
             shape_dim, pose_dim = default_code_sizes(train_set)
             model_config = ModelConfig(**PRESET_MODELS[args.preset], shape_dim=shape_dim, pose_dim=pose_dim)
             run = table1 if args.experiment == "table1" else table2
