@@ -8,7 +8,7 @@ Three configurations (``--kernels``), each in a fresh subprocess:
 * ``warp``: what ``warpshape-train`` runs, Warp kernels in the network and in ARAP;
 * ``torch``: ``--kernels torch``, the network's spiral and pooling ops in torch, ARAP still Warp's;
 * ``pure-torch``: ``--kernels torch --arap-backend torch``, no Warp kernel at all (ARAP's CG in torch ops,
-  :class:`warpshape.torch_arap.TorchARAP`, the same iterations to the same tolerance);
+  :class:`warpshape.arap.TorchARAP`, the same iterations to the same tolerance);
 * ``warp-compiled`` (and ``torch-compiled``, ``pure-torch-compiled``): the same with the losses' forward and
   backward through ``torch.compile(fullgraph=True)`` (``warpshape-train --compile``; inductor, which on the
   CPU compiles C++ with the system's compiler). Its first step includes the compile.

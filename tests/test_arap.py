@@ -412,9 +412,9 @@ def test_non_finite_result_is_never_converged(sphere):
     stats = work.stats
     stats.residuals = res[None]
     with pytest.warns(RuntimeWarning, match="not finite"):
-        from warpshape.arap import _warn_unconverged
+        from warpshape.arap.common import warn_unconverged
 
-        _warn_unconverged(stats)
+        warn_unconverged(stats)
 
 
 def test_anchors_only_on_unused_vertices_leave_the_mesh_unanchored(sphere):

@@ -7,7 +7,7 @@ import torch
 
 from warpshape.arap import arap, reference_operators, reference_rhs, reference_rotations
 from warpshape.synthetic import closed_mesh, deformed_batch, random_anchors
-from warpshape.torch_arap import TorchARAP
+from warpshape.arap import TorchARAP
 
 
 def test_each_step_and_the_whole_iteration_match_the_reference():

@@ -19,7 +19,7 @@ svd rotations               ``fit_rotations`` (``wp.svd3``)        ``torch.linal
                                                                    ``(B*V, 3, 3)``, reflection fix included
 local step fused            ``fit_rotations_fused``                (no counterpart: warpshape's fusion)
 rhs assembly                ``assemble_rhs``                       gather + ``index_add_`` /
-                                                                   ``warpshape.arap._reference_rhs`` per mesh
+                                                                   ``warpshape.arap.reference_rhs`` per mesh
 cg iteration                ``cg_direction_matvec`` + ``cg_update``  one Jacobi-PCG iteration, ``torch.sparse``
                                                                    / SciPy matvec, same layout
 arap step                   ``ARAPSolver``, one iteration          the torch ops above composed into one ARAP
@@ -60,7 +60,7 @@ import torch
 
 from ._cli import ArgumentParser, int_at_least
 from .synthetic import closed_mesh, deformed_batch, random_anchors, synthetic_dataset
-from .torch_arap import TorchARAP, rotations_from_svd
+from .arap import TorchARAP, rotations_from_svd
 
 TIMING_KEYS = ("data", "forward", "arap", "backward", "optimizer")
 
