@@ -192,7 +192,7 @@ def main() -> None:
         results.append(bench_checkpoint(path, args))
     print(f"# load after {_load()}")
     if args.json:
-        from warpshape.cache import atomic_write
+        from warpshape.files import atomic_write
 
         with atomic_write(args.json, "w") as fh:
             json.dump(dict(date=time.strftime("%Y-%m-%d %H:%M"), commit=_commit(), results=results), fh, indent=2)

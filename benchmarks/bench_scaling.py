@@ -29,7 +29,7 @@ import torch
 
 from warpshape.arap import ARAPSolver
 from warpshape.ops import spiral_gather, spiral_index
-from warpshape.profile import measure, synchronizer
+from warpshape.profiler import measure, synchronizer
 from warpshape.spirals import build_spirals
 from warpshape.synthetic import closed_mesh, deformed_batch, random_anchors
 

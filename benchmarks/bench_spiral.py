@@ -5,7 +5,7 @@
 Peers, on the same device and inputs:
 - ``torch index_select``: SpiralNet++'s gather (``x.index_select(1, spirals.view(-1))``) + Linear.
 - ``release indexing``: the authors' release, advanced indexing ``x[:, spirals]`` + Linear.
-Rows also compare the two forms of ``warpshape.nn.SpiralConv`` (gather then Linear, and Linear then
+Rows also compare the two forms of ``warpshape.layers.SpiralConv`` (gather then Linear, and Linear then
 Warp gather-sum) for a few channel pairs of the release's architecture.
 """
 
@@ -15,9 +15,9 @@ import argparse
 
 import torch
 
-from warpshape.nn import SpiralConv
+from warpshape.layers import SpiralConv
 from warpshape.ops import spiral_gather, spiral_index
-from warpshape.profile import measure, synchronizer
+from warpshape.profiler import measure, synchronizer
 from warpshape.spirals import build_spirals
 from warpshape.synthetic import closed_mesh
 

@@ -31,7 +31,7 @@ import sys
 
 from torch import nn
 from warpshape.model import ModelConfig
-from warpshape.nn import SpiralConv
+from warpshape.layers import SpiralConv
 from warpshape.train import trainer as T
 
 

@@ -18,7 +18,7 @@ import torch
 import trimesh
 
 from warpshape.model import ModelConfig, ShapePoseAutoencoder
-from warpshape.nn import SpiralConv
+from warpshape.layers import SpiralConv
 from warpshape.ops import CSR, _sparse_matmul_op, _spiral_gather_op, spiral_index
 from warpshape.spirals import build_spirals
 

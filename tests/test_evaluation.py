@@ -190,7 +190,7 @@ def test_evaluate_report(trained):
 
 
 def _run(tool, *args):
-    code = f"import sys; from warpshape.apps import {tool}; sys.exit({tool}(sys.argv[1:]))"
+    code = f"import sys; from warpshape.commands import {tool}; sys.exit({tool}(sys.argv[1:]))"
     return subprocess.run([sys.executable, "-c", code, *args], capture_output=True, text=True, timeout=300)
 
 

@@ -8,7 +8,7 @@ import torch
 import trimesh
 
 from warpshape.model import ModelConfig, ShapePoseAutoencoder
-from warpshape.nn import SpiralConv
+from warpshape.layers import SpiralConv
 
 SMALL = ModelConfig(shape_dim=3, pose_dim=5, shape_channels=(4, 8, 8, 8), pose_channels=(8, 8, 16, 16),
                     decoder_channels=(16, 16, 8, 8))
@@ -93,7 +93,7 @@ def test_encoders_compute_only_the_vertices_their_selection_keeps(mesh):
 def test_an_encoder_applies_a_down_sampling_that_is_not_a_selection(mesh):
     from warpshape.hierarchy import build_hierarchy
     from warpshape.model import SpiralEncoder
-    from warpshape.nn import Pool
+    from warpshape.layers import Pool
     from warpshape.spirals import build_spirals
 
     v, f = mesh

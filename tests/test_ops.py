@@ -1,4 +1,4 @@
-"""warpshape.ops / warpshape.nn: Warp kernels against torch references, gradients, bad input, quiet start."""
+"""warpshape.ops / warpshape.layers: Warp kernels against torch references, gradients, bad input, quiet start."""
 
 import subprocess
 import sys
@@ -9,7 +9,7 @@ import scipy.sparse as sp
 import torch
 
 from warpshape.hierarchy import build_hierarchy
-from warpshape.nn import Pool, SpiralConv, selected_rows
+from warpshape.layers import Pool, SpiralConv, selected_rows
 from warpshape.ops import CSR, sparse_matmul, spiral_gather, spiral_index
 from warpshape.spirals import build_spirals
 

@@ -15,7 +15,7 @@ KEYS = {"op", "backend", "device", "shape", "median_ms", "p10_ms", "p90_ms"}
 
 
 def _run(*args, timeout=120):
-    return subprocess.run([sys.executable, "-m", "warpshape.profile", *args], capture_output=True, text=True,
+    return subprocess.run([sys.executable, "-m", "warpshape.profiler", *args], capture_output=True, text=True,
                           timeout=timeout)
 
 

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 import torch
 
-from warpshape import apps
+from warpshape import commands
 from warpshape.datasets import load
 from warpshape.mesh import load_mesh, save_mesh
 from warpshape.model import ModelConfig
@@ -198,7 +198,7 @@ def test_register_cli(trained, decoded, tmp_path, capsys):
     out = tmp_path / "out" / "registered.obj"
     argv = ["--checkpoint", str(ckpt), "--mesh", str(tmp_path / "scan.ply"), "-o", str(out), "--scale", "0.01",
             "--correspondence", str(tmp_path / "c.npz"), "--png", str(tmp_path / "reg.png")]
-    assert apps.register_main(argv) == 0
+    assert commands.register_main(argv) == 0
     said = capsys.readouterr().out
     assert "registered" in said and "residual mean" in said
     rv, rf = load_mesh(out)
@@ -230,14 +230,14 @@ def test_register_cli_refuses_bad_input_before_any_work(trained, decoded, tmp_pa
              ("mm.ply", "times the size of the model's template"), ("fin.ply", "not a manifold surface")]
     for name, message in cases:
         out = tmp_path / f"{name}.out.ply"
-        _refused(apps.register_main, ["--checkpoint", str(ckpt), "--mesh", str(tmp_path / name), "-o", str(out)],
+        _refused(commands.register_main, ["--checkpoint", str(ckpt), "--mesh", str(tmp_path / name), "-o", str(out)],
                  capsys, message)
         assert not out.exists()
-    _refused(apps.register_main, ["--checkpoint", str(ckpt), "--mesh", str(tmp_path / "mm.ply"), "-o",
+    _refused(commands.register_main, ["--checkpoint", str(ckpt), "--mesh", str(tmp_path / "mm.ply"), "-o",
                                   str(tmp_path / "mm.ply")], capsys, "is also an input")
-    _refused(apps.register_main, ["--checkpoint", str(ckpt), "--mesh", str(tmp_path / "mm.ply"), "-o",
+    _refused(commands.register_main, ["--checkpoint", str(ckpt), "--mesh", str(tmp_path / "mm.ply"), "-o",
                                   str(tmp_path / "o.ply"), "--up", "w"], capsys, "expected an axis")
-    _refused(apps.register_main, ["--checkpoint", str(ckpt), "--mesh", str(tmp_path / "mm.ply"), "-o",
+    _refused(commands.register_main, ["--checkpoint", str(ckpt), "--mesh", str(tmp_path / "mm.ply"), "-o",
                                   str(tmp_path / "o.ply"), "--scale", "0"], capsys, "must be a finite number > 0")
 
 
@@ -253,7 +253,7 @@ def test_transfer_onto_a_foreign_mesh_keeps_its_own_vertices_and_faces(trained, 
     out = tmp_path / "out.ply"
     argv = ["--checkpoint", str(ckpt), "--shape", str(tmp_path / "shape.ply"), "--pose", str(tmp_path / "pose.obj"),
             str(tmp_path / "pose_other.ply"), "-o", str(out), "--scale", "0.01"]
-    assert apps.transfer_main(argv) == 0
+    assert commands.transfer_main(argv) == 0
     for k in range(2):
         rv, rf = load_mesh(tmp_path / f"out_{k:04d}.ply")
         assert rv.shape == v.shape
@@ -264,7 +264,7 @@ def test_transfer_onto_a_foreign_mesh_keeps_its_own_vertices_and_faces(trained, 
     capsys.readouterr()
     # The template-topology result is what the carried displacement follows: carrying the registered
     # mesh's own pose changes the input by no more than the model's auto-encoding error.
-    from warpshape.apps import read_model_mesh, transfer
+    from warpshape.commands import read_model_mesh, transfer
     from warpshape.register import carry_displacement
 
     canonical, reg = read_model_mesh(tmp_path / "shape.ply", model, 0.01)
@@ -284,10 +284,10 @@ def test_retrieve_and_interpolate_take_foreign_meshes(trained, decoded, tmp_path
     (tmp_path / "gallery").mkdir()
     for i in range(2):
         save_mesh(tmp_path / "gallery" / f"g{i}.obj", val.vertices[i + 1], val.faces)
-    assert apps.retrieve_main(["--checkpoint", str(ckpt), "--query", str(tmp_path / "q.ply"), "--by", "shape",
+    assert commands.retrieve_main(["--checkpoint", str(ckpt), "--query", str(tmp_path / "q.ply"), "--by", "shape",
                                "--folder", str(tmp_path / "gallery"), "--k", "2"]) == 0
     assert len(capsys.readouterr().out.strip().splitlines()) == 3
-    assert apps.interpolate_main(["--checkpoint", str(ckpt), "--from", str(tmp_path / "q.ply"), "--to",
+    assert commands.interpolate_main(["--checkpoint", str(ckpt), "--from", str(tmp_path / "q.ply"), "--to",
                                   str(tmp_path / "gallery" / "g0.obj"), "--what", "pose", "--steps", "3",
                                   "-o", str(tmp_path / "interp")]) == 0
     steps = sorted((tmp_path / "interp").iterdir())

@@ -18,8 +18,8 @@ import pytest
 import torch
 import trimesh
 
-from warpshape import apps, experiments
-from warpshape.cache import atomic_write
+from warpshape import commands, experiments
+from warpshape.files import atomic_write
 from warpshape.mesh import save_mesh
 from warpshape.model import load_model
 from warpshape.train import cli as train_cli
@@ -177,14 +177,14 @@ def test_outputs_that_cannot_be_written_are_refused_up_front(npz, run, meshes, t
     refused(train_cli.main, train_args(npz, blocker / "run"), capsys, f"{blocker} is a file, not a folder")
     refused(experiments.main, ["table1", "--dataset", str(npz), "--out", str(blocker / "x")], capsys,
             "is a file, not a folder")
-    refused(apps.transfer_main, ["--checkpoint", str(run), "--shape", str(a), "--pose", str(b),
+    refused(commands.transfer_main, ["--checkpoint", str(run), "--shape", str(a), "--pose", str(b),
                                  "-o", str(blocker / "out.obj")], capsys, "is a file, not a folder")
     # Tests run as root, who may write anywhere: os.access stands in for a read-only folder.
     import warpshape._cli
 
     monkeypatch.setattr(warpshape._cli.os, "access", lambda *args, **kw: False)
     refused(train_cli.main, train_args(npz, tmp_path / "ro" / "run"), capsys, "is not writable")
-    refused(apps.transfer_main, ["--checkpoint", str(run), "--shape", str(a), "--pose", str(b),
+    refused(commands.transfer_main, ["--checkpoint", str(run), "--shape", str(a), "--pose", str(b),
                                  "-o", str(tmp_path / "ro" / "out.obj")], capsys, "is not writable")
     assert blocker.read_text() == "x" and not (tmp_path / "ro").exists()
 
@@ -192,11 +192,11 @@ def test_outputs_that_cannot_be_written_are_refused_up_front(npz, run, meshes, t
 def test_no_command_overwrites_its_input(run, meshes, tmp_path, capsys):
     a, b = meshes
     before = b.read_bytes()
-    refused(apps.transfer_main, ["--checkpoint", str(run), "--shape", str(a), "--pose", str(b), "-o", str(b)],
+    refused(commands.transfer_main, ["--checkpoint", str(run), "--shape", str(a), "--pose", str(b), "-o", str(b)],
             capsys, f"{b}: is also an input")
-    refused(apps.transfer_main, ["--checkpoint", str(run), "--shape", str(a), "--pose", str(b),
+    refused(commands.transfer_main, ["--checkpoint", str(run), "--shape", str(a), "--pose", str(b),
                                  "-o", str(tmp_path / "out.obj"), "--png", str(a)], capsys, "is also an input")
-    refused(apps.eval_main, ["--checkpoint", str(run), "--json", str(run / "checkpoint.pt")], capsys,
+    refused(commands.eval_main, ["--checkpoint", str(run), "--json", str(run / "checkpoint.pt")], capsys,
             "is also an input")
     assert b.read_bytes() == before
 
@@ -207,12 +207,12 @@ def test_devices_this_machine_lacks(npz, run, meshes, tmp_path, capsys, monkeypa
     monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
     for device in ("cuda", "cuda:7"):
         refused(train_cli.main, train_args(npz, tmp_path / "r", "--device", device), capsys, "CUDA is not available")
-        refused(apps.eval_main, ["--checkpoint", str(run), "--device", device], capsys, "CUDA is not available")
-        refused(apps.transfer_main, [*transfer, "--device", device], capsys, "CUDA is not available")
+        refused(commands.eval_main, ["--checkpoint", str(run), "--device", device], capsys, "CUDA is not available")
+        refused(commands.transfer_main, [*transfer, "--device", device], capsys, "CUDA is not available")
     monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
     monkeypatch.setattr(torch.cuda, "device_count", lambda: 1)
-    for main, argv in ((train_cli.main, train_args(npz, tmp_path / "r")), (apps.transfer_main, transfer),
-                       (apps.eval_main, ["--checkpoint", str(run)])):
+    for main, argv in ((train_cli.main, train_args(npz, tmp_path / "r")), (commands.transfer_main, transfer),
+                       (commands.eval_main, ["--checkpoint", str(run)])):
         refused(main, [*argv, "--device", "cuda:7"], capsys, "--device cuda:7: this machine has 1 CUDA device (cuda:0)")
     refused(train_cli.main, train_args(npz, tmp_path / "r", "--device", "gpu"), capsys, "not a device name")
     assert not (tmp_path / "r").exists() and not (tmp_path / "o.obj").exists()
@@ -234,9 +234,9 @@ def test_data_that_cannot_make_a_model(tmp_path, capsys):
 # --------------------------------------------------------------------------------------------------
 def test_npz_datasets_work_in_every_tool(npz, run, meshes, tmp_path, capsys, monkeypatch):
     a, _ = meshes
-    assert apps.eval_main(["--checkpoint", str(run), "--json", str(tmp_path / "eval.json")]) == 0
+    assert commands.eval_main(["--checkpoint", str(run), "--json", str(tmp_path / "eval.json")]) == 0
     assert json.loads((tmp_path / "eval.json").read_text())["reconstruction_mm"]["mean"] > 0
-    assert apps.retrieve_main(["--checkpoint", str(run), "--query", str(a), "--by", "pose", "--k", "2",
+    assert commands.retrieve_main(["--checkpoint", str(run), "--query", str(a), "--by", "pose", "--k", "2",
                                "--dataset", str(npz)]) == 0
     assert len([line for line in capsys.readouterr().out.splitlines() if "tiny.npz[" in line]) == 2
     monkeypatch.chdir(tmp_path)
@@ -300,7 +300,7 @@ def test_edited_checkpoint_buffers_are_refused(run, meshes, tmp_path, capsys):
             load_model(path)
         assert message in str(e.value), (message, str(e.value))
     path = edit(cases[1][0])
-    refused(apps.transfer_main, ["--checkpoint", str(path), "--shape", str(a), "--pose", str(b),
+    refused(commands.transfer_main, ["--checkpoint", str(path), "--shape", str(a), "--pose", str(b),
                                  "-o", str(tmp_path / "o.obj")], capsys, "out of range")
     assert not (tmp_path / "o.obj").exists()
 
@@ -353,12 +353,12 @@ def test_careless_arguments_are_refused_before_any_data_is_made(npz, run, meshes
         (train_cli.main, train_args(npz, out, "--seed", "-1"), "argument --seed: must be >= 0, got -1"),
         (train_cli.main, ["--dataset-seed", "-3", "--out", str(out)], "argument --dataset-seed: must be >= 0, got -3"),
         (experiments.main, ["table1", "--seed", "-1", "--out", str(out)], "argument --seed: must be >= 0"),
-        (apps.eval_main, ["--checkpoint", str(run), "--seed", "-1"], "argument --seed: must be >= 0, got -1"),
+        (commands.eval_main, ["--checkpoint", str(run), "--seed", "-1"], "argument --seed: must be >= 0, got -1"),
         (train_cli.main, train_args(npz, out, "--lr", "inf"), "argument --lr: must be a finite number > 0, got inf"),
         (train_cli.main, train_args(npz, out, "--lr", "nan"), "must be a finite number > 0, got nan"),
-        (apps.transfer_main, [*transfer, "--scale", "0"], "argument --scale: must be a finite number > 0, got 0"),
-        (apps.transfer_main, [*transfer, "--scale", "-0.001"], "must be a finite number > 0, got -0.001"),
-        (apps.interpolate_main, ["--checkpoint", str(run), "--from", str(a), "--to", str(b), "--what", "pose",
+        (commands.transfer_main, [*transfer, "--scale", "0"], "argument --scale: must be a finite number > 0, got 0"),
+        (commands.transfer_main, [*transfer, "--scale", "-0.001"], "must be a finite number > 0, got -0.001"),
+        (commands.interpolate_main, ["--checkpoint", str(run), "--from", str(a), "--to", str(b), "--what", "pose",
                                  "-o", str(out), "--scale", "-1"], "argument --scale: must be a finite number > 0"),
         (train_cli.main, train_args(npz, out, "--num-shapes", "3", "--vertices", "900"),
          f"--num-shapes --vertices do not apply to --dataset {npz} (it takes --dataset-seed, --test-fraction, "
@@ -442,14 +442,14 @@ def test_meshes_orders_of_magnitude_from_the_training_size_are_warned_about(run,
     args = ["--checkpoint", str(run), "--shape", str(mm[0]), "--pose", str(mm[1])]
     with pytest.warns(UserWarning, match=r"A_mm\.obj \(and 1 more\): \d+x the size of the meshes the model was "
                                          r"trained on .* pass --scale 0\.001"):
-        assert apps.transfer_main([*args, "-o", str(tmp_path / "giant.obj")]) == 0
+        assert commands.transfer_main([*args, "-o", str(tmp_path / "giant.obj")]) == 0
     import warnings
 
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # at the right scale: no warning
-        assert apps.transfer_main([*args, "-o", str(tmp_path / "ok.obj"), "--scale", "0.001"]) == 0
+        assert commands.transfer_main([*args, "-o", str(tmp_path / "ok.obj"), "--scale", "0.001"]) == 0
     with pytest.warns(UserWarning, match=r"pass --scale 0\.001"):
-        apps.retrieve_main(["--checkpoint", str(run), "--query", str(mm[0]), "--by", "pose", "--k", "1",
+        commands.retrieve_main(["--checkpoint", str(run), "--query", str(mm[0]), "--by", "pose", "--k", "1",
                             "--dataset", str(npz)])
 
 
@@ -499,7 +499,7 @@ def test_unreadable_checkpoints_get_one_line_and_nothing_in_them_runs(run, tmp_p
         ("notes.pt", "not a readable checkpoint: not a checkpoint file at all"),
     ]
     for name, message in cases:
-        err = refused(apps.eval_main, ["--checkpoint", str(tmp_path / name)], capsys, message)
+        err = refused(commands.eval_main, ["--checkpoint", str(tmp_path / name)], capsys, message)
         assert "weights_only" not in err
     assert not marker.exists()
 

@@ -27,7 +27,7 @@ import torch
 import torch.distributed as dist
 from tqdm.auto import tqdm
 
-from warpshape.cache import atomic_write
+from warpshape.files import atomic_write
 from warpshape.checkpoint import CHECKPOINT_FORMAT, READING_OPTIONS, check_data, jsonable, read_checkpoint
 from warpshape.datasets import TripletSampler
 from warpshape.datasets.parametric import on_device

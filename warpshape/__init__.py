@@ -2,9 +2,16 @@
 
 An implementation of Zhou, Bhatnagar and Pons-Moll, "Unsupervised Shape and Pose Disentanglement for
 3D Meshes" (ECCV 2020), with its hot loops (spiral gather, ARAP local/global steps) as NVIDIA Warp kernels.
+
+The package's own namespace holds :func:`load_model` (a trained model from its checkpoint); the parts
+are its modules: ``warpshape.model``, ``warpshape.arap``, ``warpshape.datasets``, ``warpshape.register``,
+``warpshape.evaluation``, ``warpshape.train`` and the others listed in the README's layout. Importing
+it changes nothing in the environment.
 """
 
 __version__ = "0.1.0"
+
+__all__ = ["__version__", "load_model"]
 
 
 def __getattr__(name):
@@ -14,3 +21,7 @@ def __getattr__(name):
 
         return load_model
     raise AttributeError(f"module 'warpshape' has no attribute {name!r}")
+
+
+def __dir__():
+    return sorted(set(globals()) | set(__all__))

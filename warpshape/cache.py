@@ -1,9 +1,10 @@
-"""The on-disk cache (datasets, mesh hierarchies) and atomic file writes.
+"""The on-disk cache of generated datasets and mesh hierarchies.
 
 The cache lives in ``$WARPSHAPE_CACHE`` if set, else in the user's cache folder
 (``$XDG_CACHE_HOME/warpshape`` or ``~/.cache/warpshape``). Every entry is keyed by a hash of everything
-that produced it, written to a temporary file and renamed into place, so a reader never sees a
-half-written entry and a killed writer leaves only a stray temporary file.
+that produced it and written by :func:`warpshape.files.atomic_write` (a temporary file renamed into
+place), so a reader never sees a half-written entry and a killed writer leaves only a stray temporary
+file.
 """
 
 from __future__ import annotations
@@ -12,10 +13,11 @@ import contextlib
 import hashlib
 import json
 import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
+
+from .files import atomic_write
 
 
 def cache_root() -> Path:
@@ -70,53 +72,6 @@ def hash_key(*items) -> str:
             h.update(("json:" + json.dumps(item, sort_keys=True, default=str)).encode())
         h.update(b"\x00")
     return h.hexdigest()[:32]
-
-
-def _umask() -> int:
-    """The process's umask (read without changing it where ``/proc`` tells it)."""
-    try:
-        with open("/proc/self/status") as fh:
-            for line in fh:
-                if line.startswith("Umask:"):
-                    return int(line.split()[1], 8)
-    except (OSError, ValueError):
-        pass
-    mask = os.umask(0o022)  # elsewhere: the classic set-and-restore
-    os.umask(mask)
-    return mask
-
-
-def _file_mode(path) -> int:
-    """The permission bits a new file at ``path`` gets: an existing file's own, else ``0o666 & ~umask``
-    (what ``open(path, "w")`` gives)."""
-    try:
-        return os.stat(path).st_mode & 0o777
-    except OSError:
-        return 0o666 & ~_umask()
-
-
-@contextlib.contextmanager
-def atomic_write(path, mode: str = "wb"):
-    """Open a temporary file beside ``path``; on success fsync and rename it over ``path``.
-
-    On any exception the temporary file is removed and ``path`` is left as it was. The file gets the
-    permissions of an ordinary write (the file it replaces keeps its mode; a new one follows the umask),
-    not the ``0600`` of the temporary file.
-    """
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, mode) as fh:
-            os.chmod(tmp, _file_mode(path))
-            yield fh
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(tmp)
-        raise
 
 
 def save_npz(path, **arrays) -> None:

@@ -31,7 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from ._cli import ArgumentParser, check_writable, int_at_least, non_negative_float, parse_device
-from .cache import atomic_write
+from .files import atomic_write
 
 DEFAULT_OUT = "experiments"
 

@@ -194,7 +194,7 @@ def save_mesh(path, vertices, faces) -> None:
     """
     import trimesh
 
-    from .cache import atomic_write
+    from .files import atomic_write
 
     path = Path(path)
     suffix = path.suffix.lower()

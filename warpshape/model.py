@@ -27,7 +27,7 @@ from torch import nn
 
 from .hierarchy import Level, build_hierarchy, check_csr, check_index, from_arrays, level_sizes, to_arrays
 from .mesh import check_faces, check_vertices
-from .nn import Pool, SpiralConv, selected_rows
+from .layers import Pool, SpiralConv, selected_rows
 from .spirals import build_spirals, spiral_length
 
 NEGATIVE_SLOPE = 0.02  # LeakyReLU slope of the release

@@ -233,7 +233,7 @@ class SpiralIndex:
     Attributes:
         spirals: ``(R, L)`` int32, entries in ``[0, V]``; ``V`` is the zero padding row. ``R = V`` for
             the spirals of a whole mesh; a table of fewer rows gathers the spirals of some vertices only
-            (those a following selection keeps, see :class:`warpshape.nn.SpiralConv`).
+            (those a following selection keeps, see :class:`warpshape.layers.SpiralConv`).
         inverse: the transposed gather as a ``(V, R*L)`` :class:`CSR` matrix (row ``u`` lists the
             flattened output positions ``r*L + l`` that read vertex ``u``), used by the backward pass.
         gather: the gather itself as a ``(R*L, V)`` :class:`CSR` matrix (the backward of the

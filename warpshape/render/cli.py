@@ -143,7 +143,7 @@ def _checkpoint_data(args):
 def _checkpoint_strip(args) -> Path:
     """Fig. 6 of a checkpoint: from the first mesh of one subject of ``--split`` to that of the next,
     the shape code interpolated (pose kept) in one row, the pose code (shape kept) in the other."""
-    from ..apps import interpolate
+    from ..commands import interpolate
     from .figures import interpolation_strip
 
     path, _, model, ds, view = _checkpoint_data(args)

@@ -78,7 +78,7 @@ class Sheet:
 
 def save_png(fig, path) -> Path:
     """Write ``fig`` as PNG atomically (parent folders created) and release it."""
-    from ..cache import atomic_write
+    from ..files import atomic_write
 
     path = Path(path)
     try:

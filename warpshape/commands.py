@@ -29,7 +29,7 @@ import torch
 
 from ._cli import (ArgumentParser, check_writable, int_at_least, os_error_message, parse_device, positive_float,
                    refuse_overwriting_inputs)
-from .cache import atomic_write
+from .files import atomic_write
 from .datasets.cli import add_data_file_arguments
 from .mesh import MESH_SUFFIXES, list_mesh_files, load_mesh, save_mesh
 
