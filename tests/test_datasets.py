@@ -518,18 +518,6 @@ def test_data_preset_and_training_preset_are_both_reachable():
         assert dataset_options(parser.parse_args([*first, "--preset", "quick"])) == {}
 
 
-def test_marching_tetrahedra_sphere():
-    import trimesh
-
-    axis = np.linspace(-1.5, 1.5, 41)
-    x, y, z = np.meshgrid(axis, axis, axis, indexing="ij")
-    v, f = Q.marching_tetrahedra(np.sqrt(x**2 + y**2 + z**2) - 1.0, (-1.5, -1.5, -1.5), axis[1] - axis[0])
-    m = trimesh.Trimesh(v, f, process=False)
-    assert m.is_watertight and m.is_winding_consistent and len(m.split(only_watertight=False)) == 1
-    assert abs(m.volume - 4 / 3 * np.pi) < 0.02 * 4 / 3 * np.pi  # outward facing, the right size
-    np.testing.assert_allclose(np.linalg.norm(v, axis=1), 1.0, atol=0.01)
-
-
 @pytest.mark.parametrize("vertices", [0, 3])
 def test_smal_refuses_too_few_vertices_from_python(vertices):
     """The library says what was asked, not what the decimator inside it would complain about."""

@@ -9,9 +9,10 @@ The model, in the order a mesh is made:
    and sites ending in ``_l`` / ``_r`` are on the animal's left (``z < 0``) / right (``z > 0``).
 2. **Template surface.** Every bone (parent joint -> joint, joint -> site) is a tapered capsule; the
    surface is the zero set of their smooth union (polynomial smooth-min), polygonised once by marching
-   tetrahedra on a regular grid (a closed, manifold, single-component surface by construction) and
-   simplified with fast-simplification to about the requested vertex count.
-3. **Skinning weights.** Bone heat diffusion over the surface (:func:`skinning_weights`); a joint's
+   tetrahedra on a regular grid (a closed, manifold, single-component surface by construction;
+   :mod:`warpshape.geometry`) and simplified with fast-simplification to about the requested vertex count.
+3. **Skinning weights.** Bone heat diffusion over the surface (:func:`skinning_weights`, with
+   :func:`warpshape.geometry.bone_heat_weights`); a joint's
    weight is the sum over the bones it moves.
 4. **Shape** (``beta``, :data:`SHAPE_PARAMS`, 13 log-scale factors). Each bone gets a length factor and
    a girth factor (``exp`` of a sum of parameters); the rest skeleton is rebuilt with the scaled bone
@@ -32,6 +33,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..geometry import bone_heat_weights, marching_tetrahedra, relax_tangentially
 from .lbs import linear_blend_skinning, rodrigues
 
 # --------------------------------------------------------------------------------------------------
@@ -305,112 +307,9 @@ def _body_sdf_grid(lo: np.ndarray, shape, cell: float, bones: _Bones = BONES, k:
     return d
 
 
-# The six tetrahedra of the Kuhn (Freudenthal) split of a unit cube: walking from corner 000 to 111
-# along the axes in each of the 6 orders. Adjacent cubes split their shared faces the same way, so the
-# tetrahedra form a conforming mesh and the piecewise-linear isosurface is closed and manifold.
-def _kuhn_tets() -> np.ndarray:
-    from itertools import permutations
-
-    tets = []
-    for perm in permutations(range(3)):
-        c = np.zeros(3, dtype=np.int64)
-        corners = [c.copy()]
-        for axis in perm:
-            c[axis] += 1
-            corners.append(c.copy())
-        tets.append(corners)
-    return np.array(tets)  # (6, 4, 3)
-
-
-def marching_tetrahedra(values: np.ndarray, origin, cell: float) -> tuple[np.ndarray, np.ndarray]:
-    """Polygonise the zero level set of a sampled scalar field (negative inside).
-
-    Args:
-        values: ``(nx, ny, nz)`` float64 field at grid nodes; must be positive on the grid's boundary.
-        origin: ``(3,)`` position of node ``(0, 0, 0)`` (m).
-        cell: grid spacing (m).
-    Returns:
-        vertices ``(V, 3)`` float64 and faces ``(F, 3)`` int64 of a closed triangle mesh, outward facing.
-    """
-    # Keep nodes off the surface by a margin (a tenth of a cell): otherwise several grid edges cut the
-    # surface at one node and give coincident vertices and slivers that simplification chokes on.
-    margin = 0.1 * cell
-    values = np.where(np.abs(values) < margin, np.where(values < 0, -margin, margin), values)
-    nx, ny, nz = values.shape
-    flat = values.ravel()
-    idx = np.arange(flat.size).reshape(nx, ny, nz)
-    inside = values < 0
-    # active cubes: corners not all on one side
-    corner_inside = [inside[i : nx - 1 + i, j : ny - 1 + j, k : nz - 1 + k] for i in (0, 1) for j in (0, 1) for k in (0, 1)]
-    any_in = np.logical_or.reduce(corner_inside)
-    all_in = np.logical_and.reduce(corner_inside)
-    cubes = np.argwhere(any_in & ~all_in)  # (C, 3)
-    tets = _kuhn_tets()  # (6, 4, 3)
-    corners = cubes[:, None, None, :] + tets[None]  # (C, 6, 4, 3)
-    nodes = idx[corners[..., 0], corners[..., 1], corners[..., 2]].reshape(-1, 4)  # (T, 4)
-    ins = flat[nodes] < 0
-    count = ins.sum(axis=1)
-    cut = (count > 0) & (count < 4)  # tetrahedra the surface passes through
-    nodes, ins, count = nodes[cut], ins[cut], count[cut]
-    # inside corners first (stable), so each case has a fixed layout
-    order = np.argsort(~ins, axis=1, kind="stable")
-    n = np.take_along_axis(nodes, order, axis=1)
-
-    def edge(a, b):  # global key of the grid edge between nodes a and b
-        return np.minimum(a, b) * flat.size + np.maximum(a, b)
-
-    tris, refs = [], []  # refs: one outside node per triangle, to orient it
-    one = count == 1  # corner 0 inside
-    tris.append(np.stack([edge(n[one, 0], n[one, 1]), edge(n[one, 0], n[one, 2]), edge(n[one, 0], n[one, 3])], 1))
-    refs.append(n[one, 1])
-    three = count == 3  # corner 3 outside
-    tris.append(np.stack([edge(n[three, 3], n[three, 0]), edge(n[three, 3], n[three, 1]), edge(n[three, 3], n[three, 2])], 1))
-    refs.append(n[three, 3])
-    two = count == 2  # corners 0, 1 inside; the quad a-c, a-d, b-d, b-c
-    a, b, c, d = (n[two, i] for i in range(4))
-    tris.append(np.stack([edge(a, c), edge(a, d), edge(b, d)], 1))
-    refs.append(c)
-    tris.append(np.stack([edge(a, c), edge(b, d), edge(b, c)], 1))
-    refs.append(c)
-    keys = np.concatenate(tris)
-    ref = np.concatenate(refs)
-    uniq, faces = np.unique(keys.ravel(), return_inverse=True)
-    faces = faces.reshape(-1, 3).astype(np.int64)
-    na, nb = uniq // flat.size, uniq % flat.size
-    fa, fb = flat[na], flat[nb]
-    t = fa / (fa - fb)
-    coords = lambda m: np.stack(np.unravel_index(m, (nx, ny, nz)), axis=-1).astype(np.float64)  # noqa: E731
-    verts = np.asarray(origin) + cell * (coords(na) + t[:, None] * (coords(nb) - coords(na)))
-    p = verts[faces]
-    normal = np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
-    out = np.asarray(origin) + cell * coords(ref)
-    flip = np.einsum("fk,fk->f", normal, out - p.mean(axis=1)) < 0
-    faces[flip] = faces[flip][:, ::-1]
-    return verts, faces
-
-
 def _relax(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """Tangential Laplacian relaxation: even out the slivers quadric simplification leaves.
-
-    Each vertex moves towards the centroid of its one-ring, minus the normal component of that move,
-    so triangles become rounder while the surface stays where it is (to second order).
-    """
-    from warpshape.mesh import Template
-
-    A = Template.from_faces(faces, len(vertices)).adjacency()
-    inv_deg = 1.0 / np.asarray(A.sum(axis=1)).ravel()
-    v = vertices.copy()
-    for _ in range(RELAX_ITERATIONS):
-        p = v[faces]
-        fn = np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])  # area-weighted face normals
-        vn = np.zeros_like(v)
-        for k in range(3):
-            np.add.at(vn, faces[:, k], fn)
-        vn /= np.maximum(np.linalg.norm(vn, axis=1, keepdims=True), 1e-12)
-        move = (A @ v) * inv_deg[:, None] - v
-        move -= np.einsum("vk,vk->v", move, vn)[:, None] * vn
-        v += RELAX_STEP * move
-    return v
+    """Even out the slivers quadric simplification leaves (:func:`~warpshape.geometry.relax_tangentially`)."""
+    return relax_tangentially(vertices, faces, RELAX_ITERATIONS, RELAX_STEP)
 
 
 def build_template(num_vertices: int) -> tuple[np.ndarray, np.ndarray]:
@@ -446,55 +345,20 @@ def build_template(num_vertices: int) -> tuple[np.ndarray, np.ndarray]:
     return np.asarray(mesh.vertices, dtype=np.float64), np.asarray(mesh.faces, dtype=np.int64)
 
 
-def _cotan_laplacian(vertices: np.ndarray, faces: np.ndarray):
-    """Cotangent stiffness ``L`` (sparse ``(V, V)``, positive semi-definite) and lumped areas ``(V,)``."""
-    import scipy.sparse as sp
-
-    p = vertices[faces]
-    rows, cols, vals = [], [], []
-    for k in range(3):  # the angle at corner k weighs the opposite edge (k+1, k+2)
-        a, b = p[:, (k + 1) % 3] - p[:, k], p[:, (k + 2) % 3] - p[:, k]
-        cot = np.einsum("fk,fk->f", a, b) / np.maximum(np.linalg.norm(np.cross(a, b), axis=1), 1e-12)
-        i, j = faces[:, (k + 1) % 3], faces[:, (k + 2) % 3]
-        rows += [i, j]
-        cols += [j, i]
-        vals += [0.5 * cot, 0.5 * cot]
-    n = len(vertices)
-    W = sp.coo_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(n, n)).tocsr()
-    L = sp.diags(np.asarray(W.sum(axis=1)).ravel()) - W
-    area = 0.5 * np.linalg.norm(np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]), axis=1)
-    mass = np.zeros(n)
-    for k in range(3):
-        np.add.at(mass, faces[:, k], area / 3.0)
-    return L, mass
-
-
 def skinning_weights(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """Per-vertex bone weights ``(V, S)`` float64, rows summing to 1 (S = bones, see :data:`BONES`).
 
-    Bone heat (Baran and Popovic, "Automatic rigging and animation of 3D characters", 2007): each
-    vertex is attached to its nearest bone (nearest capsule surface, so a chest vertex belongs to the
-    spine and not to the buried top of a leg) with heat ``H = HEAT / d^2`` (``d`` its distance to that
-    bone's axis), and the weights diffuse over the surface: ``(L + M H) w_s = M H [nearest = s]`` with
-    the cotangent Laplacian ``L`` and lumped areas ``M``. Smooth across joints, local elsewhere, and
-    following the surface rather than straight-line distance.
+    Bone heat (:func:`~warpshape.geometry.bone_heat_weights`): each vertex is attached to its nearest
+    bone (nearest capsule surface, so a chest vertex belongs to the spine and not to the buried top of a
+    leg) with heat ``HEAT / d^2``, ``d`` its distance to that bone's axis, and the weights diffuse over
+    the surface.
     """
-    import scipy.sparse as sp
-    import scipy.sparse.linalg as spla
-
     t_raw, _, sdf = _capsule_coords(vertices)
     nearest = sdf.argmin(axis=1)
     axis = BONES.end - BONES.start
     t = np.clip(t_raw[np.arange(len(vertices)), nearest], 0.0, 1.0)
     d = np.linalg.norm(vertices - BONES.start[nearest] - t[:, None] * axis[nearest], axis=1)
-    L, mass = _cotan_laplacian(vertices, faces)
-    heat = mass * HEAT / np.maximum(d, 1e-3) ** 2
-    rhs = np.zeros((len(vertices), len(BONES.start)))
-    rhs[np.arange(len(vertices)), nearest] = heat
-    w = spla.splu((L + sp.diags(heat)).tocsc()).solve(rhs)
-    w = np.clip(w, 0.0, None)
-    w[w < SKIN_CUTOFF] = 0.0
-    return w / w.sum(axis=1, keepdims=True)
+    return bone_heat_weights(vertices, faces, nearest, d, len(BONES.start), HEAT, SKIN_CUTOFF)
 
 
 # --------------------------------------------------------------------------------------------------
