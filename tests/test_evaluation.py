@@ -30,7 +30,7 @@ TINY = dict(num_shapes=6, num_poses=4, vertices=500, test_fraction=0.34)
 
 
 @pytest.fixture(scope="module")
-def test_set():
+def held_out():
     return load("smal", split="test", quiet=True, **TINY)
 
 
@@ -53,20 +53,20 @@ class Oracle(torch.nn.Module):
         return torch.as_tensor(truth) + self.offset
 
 
-def test_pose_transfer_error_identity_and_offset(test_set):
-    pairs = pose_transfer_pairs(test_set.subjects, 10, seed=3)
-    assert np.all(test_set.subjects[pairs[:, 0]] != test_set.subjects[pairs[:, 1]])
-    np.testing.assert_array_equal(pairs, pose_transfer_pairs(test_set.subjects, 10, seed=3))
-    zero = pose_transfer_errors(Oracle(test_set), test_set, pairs)
+def test_pose_transfer_error_identity_and_offset(held_out):
+    pairs = pose_transfer_pairs(held_out.subjects, 10, seed=3)
+    assert np.all(held_out.subjects[pairs[:, 0]] != held_out.subjects[pairs[:, 1]])
+    np.testing.assert_array_equal(pairs, pose_transfer_pairs(held_out.subjects, 10, seed=3))
+    zero = pose_transfer_errors(Oracle(held_out), held_out, pairs)
     assert np.abs(zero).max() < 1e-3  # float32 round-off only, in mm
     # A rigid offset is removed by centring (the protocol compares centred meshes, no alignment) ...
-    shifted = pose_transfer_errors(Oracle(test_set, (0.003, 0.0, 0.004)), test_set, pairs)
+    shifted = pose_transfer_errors(Oracle(held_out, (0.003, 0.0, 0.004)), held_out, pairs)
     assert np.abs(shifted).max() < 1e-3
 
 
 @pytest.mark.parametrize("plus", ["alternate", "three fifths"])
-def test_pose_transfer_error_known_value(test_set, plus):
-    v = test_set.num_vertices
+def test_pose_transfer_error_known_value(held_out, plus):
+    v = held_out.num_vertices
     # P vertices move by +5 mm along x, the other V - P by -5 mm: the mean displacement is 5 u mm with
     # u = (2 P - V) / V. Centring subtracts it, leaving 5 (1 - u) on P vertices and 5 (1 + u) on the
     # rest: a mean of 5 (1 - u^2) mm (alternating signs: u = 0 for even V, 1 / V for odd V).
@@ -79,8 +79,8 @@ def test_pose_transfer_error_known_value(test_set, plus):
             sign = torch.where(positive, 1.0, -1.0)[None, :, None]
             return out + 0.005 * sign * torch.tensor([1.0, 0.0, 0.0])
 
-    pairs = pose_transfer_pairs(test_set.subjects, 6, seed=1)
-    err = pose_transfer_errors(Bumped(test_set), test_set, pairs)
+    pairs = pose_transfer_pairs(held_out.subjects, 6, seed=1)
+    err = pose_transfer_errors(Bumped(held_out), held_out, pairs)
     u = (2 * p - v) / v
     # float32 round-off leaves a relative error of about 1e-6 here; 5 sqrt(1 - u^2) would be 2 % off in
     # the "three fifths" case (u = 0.2), 2000 times the tolerance.
@@ -151,9 +151,9 @@ def test_pca_dims_and_quaternions():
     assert q[2, 0] >= 0 and np.isclose(np.linalg.norm(q[2]), 1)
 
 
-def test_same_subject_pairs(test_set):
-    pairs = same_subject_pairs(test_set.subjects, 20)
-    assert np.all(test_set.subjects[pairs[:, 0]] == test_set.subjects[pairs[:, 1]])
+def test_same_subject_pairs(held_out):
+    pairs = same_subject_pairs(held_out.subjects, 20)
+    assert np.all(held_out.subjects[pairs[:, 0]] == held_out.subjects[pairs[:, 1]])
     assert np.all(pairs[:, 0] != pairs[:, 1])
 
 

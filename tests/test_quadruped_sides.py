@@ -4,13 +4,33 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from warpshape.datasets import quadruped as Q
 
 
-def test_right_is_plus_z_in_the_right_handed_frame():
-    forward, up = np.array([1.0, 0.0, 0.0]), np.array([0.0, 1.0, 0.0])
-    np.testing.assert_array_equal(np.cross(forward, up), [0.0, 0.0, 1.0])
+def _joint(name: str) -> np.ndarray:
+    return Q.REST_JOINTS[Q.JOINT_NAMES.index(name)]
+
+
+def test_the_right_side_is_where_forward_cross_up_points_on_the_skeleton():
+    # The animal's own axes, read from its skeleton rather than assumed: forward from the pelvis to the
+    # head, up from the paws to the spine. Its right is forward x up in a right-handed frame.
+    paws = np.stack([_joint(f"{leg}_{s}") for leg in ("f_paw", "h_foot") for s in "lr"])
+    forward = _joint("head") - _joint("root")
+    up = _joint("spine2") - paws.mean(0)
+    right = np.cross(forward, up)
+    right /= np.linalg.norm(right)
+    assert right @ [0.0, 0.0, 1.0] > 0.9  # the module's documented frame: right is +z
+    middle = _joint("root")
+    for name in Q.JOINT_NAMES:
+        side = (_joint(name) - middle) @ right
+        if name.endswith("_r"):
+            assert side > 0.02, (name, side)
+        elif name.endswith("_l"):
+            assert side < -0.02, (name, side)
+        else:
+            assert abs(side) < 1e-12, (name, side)  # the midline
 
 
 def test_left_and_right_joints_and_sites_lie_on_their_sides():
@@ -26,11 +46,27 @@ def test_left_and_right_joints_and_sites_lie_on_their_sides():
             assert Q.PARENTS[l] == Q.PARENTS[r] or Q.JOINT_NAMES[Q.PARENTS[l]].endswith("_l")
 
 
-def test_relabelling_kept_the_geometry():
-    # Rest joints in joint order as they were before the labels were corrected (legs: front +z, front -z,
-    # hind +z, hind -z), so caches and pose parameters keep their meaning.
+def test_the_joint_order_that_pose_parameters_and_caches_rely_on():
+    # A pose is (J, 3) angles in joint order and cached datasets store poses: the legs' order (front
+    # right, front left, hind right, hind left) and the ears' must not move.
     z = Q.REST_JOINTS[:, 2]
     np.testing.assert_array_equal(z[[8, 9]], [0.045, -0.045])
     np.testing.assert_array_equal(z[15:31], np.repeat([0.085, -0.085, 0.085, -0.085], 4))
     assert Q.JOINT_NAMES[8] == "ear_r" and Q.JOINT_NAMES[15] == "f_shoulder_r" and Q.JOINT_NAMES[27] == "h_hip_l"
-    assert abs(Q.REST_JOINTS.sum() - 20.41) < 1e-9
+
+
+@pytest.mark.parametrize("joint", ["f_shoulder_r", "h_hip_l"])
+def test_bending_one_leg_moves_that_side_of_the_surface_only(joint):
+    """The labels, the skinning weights and the posing agree: swinging one leg moves the legs on that
+    side of the animal (its own) and leaves the other side's legs nearly where they were."""
+    model = Q.Quadruped(500)
+    joints, rest = model.shape(np.zeros((1, len(Q.SHAPE_PARAMS))))
+    theta = np.zeros((1, Q.NUM_JOINTS, 3))
+    theta[0, Q.JOINT_NAMES.index(joint), 2] = 0.6  # about +z: the leg swings forward
+    moved = np.linalg.norm(model.pose(joints, rest, theta) - model.pose(joints, rest, np.zeros_like(theta)), axis=-1)[0]
+    z, legs = rest[0, :, 2], rest[0, :, 1] < 0.3  # below the body: the four legs
+    right = joint.endswith("_r")
+    mine, other = legs & ((z > 0) == right), legs & ((z > 0) != right)
+    assert moved[mine].max() > 0.1  # the paw swings by tens of centimetres
+    # The other side's legs only follow the torso's skin, which the bone heat spreads a little.
+    assert moved[other].max() < 0.05 * moved[mine].max(), (moved[other].max(), moved[mine].max())
