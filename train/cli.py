@@ -22,8 +22,8 @@ import sys
 import threading
 from pathlib import Path
 
-from warpshape._cli import (ArgumentParser, check_writable, int_at_least, non_negative_float, os_error_message, parse_device,
-                            positive_float)
+from warpshape._cli import ArgumentParser, os_error_message
+from warpshape.checks import check_writable, int_at_least, non_negative_float, parse_device, positive_float
 
 from . import distributed
 from .rundir import RunLock, RunLocked, clear_run, holds_run

@@ -27,10 +27,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ._cli import (ArgumentParser, check_writable, int_at_least, os_error_message, parse_device, positive_float,
-                   refuse_overwriting_inputs)
-from .files import atomic_write
+from ._cli import ArgumentParser, os_error_message
+from .checks import check_writable, int_at_least, parse_device, positive_float, refuse_overwriting_inputs
 from .datasets.cli import add_data_file_arguments
+from .files import atomic_write
 from .mesh import MESH_SUFFIXES, list_mesh_files, load_mesh, save_mesh
 
 

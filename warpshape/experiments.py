@@ -30,7 +30,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ._cli import ArgumentParser, check_writable, int_at_least, non_negative_float, parse_device
+from ._cli import ArgumentParser
+from .checks import check_writable, int_at_least, non_negative_float, parse_device
 from .files import atomic_write
 
 DEFAULT_OUT = "experiments"

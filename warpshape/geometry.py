@@ -13,6 +13,8 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
+from .mesh import Template
+
 __all__ = ["marching_tetrahedra", "cotangent_laplacian", "relax_tangentially", "bone_heat_weights"]
 
 
@@ -111,8 +113,6 @@ def relax_tangentially(vertices: np.ndarray, faces: np.ndarray, iterations: int,
     Returns:
         ``(V, 3)`` float64 relaxed positions (a new array).
     """
-    from .mesh import Template
-
     A = Template.from_faces(faces, len(vertices)).adjacency()
     inv_deg = 1.0 / np.asarray(A.sum(axis=1)).ravel()
     v = np.array(vertices, dtype=np.float64)

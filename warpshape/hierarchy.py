@@ -23,7 +23,7 @@ import scipy.sparse as sp
 from scipy.spatial import cKDTree
 
 from .cache import cache_dir, hash_key, load_npz, save_npz
-from .mesh import check_faces, check_vertices
+from .checks import check_csr, check_faces, check_index, check_vertices
 
 _CACHE_VERSION = "hierarchy-v1"
 
@@ -291,47 +291,6 @@ def to_arrays(levels: list[Level]) -> dict[str, np.ndarray]:
             up = lv.up.tocsr()
             out[f"up_indptr{k}"], out[f"up_indices{k}"], out[f"up_data{k}"] = up.indptr, up.indices, up.data
     return out
-
-
-def check_index(a, high: int, name: str, shape=None) -> np.ndarray:
-    """``a`` as int64 after checking it is an integer array (of ``shape``) with values in ``[0, high)``.
-
-    Raises:
-        ValueError: naming ``name``, for another dtype or shape, or a value out of range.
-    """
-    a = np.asarray(a)
-    if not np.issubdtype(a.dtype, np.integer):
-        raise ValueError(f"{name}: expected integers, got {a.dtype}")
-    if shape is not None and a.shape != tuple(shape):
-        raise ValueError(f"{name}: expected shape {tuple(shape)}, got {a.shape}")
-    a = a.astype(np.int64)
-    if a.size and (a.min() < 0 or a.max() >= high):
-        bad = int(a.min()) if a.min() < 0 else int(a.max())
-        raise ValueError(f"{name}: index {bad} out of range [0, {high})")
-    return a
-
-
-def check_csr(indptr, indices, values, shape, names=("indptr", "indices", "values")) -> None:
-    """Raise ``ValueError`` (naming the array by ``names``) unless the arrays are a valid CSR matrix of
-    ``shape``: ``indptr`` has ``rows + 1`` integers rising from 0 to ``nnz``, ``indices`` ``nnz``
-    integers in ``[0, cols)``, ``values`` ``nnz`` finite numbers."""
-    rows, cols = (int(x) for x in shape)
-    p_name, i_name, v_name = names
-    indptr = check_index(indptr, np.iinfo(np.int64).max, p_name, (rows + 1,))
-    nnz = len(np.asarray(indices).reshape(-1))
-    if indptr[0] != 0:
-        raise ValueError(f"{p_name}: starts at {indptr[0]}, not 0")
-    drop = np.flatnonzero(np.diff(indptr) < 0)
-    if drop.size:
-        raise ValueError(f"{p_name}: decreases at row {int(drop[0])}")
-    if indptr[-1] != nnz:
-        raise ValueError(f"{p_name}: ends at {indptr[-1]}, but {i_name} holds {nnz} entries")
-    check_index(indices, cols, i_name, (nnz,))
-    values = np.asarray(values)
-    if values.shape != (nnz,) or not np.issubdtype(values.dtype, np.floating):
-        raise ValueError(f"{v_name}: expected ({nnz},) floats, got {values.shape} {values.dtype}")
-    if not np.isfinite(values).all():
-        raise ValueError(f"{v_name}: contains NaN or inf")
 
 
 def from_arrays(a: dict[str, np.ndarray], num_factors: int, name: str = "hierarchy") -> list[Level]:

@@ -9,8 +9,8 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from .hierarchy import check_index
-from .ops import CSR, SpiralIndex, check_backend, check_spirals, sparse_matmul, spiral_gather, spiral_index
+from .checks import check_backend, check_index, check_spirals
+from .ops import CSR, SpiralIndex, sparse_matmul, spiral_gather, spiral_index
 
 FORMS = ("auto", "gather", "gather-sum")
 

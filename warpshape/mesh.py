@@ -1,4 +1,5 @@
-"""Registered triangle meshes: reading, writing, validation and the shared :class:`Template` topology.
+"""Registered triangle meshes: reading, writing and the shared :class:`Template` topology (their checks,
+:func:`check_faces`, :func:`check_vertices` and :func:`check_manifold`, live in :mod:`warpshape.checks`).
 
 Conventions used throughout warpshape: ``V`` vertices ``(V, 3)`` float32 in metres, ``F`` faces
 ``(F, 3)`` int64 indexing into them, counter-clockwise seen from outside.
@@ -14,71 +15,9 @@ from pathlib import Path
 
 import numpy as np
 
+from .checks import check_faces, check_manifold, check_vertices  # noqa: F401  (warpshape.mesh's names too)
+
 MESH_SUFFIXES = (".obj", ".ply", ".off")
-
-
-# --------------------------------------------------------------------------------------------------
-# validation
-# --------------------------------------------------------------------------------------------------
-def check_faces(faces, num_vertices: int | None = None, name: str = "faces") -> np.ndarray:
-    """Validate a face array and return it as contiguous ``(F, 3)`` int64.
-
-    Raises ``ValueError`` for a non-``(F, 3)`` shape, an empty array, non-integer values, or indices
-    outside ``[0, num_vertices)``.
-    """
-    f = np.asarray(faces.detach().cpu().numpy() if hasattr(faces, "detach") else faces)
-    if f.ndim != 2 or f.shape[1] != 3:
-        raise ValueError(f"{name}: expected triangles of shape (F, 3), got shape {tuple(f.shape)}")
-    if f.shape[0] == 0:
-        raise ValueError(f"{name}: no faces")
-    if not np.issubdtype(f.dtype, np.integer):
-        if not np.all(np.isfinite(f)) or not np.all(f == np.round(f)):
-            raise ValueError(f"{name}: face indices must be integers")
-    f = np.ascontiguousarray(f, dtype=np.int64)
-    if f.min() < 0 or (num_vertices is not None and f.max() >= num_vertices):
-        bad = int(f.min()) if f.min() < 0 else int(f.max())
-        raise ValueError(
-            f"{name}: face index {bad} out of range for {num_vertices} vertices"
-            if num_vertices is not None
-            else f"{name}: negative face index {bad}"
-        )
-    return f
-
-
-def check_vertices(vertices, num_vertices: int | None = None, name: str = "vertices") -> None:
-    """Raise ``ValueError`` unless ``vertices`` is ``(..., V, 3)`` with finite values (and ``V`` as given)."""
-    shape = tuple(vertices.shape)
-    if len(shape) < 2 or shape[-1] != 3:
-        raise ValueError(f"{name}: expected shape (..., V, 3), got {shape}")
-    if num_vertices is not None and shape[-2] != num_vertices:
-        raise ValueError(f"{name}: has {shape[-2]} vertices, the topology has {num_vertices}")
-    finite = vertices.isfinite().all() if hasattr(vertices, "isfinite") else np.isfinite(vertices).all()
-    if not bool(finite):
-        raise ValueError(f"{name}: contains NaN or inf coordinates")
-
-
-def check_manifold(faces, name: str = "faces") -> None:
-    """Raise ``ValueError`` unless every edge of ``faces`` ``(F, 3)`` lies in at most two faces and no face
-    repeats a vertex.
-
-    An edge in three or more faces (a fin, a duplicated face) has no one-sided neighbourhood: surface
-    normals, closest-point correspondences and anything interpolated across it are ill defined there.
-    Boundary edges (one face) are allowed: scans are open surfaces.
-    """
-    f = check_faces(faces, name=name)
-    bad = (f[:, 0] == f[:, 1]) | (f[:, 1] == f[:, 2]) | (f[:, 2] == f[:, 0])
-    if bad.any():
-        k = int(np.flatnonzero(bad)[0])
-        raise ValueError(f"{name}: {int(bad.sum())} face(s) repeat a vertex (first: face {k}, {f[k].tolist()}); "
-                         "remove degenerate faces")
-    e = np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1)
-    edges, counts = np.unique(e, axis=0, return_counts=True)
-    over = counts > 2
-    if over.any():
-        k = int(np.flatnonzero(over)[0])
-        raise ValueError(f"{name}: not a manifold surface: {int(over.sum())} edge(s) lie in more than two faces "
-                         f"(first: vertices {int(edges[k, 0])}-{int(edges[k, 1])}, in {int(counts[k])} faces); "
-                         "repair the mesh (remove duplicated or fin faces)")
 
 
 # --------------------------------------------------------------------------------------------------

@@ -25,8 +25,8 @@ import numpy as np
 import torch
 from torch import nn
 
-from .hierarchy import Level, build_hierarchy, check_csr, check_index, from_arrays, level_sizes, to_arrays
-from .mesh import check_faces, check_vertices
+from .checks import check_csr, check_faces, check_index, check_vertices
+from .hierarchy import Level, build_hierarchy, from_arrays, level_sizes, to_arrays
 from .layers import Pool, SpiralConv, selected_rows
 from .spirals import build_spirals, spiral_length
 

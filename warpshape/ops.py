@@ -24,27 +24,12 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
+import warp as wp
 
 from . import _warp
-
-BACKENDS = ("warp", "torch")
-
-
-def check_backend(backend: str) -> None:
-    """Raise ``ValueError`` unless ``backend`` is one of :data:`BACKENDS` (``"warp"``, ``"torch"``)."""
-    if backend not in BACKENDS:
-        raise ValueError(f"unknown backend {backend!r}; expected one of {BACKENDS}")
-
-
-def _check_features(x: torch.Tensor, num_rows: int, name: str = "x") -> None:
-    if not isinstance(x, torch.Tensor):
-        raise TypeError(f"{name}: expected a torch.Tensor, got {type(x).__name__}")
-    if x.dim() != 3:
-        raise ValueError(f"{name}: expected shape (B, N, C), got {tuple(x.shape)}")
-    if x.shape[1] != num_rows:
-        raise ValueError(f"{name}: has {x.shape[1]} rows (vertices), the operator expects {num_rows}")
-    if x.dtype not in (torch.float32, torch.float64):
-        raise ValueError(f"{name}: dtype must be float32 or float64, got {x.dtype}")
+from .checks import OPS_BACKENDS as BACKENDS  # noqa: F401  (warpshape.ops.BACKENDS)
+from .checks import check_backend, check_features, check_spirals
+from .kernels import sparse, spiral
 
 
 # --------------------------------------------------------------------------------------------------
@@ -117,22 +102,16 @@ class CSR:
 
 def _feature_view(t: torch.Tensor, width: int):
     """Zero-copy flat Warp view of contiguous features as scalars or vec2/vec3/vec4 (``width``)."""
-    import warp as wp
-
-    from .kernels.sparse import feature_dtype
-
     scalar = wp.float64 if t.dtype == torch.float64 else wp.float32
-    return _warp.to_warp(t.reshape(-1, width) if width > 1 else t.reshape(-1), dtype=feature_dtype(scalar, width))
+    return _warp.to_warp(t.reshape(-1, width) if width > 1 else t.reshape(-1), dtype=sparse.feature_dtype(scalar, width))
 
 
 def _spmm_warp(a: CSR, x: torch.Tensor) -> torch.Tensor:
-    from .kernels import sparse as ksparse
-
     x = x.contiguous()
     out = torch.empty((x.shape[0], a.shape[0], x.shape[2]), dtype=x.dtype, device=x.device)
-    width = ksparse.vector_width(x.shape[2])
+    width = sparse.vector_width(x.shape[2])
     view = _warp.static_view if a.static else _warp.to_warp
-    ksparse.spmm(
+    sparse.spmm(
         view(a.indptr),
         view(a.indices),
         view(a.values),
@@ -206,7 +185,7 @@ def sparse_matmul(x: torch.Tensor, a: CSR, a_t: CSR | None = None, backend: str 
         ``(B, R, C)`` with ``x``'s dtype and device.
     """
     check_backend(backend)
-    _check_features(x, a.shape[1])
+    check_features(x, a.shape[1])
     if a.values.dtype != x.dtype or a.values.device != x.device:
         a = a.to(x.device, x.dtype)
         a_t = None if a_t is None else a_t.to(x.device, x.dtype)
@@ -267,26 +246,6 @@ class SpiralIndex:
                            static=self.static and spirals is self.spirals)
 
 
-def check_spirals(spirals, num_vertices: int | None = None, square: bool = True) -> torch.Tensor:
-    """Validate an ``(R, L)`` spiral table (entries in ``[0, V]``, ``V = num_vertices``) and return it as int64.
-
-    ``V`` defaults to ``R``. With ``square`` (the default) the table must have one row per vertex,
-    ``R = V``: a table of another mesh then fails here instead of reading the wrong vertices.
-    """
-    s = torch.as_tensor(spirals)
-    if s.dim() != 2 or s.shape[1] == 0:
-        raise ValueError(f"spirals: expected shape (V, L) with L >= 1, got {tuple(s.shape)}")
-    if s.dtype.is_floating_point or s.dtype == torch.bool:
-        raise ValueError(f"spirals: expected an integer tensor, got {s.dtype}")
-    v = s.shape[0] if num_vertices is None else int(num_vertices)
-    if square and s.shape[0] != v:
-        raise ValueError(f"spirals: has {s.shape[0]} rows, x has {v} vertices")
-    if s.numel() and (int(s.min()) < 0 or int(s.max()) > v):
-        raise ValueError(f"spirals: indices must lie in [0, {v}] ({v} is the zero padding), found "
-                         f"{int(s.min())}..{int(s.max())}")
-    return s.long()
-
-
 def spiral_index(spirals, dtype=torch.float32, num_vertices: int | None = None) -> SpiralIndex:
     """Prepare an ``(R, L)`` spiral table for :func:`spiral_gather` (int32 copy plus the inverse CSR).
 
@@ -319,14 +278,11 @@ def _spiral_gather_op(x: torch.Tensor, spirals: torch.Tensor, inv_indptr: torch.
 
 
 def _gather_warp(x: torch.Tensor, spirals: torch.Tensor, static: bool) -> torch.Tensor:
-    from .kernels import spiral as kspiral
-    from .kernels.sparse import vector_width
-
     x = x.contiguous()
     b, v, c = x.shape
     out = torch.empty((b, spirals.shape[0], spirals.shape[1] * c), dtype=x.dtype, device=x.device)
-    width = vector_width(c)
-    kspiral.gather(
+    width = sparse.vector_width(c)
+    spiral.gather(
         _feature_view(x, width),
         (_warp.static_view if static else _warp.to_warp)(spirals),
         _feature_view(out, width),
@@ -397,11 +353,11 @@ def spiral_gather(x: torch.Tensor, spirals, backend: str = "warp") -> torch.Tens
     """
     check_backend(backend)
     if isinstance(spirals, SpiralIndex):
-        _check_features(x, spirals.num_vertices)
+        check_features(x, spirals.num_vertices)
         index, table = spirals, spirals.spirals
     else:
         # Type, rank and dtype here; the vertex count is checked against the table just below.
-        _check_features(x, x.shape[1] if isinstance(x, torch.Tensor) and x.dim() == 3 else -1)
+        check_features(x, x.shape[1] if isinstance(x, torch.Tensor) and x.dim() == 3 else -1)
         table = check_spirals(spirals, x.shape[1]).to(x.device)
         index = None
     if backend == "torch":

@@ -48,7 +48,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import os
 import sys
 import tempfile
@@ -58,7 +57,8 @@ import warnings
 import numpy as np
 import torch
 
-from ._cli import ArgumentParser, int_at_least
+from ._cli import ArgumentParser
+from .checks import int_at_least
 from .synthetic import closed_mesh, deformed_batch, random_anchors, synthetic_dataset
 from .arap import TorchARAP, rotations_from_svd
 

@@ -45,7 +45,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from .mesh import check_faces, check_manifold
+from .checks import check_faces, check_manifold
 from .surface import SurfaceBVH, face_normals, surface_points, vertex_areas, vertex_normals
 
 __all__ = ["RegisterConfig", "Registration", "register", "carry_displacement", "axis_angle_matrix", "kabsch",

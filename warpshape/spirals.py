@@ -12,7 +12,8 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from .mesh import Template, check_faces
+from .checks import check_faces
+from .mesh import Template
 
 
 def one_ring_cycles(faces: np.ndarray, num_vertices: int) -> list[list[int]]:

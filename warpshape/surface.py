@@ -16,8 +16,12 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+import warp as wp
+
 from . import _warp
-from .mesh import check_faces
+from .checks import check_faces
+from .kernels.closest import closest_points
+from .kernels.launch import START, launch
 
 __all__ = ["SurfaceBVH", "surface_points", "vertex_areas", "vertex_normals", "face_normals"]
 
@@ -35,10 +39,7 @@ class SurfaceBVH:
     """
 
     def __init__(self, vertices: torch.Tensor, faces):
-        import warp as wp
-
-        _warp.init()
-        import warpshape.kernels.closest  # noqa: F401  (built quietly, after init)
+        _warp.init()  # quietly, before the first launch builds the kernel module
 
         v = self._check(vertices, None)
         f = check_faces(faces, v.shape[1])
@@ -103,9 +104,6 @@ class SurfaceBVH:
             ``faces (B, N)`` int64 (``-1``: none within ``max_dist``) and ``bary (B, N, 3)`` float32, no
             gradient; :func:`surface_points` turns them into positions.
         """
-        from warpshape.kernels.closest import closest_points
-        from warpshape.kernels.launch import START, launch
-
         if not isinstance(points, torch.Tensor) or points.shape[-1:] != (3,) or points.dim() not in (2, 3):
             raise ValueError(f"points: expected shape (B, N, 3) or (N, 3), got {tuple(getattr(points, 'shape', ()))}")
         if points.device != self.device:

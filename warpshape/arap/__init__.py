@@ -29,7 +29,8 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from ..mesh import Template, check_faces
+from ..checks import check_faces
+from ..mesh import Template
 from .common import ARAPStats, check_anchors, check_options, check_points, warn_unconverged
 from .components import Components
 from .reference import arap_energy, arap_reference, reference_operators, reference_rhs, reference_rotations

@@ -13,7 +13,7 @@ import torch
 from scipy.sparse.csgraph import connected_components
 from scipy.sparse.linalg import factorized
 
-from ..mesh import check_faces
+from ..checks import check_faces
 from .common import ARAPStats
 
 __all__ = ["reference_operators", "reference_rotations", "reference_rhs", "arap_reference", "arap_energy"]

@@ -10,7 +10,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from .._cli import int_at_least, positive_float
+from ..checks import int_at_least, positive_float
 
 
 def share(text: str) -> float:

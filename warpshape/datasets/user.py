@@ -25,7 +25,8 @@ from pathlib import Path
 import numpy as np
 from tqdm.auto import tqdm
 
-from ..mesh import check_faces, list_mesh_files, load_mesh
+from ..checks import check_faces
+from ..mesh import list_mesh_files, load_mesh
 from .base import DEFAULT_TEST_FRACTION, MeshDataset, cached_arrays, centre, split_dataset
 
 FOLDER_VERSION = 1

@@ -9,7 +9,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .._cli import ArgumentParser, check_writable, refuse_overwriting_inputs
+from .._cli import ArgumentParser
+from ..checks import check_writable, refuse_overwriting_inputs
 from .camera import VIEWS, View, dataset_view, resolve_view
 from .curves import training_curves
 from .figures import mesh_row

@@ -15,9 +15,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ..mesh import check_faces
 from .camera import resolve_view
-from .checks import as_array, check_meshes, check_titles
+from ..checks import as_array, check_faces, check_meshes, check_titles
 from .layout import Sheet, Windows
 from .raster import hide_frame, render_mesh
 from .style import MARGIN_COLOR, RESULT_COLOR, SOURCE_COLOR

@@ -13,9 +13,8 @@ from typing import NamedTuple, Sequence
 
 import numpy as np
 
-from ..mesh import check_faces
 from .camera import View, axis_vector, resolve_view
-from .checks import as_array, check_meshes
+from ..checks import as_array, check_faces, check_meshes
 from .style import DPI, ERROR_CMAP, PANEL_COLOR, PANEL_INCHES, RESULT_COLOR
 
 # Lights in camera coordinates (right, up, towards the eye): the key from the upper left, in front.
