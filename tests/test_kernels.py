@@ -20,8 +20,10 @@ def test_module_builds_for_cuda(name, tmp_path):
     wp = pytest.importorskip("warp")
     _warp.init()
     module = importlib.import_module(f"warpshape.kernels.{name}")
-    paths = wp.compile_aot_module(module, arch=[80, 90], module_dir=tmp_path, use_ptx=False)
-    assert len(paths) == 2 and all(p.is_file() and p.stat().st_size > 0 for p in paths)
+    wp.compile_aot_module(module, arch=[80, 90], module_dir=tmp_path, use_ptx=False)
+    cubins = sorted(tmp_path.rglob("*.cubin"))  # what it wrote (older Warp returns no paths)
+    assert [p.suffixes[-2] for p in cubins] == [".sm80", ".sm90"], cubins
+    assert all(p.stat().st_size > 0 for p in cubins)
 
 
 def test_chunks_cover_the_range_evenly():

@@ -147,7 +147,8 @@ class TrainConfig:
 
 
 def _seed(*parts: int) -> int:
-    return int(np.random.SeedSequence([int(p) for p in parts]).generate_state(1, np.uint64)[0] >> 1)
+    # Shifted as a Python int: NumPy before 2.0 refuses ``uint64 >> int`` (the value is the same).
+    return int(np.random.SeedSequence([int(p) for p in parts]).generate_state(1, np.uint64)[0]) >> 1
 
 
 class Trainer:
