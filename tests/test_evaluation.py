@@ -227,7 +227,7 @@ def test_cli_eval_transfer_interpolate_retrieve(trained, tmp_path):
     assert sorted(p.name for p in (tmp_path / "seq").iterdir()) == ["out_0000.obj", "out_0001.obj"]
 
     r = _run("interpolate_main", "--checkpoint", str(ckpt), "--from", str(tmp_path / "in" / "m0.obj"),
-             "--to", str(tmp_path / "in" / "m2.obj"), "--what", "pose", "--steps", "4", "-o", str(tmp_path / "interp"),
+             "--to", str(tmp_path / "in" / "m2.obj"), "--what", "pose", "--steps", "4", "--out", str(tmp_path / "interp"),
              "--png", str(tmp_path / "png" / "interp.png"))
     assert r.returncode == 0, r.stderr
     steps = sorted((tmp_path / "interp").iterdir())

@@ -289,6 +289,6 @@ def test_retrieve_and_interpolate_take_foreign_meshes(trained, decoded, tmp_path
     assert len(capsys.readouterr().out.strip().splitlines()) == 3
     assert commands.interpolate_main(["--checkpoint", str(ckpt), "--from", str(tmp_path / "q.ply"), "--to",
                                   str(tmp_path / "gallery" / "g0.obj"), "--what", "pose", "--steps", "3",
-                                  "-o", str(tmp_path / "interp")]) == 0
+                                  "--out", str(tmp_path / "interp")]) == 0
     steps = sorted((tmp_path / "interp").iterdir())
     assert len(steps) == 3 and load_mesh(steps[0])[0].shape == val.vertices[0].shape

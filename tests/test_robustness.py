@@ -359,7 +359,7 @@ def test_careless_arguments_are_refused_before_any_data_is_made(npz, run, meshes
         (commands.transfer_main, [*transfer, "--scale", "0"], "argument --scale: must be a finite number > 0, got 0"),
         (commands.transfer_main, [*transfer, "--scale", "-0.001"], "must be a finite number > 0, got -0.001"),
         (commands.interpolate_main, ["--checkpoint", str(run), "--from", str(a), "--to", str(b), "--what", "pose",
-                                 "-o", str(out), "--scale", "-1"], "argument --scale: must be a finite number > 0"),
+                                 "--out", str(out), "--scale", "-1"], "argument --scale: must be a finite number > 0"),
         (train_cli.main, train_args(npz, out, "--num-shapes", "3", "--vertices", "900"),
          f"--num-shapes --vertices do not apply to --dataset {npz} (it takes --dataset-seed, --test-fraction, "
          "--scale, --no-cache; --num-shapes is an option of smal, humans, hands, faces and mano; --vertices is an "

@@ -22,7 +22,7 @@ import sys
 import threading
 from pathlib import Path
 
-from warpshape._cli import ArgumentParser, os_error_message
+from warpshape._cli import DEVICE_HELP, ArgumentParser, os_error_message
 from warpshape.checks import check_writable, int_at_least, non_negative_float, parse_device, positive_float
 
 from . import distributed
@@ -39,15 +39,19 @@ def build_parser() -> argparse.ArgumentParser:
     p = ArgumentParser(
         prog="warpshape-train",
         description="Train the unsupervised shape/pose autoencoder (Zhou et al., ECCV 2020).",
+        examples=["warpshape-train --dataset smal",
+                  "warpshape-train --dataset smal --preset long --out runs/smal-long",
+                  "warpshape-train --dataset smal --resume",
+                  "warpshape-train --dataset ~/data/COMA --out runs/coma",
+                  "torchrun --nproc-per-node 2 -m warpshape.train --dataset smal --device cpu"],
     )
     add_dataset_arguments(p)
     t = p.add_argument_group("training")
     t.add_argument("--preset", choices=sorted(PRESETS), default="quick",
-                   help=f"training schedule. quick (default): a useful model in under 15 min on a 2-core CPU "
+                   help=f"training schedule. quick (default): a useful model on a small CPU "
                         f"({PRESETS['quick']['epochs']} epochs); long: the same over {PRESETS['long']['epochs']} "
-                        "epochs (under an hour); "
-                        "paper: the release's (200 epochs, batch 64), with smal's paper-sized data unless "
-                        "--data-preset says otherwise")
+                        "epochs; paper: the release's (200 epochs, batch 64), with smal's paper-sized data unless "
+                        "--data-preset says otherwise (the README has what each takes and reaches)")
     t.add_argument("--out", default=None, help=f"output folder (default {DEFAULT_OUT}/<dataset>)")
     t.add_argument("--epochs", type=int_at_least(1), default=None,
                    help="epochs (default: the preset's; with --resume, the run's own)")
@@ -57,7 +61,7 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--noise", type=non_negative_float, default=None, metavar="METRES",
                    help="amplitude of the pose encoder's uniform input noise (the augmentation T), metres "
                         "(default 0.01, the release's; 0.001 for data with expression classes, e.g. faces)")
-    t.add_argument("--device", default=None, help="cpu, cuda, cuda:1 ... (default: cuda if available)")
+    t.add_argument("--device", default=None, help=DEVICE_HELP)
     t.add_argument("--seed", type=int_at_least(0), default=0, help="seed of triplets, augmentation, anchors, weights")
     run = t.add_mutually_exclusive_group()
     run.add_argument("--resume", action="store_true",
@@ -66,7 +70,7 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--overwrite", action="store_true",
                      help="replace the run in OUT: its checkpoint, metrics, pictures and TensorBoard logs are "
                           "removed first (without this or --resume, a folder holding a run is refused)")
-    t.add_argument("--variant", choices=VARIANTS, default="full", help="Table 1 row (default full)")
+    t.add_argument("--variant", choices=VARIANTS, default="full", help="Table 1 row")
     t.add_argument("--arap-backend", choices=("warp", "torch", "numpy"), default="warp",
                    help="warp (default), torch (the same solver in plain torch ops; with --kernels torch no "
                         "Warp kernel runs) or numpy (the reference)")

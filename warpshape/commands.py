@@ -27,8 +27,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ._cli import ArgumentParser, os_error_message
-from .checks import check_writable, int_at_least, parse_device, positive_float, refuse_overwriting_inputs
+from ._cli import ArgumentParser, add_device_argument, device_from, os_error_message, refuse_option
+from .checks import check_writable, int_at_least, positive_float, refuse_overwriting_inputs
 from .datasets.cli import add_data_file_arguments
 from .files import atomic_write
 from .mesh import MESH_SUFFIXES, list_mesh_files, load_mesh, save_mesh
@@ -193,10 +193,10 @@ def retrieve(model, query: np.ndarray, gallery: np.ndarray, by: str, k: int) -> 
 # --------------------------------------------------------------------------------------------------
 # command-line tools
 # --------------------------------------------------------------------------------------------------
-def _parser(prog: str, description: str) -> argparse.ArgumentParser:
-    p = ArgumentParser(prog=prog, description=description)
+def _parser(prog: str, description: str, examples) -> argparse.ArgumentParser:
+    p = ArgumentParser(prog=prog, description=description, examples=examples)
     p.add_argument("--checkpoint", required=True, help="checkpoint.pt written by warpshape-train (or its folder)")
-    p.add_argument("--device", default="cpu", help="cpu (default), cuda, cuda:1 ...")
+    add_device_argument(p)
     return p
 
 
@@ -213,7 +213,7 @@ def _run_cli(parser: argparse.ArgumentParser, body, argv) -> int:
 def _model(args):
     from .model import load_model
 
-    return load_model(args.checkpoint, device=parse_device(args.device))
+    return load_model(args.checkpoint, device=device_from(args.device))
 
 
 def _view(args):
@@ -226,7 +226,7 @@ def _view(args):
 
 def _add_registration_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scale", type=positive_float, default=1.0,
-                   help="factor from the files' units to metres (default 1; 0.001 for millimetres)")
+                   help="factor from the files' units to metres (default 1: metres; 0.001 for millimetres)")
     p.add_argument("--up", default=None,
                    help="meshes of another topology are upright with this axis up (x, y, z, -x, ...): only turns "
                         "about the vertical are searched when registering them (default: any orientation)")
@@ -293,17 +293,25 @@ def _png(path: Path, draw) -> None:
     print(f"wrote {path}")
 
 
-def eval_main(argv=None) -> int:
-    """``warpshape-eval --checkpoint CK [--dataset D] [--split test] [--json OUT]``."""
+def eval_parser() -> argparse.ArgumentParser:
+    """The options of ``warpshape-eval``."""
     p = _parser("warpshape-eval", "Evaluate a trained model with the paper's protocols (pose transfer, PMD, "
-                "reconstruction, retrieval).")
+                "reconstruction, retrieval).", [
+                    "warpshape-eval --checkpoint runs/smal/checkpoint.pt --json eval.json",
+                    "warpshape-eval --checkpoint runs/amass --split validation"])
     p.add_argument("--dataset", default=None, help="dataset name or path (default: the checkpoint's)")
     p.add_argument("--split", default="test", choices=("train", "test", "all", "validation"),
                    help="split (default test; validation: AMASS's own)")
     add_data_file_arguments(p.add_argument_group("the paper's data files (with --dataset amass or mano)"))
-    p.add_argument("--pairs", type=int_at_least(2), default=256, help="pose-transfer pairs, both directions (default 256)")
-    p.add_argument("--seed", type=int_at_least(0), default=0, help="seed of the pair draw (default 0)")
-    p.add_argument("--json", default=None, help="also write the report as JSON here")
+    p.add_argument("--pairs", type=int_at_least(2), default=256, help="pose-transfer pairs, both directions")
+    p.add_argument("--seed", type=int_at_least(0), default=0, help="seed of the pair draw")
+    p.add_argument("--json", default=None, metavar="OUT.json", help="also write the report as JSON to this file")
+    return p
+
+
+def eval_main(argv=None) -> int:
+    """``warpshape-eval --checkpoint CK [--dataset D] [--split test] [--json OUT]``."""
+    p = eval_parser()
 
     def body(args):
         from .evaluation import evaluate, format_report
@@ -345,16 +353,25 @@ def _numbered(out: Path, count: int) -> list[Path]:
     return [out.with_name(f"{out.stem}_{i:04d}{out.suffix}") for i in range(count)]
 
 
-def transfer_main(argv=None) -> int:
-    """``warpshape-transfer --checkpoint CK --shape A.obj --pose B.obj [more or a folder] -o OUT.obj``."""
+def transfer_parser() -> argparse.ArgumentParser:
+    """The options of ``warpshape-transfer``."""
     p = _parser("warpshape-transfer", "Write the shape of one mesh in the pose of another; with several pose "
-                "meshes (or a folder: a motion) a numbered sequence OUT_0000.obj, OUT_0001.obj, ...")
+                "meshes (or a folder: a motion) a numbered sequence OUT_0000.obj, OUT_0001.obj, ...", [
+                    "warpshape-transfer --checkpoint runs/smal/checkpoint.pt --shape A.obj --pose B.obj -o out.obj",
+                    "warpshape-transfer --checkpoint runs/smal --shape A.obj --pose motion/ -o seq/out.obj --png seq.png",
+                    "warpshape-transfer --checkpoint runs/smal --shape scan_mm.ply --scale 0.001 --pose B.obj -o posed.ply"])
     p.add_argument("--shape", required=True, help="mesh giving the shape (any topology: another one is registered "
                    "first, and the result is that mesh itself, in the new pose)")
     p.add_argument("--pose", required=True, nargs="+", help="mesh(es) or folder(s) giving the pose(s), any topology")
     p.add_argument("-o", "--output", required=True, help="output mesh (.obj, .ply or .off)")
     _add_registration_arguments(p)
     p.add_argument("--png", default=None, help="also draw shape, poses and results (template topology) to this PNG")
+    return p
+
+
+def transfer_main(argv=None) -> int:
+    """``warpshape-transfer --checkpoint CK --shape A.obj --pose B.obj [more or a folder] -o OUT.obj``."""
+    p = transfer_parser()
 
     def body(args):
         out = Path(args.output)
@@ -393,25 +410,37 @@ def transfer_main(argv=None) -> int:
     return _run_cli(p, body, argv)
 
 
-def interpolate_main(argv=None) -> int:
-    """``warpshape-interpolate --checkpoint CK --from A.obj --to B.obj --what shape|pose --steps 8 -o DIR``."""
+def interpolate_parser() -> argparse.ArgumentParser:
+    """The options of ``warpshape-interpolate``."""
     p = _parser("warpshape-interpolate", "Interpolate linearly in the shape code (pose of --from kept) or in the "
-                "pose code (shape of --from kept); writes DIR/step_000.obj ...")
+                "pose code (shape of --from kept); writes DIR/step_000.obj ...", [
+                    "warpshape-interpolate --checkpoint runs/smal/checkpoint.pt --from A.obj --to B.obj --what shape "
+                    "--steps 8 --out interp/",
+                    "warpshape-interpolate --checkpoint runs/smal --from A.obj --to B.obj --what pose --out interp/ "
+                    "--format ply --png strip.png"])
     p.add_argument("--from", dest="start", required=True, help="start mesh (any topology; another one is registered)")
     p.add_argument("--to", dest="end", required=True, help="end mesh (any topology)")
     p.add_argument("--what", required=True, choices=("shape", "pose"), help="which code to interpolate")
-    p.add_argument("--steps", type=int_at_least(2), default=8, help="meshes including both ends (default 8)")
-    p.add_argument("-o", "--output", required=True, help="output folder")
-    p.add_argument("--format", default="obj", choices=("obj", "ply", "off"), help="mesh format (default obj)")
+    p.add_argument("--steps", type=int_at_least(2), default=8, help="meshes including both ends")
+    p.add_argument("--out", required=True, metavar="DIR", help="output folder (step_000.obj, step_001.obj, ...)")
+    refuse_option(p, "-o", "--output", message="names an output file in every warpshape command; warpshape-interpolate "
+                  "writes a folder of meshes: give it as --out DIR")
+    p.add_argument("--format", default="obj", choices=("obj", "ply", "off"), help="mesh format")
     _add_registration_arguments(p)
     p.add_argument("--png", default=None, help="also draw the strip to this PNG")
+    return p
+
+
+def interpolate_main(argv=None) -> int:
+    """``warpshape-interpolate --checkpoint CK --from A.obj --to B.obj --what shape|pose --steps 8 --out DIR``."""
+    p = interpolate_parser()
 
     def body(args):
         _check_axis(args)
-        out = Path(args.output)
-        steps = [("-o", out / f"step_{i:03d}.{args.format}") for i in range(args.steps)]
+        out = Path(args.out)
+        steps = [("--out", out / f"step_{i:03d}.{args.format}") for i in range(args.steps)]
         _check_outputs([*steps, ("--png", args.png)], [args.start, args.end, *_checkpoint_files(args)],
-                       folder=("-o", out))
+                       folder=("--out", out))
         model = _model(args)
         a = _read(args.start, model, args)[0]
         b = _read(args.end, model, args)[0]
@@ -430,13 +459,15 @@ def interpolate_main(argv=None) -> int:
     return _run_cli(p, body, argv)
 
 
-def retrieve_main(argv=None) -> int:
-    """``warpshape-retrieve --checkpoint CK --query Q.obj --by shape|pose --k 5 [--dataset D | --folder F]``."""
+def retrieve_parser() -> argparse.ArgumentParser:
+    """The options of ``warpshape-retrieve``."""
     p = _parser("warpshape-retrieve", "List the meshes nearest to a query by shape code or by pose code, over a "
-                "dataset split (default: the checkpoint's dataset, test split) or a folder of meshes.")
+                "dataset split (default: the checkpoint's dataset, test split) or a folder of meshes.", [
+                    "warpshape-retrieve --checkpoint runs/smal/checkpoint.pt --query Q.obj --by pose --k 5",
+                    "warpshape-retrieve --checkpoint runs/smal --query scan.ply --by shape --folder meshes/ --png near.png"])
     p.add_argument("--query", required=True, help="query mesh (any topology; another one is registered)")
     p.add_argument("--by", required=True, choices=("shape", "pose"), help="which code to compare")
-    p.add_argument("--k", type=int_at_least(1), default=5, help="how many neighbours (default 5)")
+    p.add_argument("--k", type=int_at_least(1), default=5, help="how many neighbours")
     p.add_argument("--dataset", default=None, help="dataset name or path to search (default: the checkpoint's)")
     p.add_argument("--split", default="test", choices=("train", "test", "all", "validation"),
                    help="dataset split (default test; validation: AMASS's own)")
@@ -444,6 +475,12 @@ def retrieve_main(argv=None) -> int:
     p.add_argument("--folder", default=None, help="search the meshes of this folder (any topology) instead of a dataset")
     _add_registration_arguments(p)
     p.add_argument("--png", default=None, help="also draw the query and its neighbours to this PNG")
+    return p
+
+
+def retrieve_main(argv=None) -> int:
+    """``warpshape-retrieve --checkpoint CK --query Q.obj --by shape|pose --k 5 [--dataset D | --folder F]``."""
+    p = retrieve_parser()
 
     def body(args):
         _check_axis(args)
@@ -473,19 +510,28 @@ def retrieve_main(argv=None) -> int:
     return _run_cli(p, body, argv)
 
 
-def register_main(argv=None) -> int:
-    """``warpshape-register --checkpoint CK --mesh scan.ply -o registered.ply [--correspondence out.npz]``."""
+def register_parser() -> argparse.ArgumentParser:
+    """The options of ``warpshape-register``."""
     p = _parser("warpshape-register", "Register a triangle mesh of any topology (a scan, a mesh from another source) "
                 "onto the model's template: writes the template laid over it, in its frame and units, and "
                 "optionally the dense correspondence (each input vertex: a template face and barycentric "
-                "coordinates).")
+                "coordinates).", [
+                    "warpshape-register --checkpoint runs/smal/checkpoint.pt --mesh scan.ply -o registered.ply "
+                    "--correspondence corr.npz --png reg.png",
+                    "warpshape-register --checkpoint runs/smal --mesh scan_mm.obj --scale 0.001 --up z -o registered.ply"])
     p.add_argument("--mesh", required=True, help="the mesh to register (.obj, .ply or .off)")
     p.add_argument("-o", "--output", required=True, help="the registered template mesh (.obj, .ply or .off)")
     p.add_argument("--correspondence", default=None, help="also write the correspondence here (.npz: faces, bary, "
                    "residual_mm per input vertex; rotation, translation, scale to the model's frame)")
     _add_registration_arguments(p)
-    p.add_argument("--seed", type=int, default=0, help="seed of the input vertices the fit measures (default 0)")
+    p.add_argument("--seed", type=int_at_least(0), default=0, help="seed of the input vertices the fit measures")
     p.add_argument("--png", default=None, help="also draw input, registration and residual colours to this PNG")
+    return p
+
+
+def register_main(argv=None) -> int:
+    """``warpshape-register --checkpoint CK --mesh scan.ply -o registered.ply [--correspondence out.npz]``."""
+    p = register_parser()
 
     def body(args):
         from .register import RegisterConfig, register

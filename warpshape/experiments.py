@@ -30,7 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ._cli import ArgumentParser
+from ._cli import DEVICE_HELP, ArgumentParser
 from .checks import check_writable, int_at_least, non_negative_float, parse_device
 from .files import atomic_write
 
@@ -388,28 +388,37 @@ def build_parser() -> argparse.ArgumentParser:
     from .datasets import add_dataset_arguments
     from .train.trainer import PRESETS, VARIANTS
 
-    p = ArgumentParser(prog="warpshape-experiment", description=__doc__.split("\n\n")[0])
+    p = ArgumentParser(
+        prog="warpshape-experiment",
+        description="The paper's tables, reproduced on data warpshape can make: table1 trains and evaluates the "
+                    "four variants of Table 1, table2 retrieves by shape and pose code from table1's full run, "
+                    "extrapolation runs COMA's leave-one-expression-class-out protocol (12 folds). All three "
+                    "share one folder (--out); finished runs are not trained again, stopped ones continue.",
+        examples=["warpshape-experiment table1 --dataset smal",
+                  "warpshape-experiment table2 --dataset smal",
+                  "warpshape-experiment extrapolation --dataset faces --jobs 2",
+                  "warpshape-experiment table1 --dataset smal --preset long --jobs 2 --seed 1 --variant full "
+                  "--variant no-arap --out experiments/table1-long-seed1"])
     p.add_argument("experiment", choices=("table1", "table2", "extrapolation"), help="which table to reproduce")
     add_dataset_arguments(p)
     p.add_argument("--preset", choices=sorted(PRESETS), default="quick",
-                   help="training schedule per run (quick: minutes on a CPU; long: under an hour; paper: the release's, with smal's "
-                        "paper-sized data unless --data-preset says otherwise)")
+                   help="training schedule per run, as warpshape-train's --preset (quick, long, or paper: the "
+                        "release's, with smal's paper-sized data unless --data-preset says otherwise)")
     p.add_argument("--epochs", type=int_at_least(1), default=None, help="epochs per run (default: the preset's)")
     p.add_argument("--batch-size", type=int_at_least(1), default=None, help="batch size (default: the preset's)")
     p.add_argument("--noise", type=non_negative_float, default=None, metavar="METRES",
                    help="amplitude of the pose encoder's uniform input noise, metres (default 0.01, the release's; "
                         "0.001 for data with expression classes, e.g. faces)")
-    p.add_argument("--seed", type=int_at_least(0), default=0, help="one seed for every run (default 0)")
+    p.add_argument("--seed", type=int_at_least(0), default=0, help="one seed for every run")
     p.add_argument("--out", default=None,
                    help=f"folder of the runs and tables, shared by the experiments (default {DEFAULT_OUT}/<dataset>)")
-    p.add_argument("--device", default=None, help="cpu, cuda ... (default: cuda if available)")
-    p.add_argument("--pairs", type=int_at_least(2), default=256, help="pose-transfer pairs for evaluation (default 256)")
-    p.add_argument("--val-pairs", type=int_at_least(0), default=64,
-                   help="pairs for the per-epoch validation (default 64)")
+    p.add_argument("--device", default=None, help=DEVICE_HELP)
+    p.add_argument("--pairs", type=int_at_least(2), default=256, help="pose-transfer pairs for evaluation")
+    p.add_argument("--val-pairs", type=int_at_least(0), default=64, help="pairs for the per-epoch validation")
     p.add_argument("--jobs", type=int_at_least(1), default=1,
                    help="table1 and extrapolation: train this many variants (folds) at once, each in its own "
-                        "process with its share of the CPU threads (default 1; on a 2-core CPU two one-thread "
-                        "runs side by side do about 1.5x the work of one two-thread run)")
+                        "process with its share of the CPU threads (default 1; on a small CPU, one-thread runs "
+                        "side by side do more work than one run on every thread: README, benchmarks/RESULTS.md)")
     p.add_argument("--variant", choices=VARIANTS, action="append", default=None,
                    help="table1: a variant to train and tabulate, repeat for several (default all four); "
                         "extrapolation: the one variant to train per fold (default full)")

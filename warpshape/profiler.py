@@ -57,7 +57,7 @@ import warnings
 import numpy as np
 import torch
 
-from ._cli import ArgumentParser
+from ._cli import ArgumentParser, add_device_argument, device_from
 from .checks import int_at_least
 from .synthetic import closed_mesh, deformed_batch, random_anchors, synthetic_dataset
 from .arap import TorchARAP, rotations_from_svd
@@ -406,21 +406,24 @@ def build_parser() -> argparse.ArgumentParser:
     p = ArgumentParser(
         prog="warpshape-profile",
         description="Time every Warp kernel family of warpshape against its torch and NumPy counterparts "
-                    "(median ms, p10-p90 spread, ratio to Warp). Defaults run in about a minute on a 2-core "
-                    "CPU; benchmarks/ has the issue's larger batches.",
+                    "(median ms, p10-p90 spread, ratio to Warp). The defaults are a quick look; the "
+                    "benchmarks in benchmarks/ time the training's sizes.",
+        examples=["warpshape-profile",
+                  "warpshape-profile --train-step --threads 1 --json profile.json",
+                  "warpshape-profile --device cuda --batch 32 --train-step"],
     )
-    p.add_argument("--device", choices=("cpu", "cuda"), default="cpu", help="where to run (default: cpu)")
+    add_device_argument(p)
     p.add_argument("--vertices", type=int_at_least(200), default=6890,
                    help="mesh size V (default 6890, the SMPL template's; at least 200)")
     p.add_argument("--batch", type=int_at_least(1), default=8,
-                   help="meshes per batch B (default 8, kept small for the CPU; training uses 64)")
+                   help="meshes per batch B (default 8, kept small for the CPU; the paper's training uses 64)")
     p.add_argument("--channels", type=int_at_least(1), default=16,
                    help="feature channels C of the gather and pooling ops (default 16)")
     p.add_argument("--repeat", type=int_at_least(1), default=5,
                    help="timed calls per op after the first (default 5)")
     p.add_argument("--threads", type=int_at_least(1), default=None,
-                   help="torch intra-op threads (default: torch's choice; 1 matches Warp's one CPU thread and "
-                        "avoids stalls when other jobs share the cores)")
+                   help="CPU threads of torch and of the Warp launches (default: torch's choice; 1 avoids stalls "
+                        "when other jobs share the cores)")
     p.add_argument("--json", metavar="OUT.json", help="also write the records to this file")
     p.add_argument("--train-step", action="store_true",
                    help="also time Trainer.step split into data/forward/arap/backward/optimizer, Warp vs torch kernels")
@@ -432,8 +435,12 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    if args.device == "cuda" and not torch.cuda.is_available():
-        parser.error("--device cuda: torch sees no CUDA device here")
+    try:
+        device = device_from(args.device)
+    except ValueError as exc:
+        parser.error(str(exc))
+    if device.type == "cuda" and device.index is None:
+        device = torch.device("cuda", torch.cuda.current_device())
     if args.json:
         folder = os.path.dirname(os.path.abspath(args.json))
         if not os.path.isdir(folder):
@@ -449,7 +456,6 @@ def main(argv=None) -> int:
     _warp.init()
     if args.threads:
         torch.set_num_threads(args.threads)
-    device = torch.device("cuda:0" if args.device == "cuda" else "cpu")
     sync = synchronizer(device)
     start = time.perf_counter()
     vertices, faces = closed_mesh(args.vertices)

@@ -9,19 +9,20 @@ from pathlib import Path
 
 import numpy as np
 
-from .._cli import ArgumentParser
+from .._cli import ArgumentParser, refuse_option
 from ..checks import check_writable, refuse_overwriting_inputs
 from .camera import VIEWS, View, dataset_view, resolve_view
 from .curves import training_curves
 from .figures import mesh_row
 from .model_grid import grid_indices, model_pose_transfer_grid
 
-_EPILOG = """examples:
-  warpshape-render a.obj b.ply c.off -o row.png
-  warpshape-render --curves runs/smal/metrics.jsonl -o curves.png
-  warpshape-render --checkpoint runs/smal/checkpoint.pt --grid 4 -o grid.png
-  warpshape-render --checkpoint runs/smal/checkpoint.pt --strip 6 -o strip.png
-"""
+EXAMPLES = (
+    "warpshape-render a.obj b.ply c.off -o row.png",
+    "warpshape-render a.obj b.ply --panel-scale each --titles A,B -o row.png",
+    "warpshape-render --curves runs/smal/metrics.jsonl -o curves.png",
+    "warpshape-render --checkpoint runs/smal/checkpoint.pt --grid 4 -o grid.png",
+    "warpshape-render --checkpoint runs/smal/checkpoint.pt --strip 6 -o strip.png",
+)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -30,8 +31,7 @@ def build_parser() -> argparse.ArgumentParser:
         description="Shaded PNG pictures of meshes (headless): a row of mesh files, a run's training "
                     "curves, or a pose-transfer grid or interpolation strip from a trained checkpoint. Give exactly one of "
                     "MESH files, --curves or --checkpoint.",
-        epilog=_EPILOG,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
+        examples=EXAMPLES,
     )
     p.add_argument("meshes", nargs="*", metavar="MESH",
                    help="mesh files (.obj, .ply, .off) to draw side by side at one scale")
@@ -40,7 +40,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--checkpoint", metavar="CK",
                    help="a warpshape-train checkpoint.pt (or its folder): draw a pose-transfer grid")
     p.add_argument("--grid", type=int, default=4, metavar="N",
-                   help="with --checkpoint: N shape sources x N pose sources (default 4)")
+                   help="with --checkpoint: N shape sources x N pose sources, 1 to 12 (default 4)")
     p.add_argument("--strip", type=int, default=None, metavar="S",
                    help="with --checkpoint: draw the paper's Fig. 6 instead of the grid: S meshes from one "
                         "held-out subject to another, interpolating the shape code (pose kept) in one row and "
@@ -58,9 +58,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--elevation", type=float, default=None, help="degrees above the ground (-90..90)")
     p.add_argument("--up", default=None, help="the meshes' up axis: x, y, z, -x, -y or -z")
     p.add_argument("--forward", default=None, help="the meshes' forward axis (perpendicular to --up)")
-    p.add_argument("--scale", default="shared", choices=("shared", "each"),
+    p.add_argument("--panel-scale", default="shared", choices=("shared", "each"),
                    help="shared (default): all panels at one metric scale, so sizes compare; "
                         "each: every mesh fills its panel")
+    refuse_option(p, "--scale", message="is a unit factor in the other warpshape commands; warpshape-render's "
+                  "choice of panel scale is --panel-scale shared|each")
     p.add_argument("--titles", default=None, metavar="A,B,...",
                    help="comma-separated captions for the MESH files (default their file names)")
     p.add_argument("--title", default=None, help="a line above the picture")
@@ -121,7 +123,7 @@ def _mesh_files(args) -> Path:
     if len(titles) != len(args.meshes):
         raise ValueError(f"--titles: {len(titles)} titles for {len(args.meshes)} meshes")
     meshes = [load_mesh(m) for m in args.meshes]
-    return mesh_row(meshes, args.output, titles, view=view, title=args.title, scale=args.scale)
+    return mesh_row(meshes, args.output, titles, view=view, title=args.title, scale=args.panel_scale)
 
 
 def _checkpoint_data(args):
@@ -158,7 +160,7 @@ def _checkpoint_strip(args) -> Path:
                            f"to subject {int(ds.subjects[first[1]])}")
     return interpolation_strip(rows, model.faces.cpu().numpy(), args.output,
                                label=["shape code (pose kept)", "pose code (shape kept)"], title=title, view=view,
-                               scale=args.scale)
+                               scale=args.panel_scale)
 
 
 def _checkpoint_grid(args) -> Path:
@@ -180,7 +182,7 @@ def _checkpoint_grid(args) -> Path:
               f"{len(extra)} shape row(s) come from the {other_split} split", file=sys.stderr)
     title = args.title or f"pose transfer, {path.parent.name or path.name} ({ds.name})"
     return model_pose_transfer_grid(model, args.output, rows, ds, cols, error=not args.no_error, title=title,
-                                    view=view, scale=args.scale)
+                                    view=view, scale=args.panel_scale)
 
 
 if __name__ == "__main__":
