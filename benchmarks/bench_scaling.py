@@ -66,7 +66,7 @@ def main() -> None:
     p.add_argument("--batches", type=int, nargs="+", default=[1, 8, 32, 128])
     p.add_argument("--vertices-at", type=int, default=3500, help="V of the B sweep")
     p.add_argument("--channels", type=int, default=16)
-    p.add_argument("--length", type=int, default=25, help="spiral length L (the issue's 25)")
+    p.add_argument("--length", type=int, default=25, help="spiral length L (default 25)")
     p.add_argument("--repeat", type=int, default=3)
     p.add_argument("--device", default="cpu")
     args = p.parse_args()

@@ -7,13 +7,13 @@
 Each run trains the paper's full method (cross- and self-consistency, one ARAP step per batch) on
 ``smal`` data and evaluates every ``--eval-every`` steps: pose-transfer error (the eval's protocol: 64
 pairs of different subjects, centred, no alignment) and reconstruction error (64 meshes), on the
-training data's held-out subjects (``--eval-set test``, round 1) or on 20 subjects no setting trains on
-(``--eval-set new``, round 2). ``DIR/<setting>.jsonl`` gets one line per evaluation: ``step``,
+training data's held-out subjects (``--eval-set test``, the first block of settings) or on 20 subjects
+no setting trains on (``--eval-set new``, the later blocks). ``DIR/<setting>.jsonl`` gets one line per evaluation: ``step``,
 ``train_seconds`` (wall time of the training steps only, evaluations excluded), ``pose_transfer_mm``,
-``reconstruction_mm``, ``lr``, ``batch``. Round 1 (the first block of :data:`SETTINGS`, ``--steps
-2160``) varies one lever each of ``baseline``, the quick preset of commit 3bb3eaa: 40 x 24 meshes (864
-for training), batch 8, AdamW 1e-3 in one cosine cycle, 4 levels. Round 2 (``--steps 3240 --eval-set
-new``) starts from round 1's outcome. Every setting names its data size, so a rerun trains on what the
+``reconstruction_mm``, ``lr``, ``batch``. :data:`SETTINGS` holds three blocks, each varying one lever
+at a time from a base: the first (``--steps 2160``) from ``baseline``, the quick preset of commit
+3bb3eaa: 40 x 24 meshes (864 for training), batch 8, AdamW 1e-3 in one cosine cycle, 4 levels; the
+second (``--steps 3240 --eval-set new``) from the first's outcome; the third from the second's. Every setting names its data size, so a rerun trains on what the
 recorded one did whatever the dataset's default is now. Runs are independent processes; two can share
 the 2-core machine with ``--threads 1`` each (their minutes then come from the same contention).
 """
@@ -34,7 +34,7 @@ import torch
 
 # name -> overrides: "data" (smal options), "model" (ModelConfig fields), "train" (TrainConfig fields),
 # "batch", "lr", "warmup" (linear warm-up steps before the cosine), "steps_scale" (of --steps).
-OLD_DATA = {"num_shapes": 40}  # the default smal size of rounds 1 and 2 (now 160 subjects)
+OLD_DATA = {"num_shapes": 40}  # the smal size of the first two blocks' base (the default is now 160 subjects)
 SETTINGS = {
     "baseline": {"data": OLD_DATA},
     "fresh-poses": {"data": {**OLD_DATA, "num_poses": 240}},  # ~8,600 training meshes: each seen about twice
@@ -54,7 +54,7 @@ SETTINGS = {
     "levels2-wide": {"data": OLD_DATA, "model": {"factors": (4, 4), "shape_channels": (8, 16), "pose_channels": (24, 48),
                                "decoder_channels": (64, 32)}},
     "levels2-long": {"data": OLD_DATA, "model": {"factors": (4, 4)}, "steps_scale": 2.0},
-    # Round 2 (the quick preset of 16dff71 as the base: two levels, 3,240 steps), scored on --eval-set new
+    # The second block (the quick preset of 16dff71 as the base: two levels, 3,240 steps), scored on --eval-set new
     "quick": {"data": OLD_DATA, "model": {"min_coarse_vertices": 100}},
     "quick-shapes160": {"model": {"min_coarse_vertices": 100}, "data": {"num_shapes": 160}},
     # one-ring spirals on the finest level: on 2,500 vertices a one-ring covers about the surface share
@@ -72,7 +72,7 @@ SETTINGS = {
                                   "pose_channels": (24, 48, 96, 192), "decoder_channels": (256, 128, 64, 32)},
                         "data": {"num_shapes": 160}},
 }
-# Round 3 (the quick preset of de8de9e, ``s160-hops1-wide``, as the base; --steps 3240 --eval-set new):
+# The third block (the quick preset of de8de9e, ``s160-hops1-wide``, as the base; --steps 3240 --eval-set new):
 # the scale of T. The animals span 10x in size, the release's T only +-30 %, so the pose encoder can
 # read the size; "size" gives every mesh the size of a random training mesh (+-30 %). Two more settings
 # ran at commit f2e252c and are gone with the option they used: sizes log-uniform over the training
@@ -190,7 +190,7 @@ def plot(dirs, out_png: str, x_axis: str = "minutes") -> None:
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--setting", choices=sorted(SETTINGS))
-    p.add_argument("--steps", type=int, default=2160, help="training steps of batch 8 (round 1: 2160; round 2: 3240)")
+    p.add_argument("--steps", type=int, default=2160, help="training steps of batch 8 (the first block: 2160; the others: 3240)")
     p.add_argument("--eval-every", type=int, default=180)
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--seed", type=int, default=0)

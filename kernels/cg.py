@@ -262,7 +262,7 @@ def cg_direction_matvec(
     The one-ring comes as ELL (see :func:`ell_adjacency`): ``ell (ELL_WIDTH, V)`` holds the first
     ``ELL_WIDTH`` neighbours of each vertex, padded with the vertex itself, and ``ell_diag[i] = deg_i +
     padding`` cancels the padding; the rare neighbours beyond it are in the CSR ``extra_*``. The fixed,
-    unrolled gather measured faster than a CSR row loop on the CPU, and ``(ELL_WIDTH, V)`` keeps the
+    unrolled gather measured faster than a CSR row loop on the CPU (``benchmarks/RESULTS.md``), and ``(ELL_WIDTH, V)`` keeps the
     index loads coalesced on CUDA.
     """
     c, t = wp.tid()

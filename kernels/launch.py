@@ -18,14 +18,14 @@ A kernel whose items are cheap (a CSR row of a few nonzeros, a short spiral) may
 :data:`STOP` (the end of its chunk) and :data:`GRAIN` (items per kernel thread): kernel thread ``t``
 then computes items ``start + t * grain ...`` up to ``grain`` of them, below ``stop``, and the launch
 has ``ceil((stop - start) / grain)`` threads. On the CPU, where Warp runs kernel threads one after
-the other and each one costs a few nanoseconds of its own (it copies the launch's arguments), grain
+the other and each one has a cost of its own (it copies the launch's arguments), grain
 is :data:`CPU_GRAIN`, which pays for itself on CSR rows of a few nonzeros (measured in
 ``benchmarks/RESULTS.md``). On CUDA it is 1, a thread per item, the mapping the device wants.
 Every item is still computed by the same code, so the grain never changes a result.
 
 **torch's OpenMP threads.** torch runs its CPU ops on an OpenMP thread pool, and GNU OpenMP (libgomp,
 which torch's Linux wheels ship) lets an idle worker spin for a while after every parallel op before it
-sleeps (``GOMP_SPINCOUNT``, 300,000 turns by default, a few milliseconds). A Warp launch nearly always
+sleeps (``GOMP_SPINCOUNT``, 300,000 turns by default). A Warp launch nearly always
 follows a torch op, so its chunks found torch's workers spinning on the cores they were handed, and
 waited for the scheduler instead of running side by side. The environment variables that stop this
 (``OMP_WAIT_POLICY=PASSIVE``) are read once, when torch loads its OpenMP runtime, so they depended on
@@ -71,15 +71,15 @@ GRAIN = _Placeholder("GRAIN")  # leading items per kernel thread
 # of a chunk from holding much more than its share.
 CPU_GRAIN = 64
 
-# A chunk of less work than this (in units of the cheapest kernels' per-thread work, a few ns each)
+# A chunk of less work than this (in units of the cheapest kernels' per-thread work)
 # costs more in dispatch (its preparation and the hand-off to a worker) than it saves; such launches
 # stay on one thread.
 MIN_CHUNK_WORK = 8192
 
 # Recorded launches (``wp.launch(..., record_cmd=True)``) per (kernel, device, argument types, chunk,
 # thread): a later launch only swaps the arguments in. ``wp.launch`` packs every argument with type
-# checks on each call, which costs more than a small kernel runs (tens of microseconds for a CSR
-# product of a few thousand rows); swapping prepared ``ctypes`` arguments costs a few.
+# checks on each call, which costs more than a small kernel runs (a CSR product of a few thousand
+# rows); swapping prepared ``ctypes`` arguments costs a fraction of that (benchmarks/RESULTS.md).
 _recorded: dict = {}
 MAX_RECORDED = 4096
 

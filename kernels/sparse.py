@@ -10,7 +10,7 @@ Features are passed as flat, contiguous 1-D views (``x`` is ``(B, N, C)`` in row
 Warp's CPU backend, flat offsets measured faster than 3-D indexing, whose per-access stride
 arithmetic the compiler cannot hoist. Where ``C`` allows, the views hold short vectors (``vec4``,
 ``vec3`` or ``vec2`` of the scalar type, see :func:`feature_dtype`) rather than scalars: on the CPU this
-measured 2-3x faster for the product and the spiral gather (``benchmarks/RESULTS.md``), and a 16-byte
+measured faster for the product and the spiral gather (``benchmarks/RESULTS.md``), and a 16-byte
 access is also the efficient one on CUDA. ``vec3`` serves the layers that read or write xyz (``C = 3``);
 its 12-byte accesses are not 16-byte aligned on CUDA, and still fewer than three scalar ones. Index arrays are int32; values
 float32 or float64, features the same scalar type.
@@ -94,8 +94,8 @@ def csr_spmm(
             out[o] = acc
         else:
             # Wider rows: the nonzeros outside, the contiguous channel row inside, accumulating in
-            # out's row (a loop over a few nonzeros per channel measured several times slower on the
-            # CPU). Every output is still summed over k in order from zero, so both branches give
+            # out's row (a loop over a few nonzeros per channel measured slower on the CPU,
+            # benchmarks/RESULTS.md). Every output is still summed over k in order from zero, so both branches give
             # the same bits.
             c = int(0)
             while c < num_channels:

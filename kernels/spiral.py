@@ -34,8 +34,7 @@ def gather_spiral(
 
     Each ``(b, r)`` writes its whole ``L * C`` output row, contiguous: on the CPU, where a launch
     chunk runs its threads one after the other, this streams through ``out`` in memory order
-    (measured faster than a thread per ``(b, r, l)``, and several times faster than one per element;
-    ``benchmarks/RESULTS.md``); on CUDA (grain 1) consecutive threads still write consecutive rows.
+    (measured faster than a thread per ``(b, r, l)`` or one per element; ``benchmarks/RESULTS.md``); on CUDA (grain 1) consecutive threads still write consecutive rows.
     """
     n = start + wp.tid() * grain
     last = wp.min(n + grain, stop)

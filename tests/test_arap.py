@@ -11,7 +11,7 @@ import torch
 from warpshape.arap import ARAPSolver, arap, arap_energy
 
 # Differences allowed between the Warp (CG to tol=1e-6) and the reference (direct) backends, as
-# fractions of the bounding-box diagonal: float64 as the issue asks; float32 carries ~1e-7 rounding
+# fractions of the bounding-box diagonal: float64 to the accuracy ARAP is used at (1e-4); float32 carries ~1e-7 rounding
 # through S_i and ~50 CG iterations (the rotations themselves are fitted in float64 arithmetic, see
 # kernels/arap.py), and measures ~2e-6 here.
 TOL64 = 1e-4

@@ -39,31 +39,30 @@ VARIANTS = ("full", "no-arap", "no-self-consistency", "supervised")
 SCALE_AUGMENTATIONS = ("batch", "size")
 
 # Schedules. "paper": the release (200 epochs, batch 64, AdamW 1e-3, cosine warm restarts every 50
-# epochs down to 1e-5, stepped every iteration). "quick": one cosine cycle sized to train the default
-# dataset (3,456 training meshes, 432 steps an epoch) on a 2-core CPU in under fifteen minutes, at
-# batch 8 (batch 16 learned less per mesh seen and was level in the same minutes; lr 5e-4, 2e-3 and
-# 3e-3 did worse than 1e-3).
-# 19 epochs took 13 min 8 s here with a cold dataset cache (0.095 s a step), leaving ~2 minutes for
-# slower hours; 17 were the fewest that brought the held-out reconstruction under 20 mm (14: 20.8,
-# 16: 19.9-20.0, 17: 19.7, 19: 19.1). "long": the quick preset's model and recipe over 48 epochs,
-# 32 min 46 s here run alone.
-# docs/learning_curves.md has the measurements behind every quick-preset choice.
+# epochs down to 1e-5, stepped every iteration). "quick": one cosine cycle sized so that the default
+# dataset (3,456 training meshes, 432 steps an epoch) trains on a 2-core CPU within a quarter of an
+# hour, with room for a slower machine, at batch 8 (batch 16 learned less per mesh seen in the same
+# time; other learning rates than 1e-3 did worse); 19 epochs, two more than the fewest that bring the
+# held-out reconstruction under 20 mm. "long": the quick preset's model and recipe over 48 epochs,
+# within an hour. The README has what each takes and reaches, docs/learning_curves.md the
+# measurements behind every quick-preset choice.
 # Both CPU presets give T's scale per mesh, to the size of a random training mesh ("size"): the
 # quadrupeds span 10x in size and the release's +-30 % per batch let the pose code carry it; hiding it
-# took 6.6 mm off the pose-transfer error at equal steps (two seeds), for 3.9 mm of reconstruction.
+# lowered the pose-transfer error at equal steps, for a little reconstruction.
 PRESETS = {
     "quick": dict(epochs=19, batch_size=8, lr=1e-3, eta_min=1e-5, restart_epochs=None, scale_augmentation="size"),
     "long": dict(epochs=48, batch_size=8, lr=1e-3, eta_min=1e-5, restart_epochs=None, scale_augmentation="size"),
     "paper": dict(epochs=200, batch_size=64, lr=1e-3, eta_min=1e-5, restart_epochs=50),
 }
-# ModelConfig fields a preset sets. "quick" and "long", measured on the default 2,500-vertex quadruped:
+# ModelConfig fields a preset sets. "quick" and "long", chosen on the default 2,500-vertex quadruped
+# (docs/learning_curves.md):
 # - levels are dropped while the coarsest would have fewer than 100 vertices, but not below two: there
 #   two levels (2500 -> 625 -> 157) instead of the release's four (-> 10), which learned faster and cost
 #   less per step; one level did not disentangle (so anny's 1,229-vertex bodies keep two, 77 coarsest);
 # - one-ring spirals on every level (the release: two rings on the two finest): on 2,500 vertices a
 #   one-ring covers about the share of the surface that a two-ring covers on SMPL's 6,890; the same
-#   error per step at two thirds of the cost;
-# - twice the release's widths: 6 mm less pose-transfer error at the same steps, for ~1.2x per step.
+#   error per step at less cost;
+# - twice the release's widths: less pose-transfer error at the same steps, for a little more per step.
 # "paper" is the release's architecture as it is.
 _CPU_MODEL = dict(min_coarse_vertices=100, min_levels=2, hops=(1, 1, 1, 1), shape_channels=(8, 16, 32, 64),
                   pose_channels=(24, 48, 96, 192), decoder_channels=(256, 128, 64, 32))
@@ -101,7 +100,7 @@ class TrainConfig:
             (the paper's Fig. 2); the authors' release feeds it without ``T`` (``docs/method.md``).
         scale_augmentation: the scale of ``T``: ``"batch"`` (the release: one factor in [0.7, 1.3] per
             batch) or ``"size"`` (every mesh given the size of a random training mesh, +-30 %, so the
-            pose code cannot carry the subject's size; ``docs/learning_curves.md``, round 3).
+            pose code cannot carry the subject's size; ``docs/learning_curves.md``).
         noise: amplitude of ``T``'s uniform noise per coordinate, metres (the release's 0.01;
             :func:`default_noise` gives data with expression classes 0.001).
         preset: the name of the :data:`PRESETS` entry the schedule came from (``None``: set by hand).

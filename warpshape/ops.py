@@ -14,8 +14,8 @@ through a model built of them as through any torch op, without a graph break: th
 opaque call, and the torch work around it (Linear layers, activations, losses) can be fused. Run eagerly
 (not traced: ``torch.compiler.is_compiling()`` is false), the same kernels are called through a plain
 ``torch.autograd.Function`` with the same formulas instead: a custom op's dispatch (its Python autograd
-layer and the dispatcher's round trips) cost tens of microseconds a call more, and a training step makes
-dozens of these calls.
+layer and the dispatcher's round trips) cost more a call than a small kernel runs, and a training step
+makes dozens of these calls (benchmarks/RESULTS.md).
 """
 
 from __future__ import annotations

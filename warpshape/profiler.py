@@ -39,8 +39,8 @@ architecture on the same mesh, synthetic subjects x poses) with Warp kernels and
 path, split as :meth:`Trainer.step` splits it: data, forward (encode/decode, proxy and losses), ARAP,
 backward, optimiser. The pure-torch path runs ARAP in torch too (``--arap-backend torch``).
 
-Defaults (V = 6890, B = 8, C = 16, 5 repeats) run in about a minute on a 2-core CPU; the issue's batch
-sizes (32, 64) are in ``benchmarks/``. ``--json`` writes a list of records
+Defaults (V = 6890, B = 8, C = 16, 5 repeats) are a quick look on a CPU; the training's batch sizes
+(32, 64) are timed by the benchmarks in ``benchmarks/``. ``--json`` writes a list of records
 ``{op, backend, device, shape, median_ms, p10_ms, p90_ms}``; first calls have backend ``"warp (first call)"``.
 """
 

@@ -24,7 +24,7 @@ def closed_mesh(num_vertices: int = 6890, seed: int = 0) -> tuple[np.ndarray, np
 
     An icosphere a little finer than needed, bumped and jittered so valences and edge lengths vary as on
     a registered body template, then simplified by quadric collapses (``fast_simplification``) to
-    ``F = 2V - 4`` faces. About 20 ms at 6,890 vertices. The benchmarks use it too.
+    ``F = 2V - 4`` faces. The benchmarks use it too.
 
     Returns:
         vertices ``(V, 3)`` float64, about 1 unit across; faces ``(2V - 4, 3)`` int64.

@@ -1,8 +1,8 @@
 """``humans``, ``hands`` and ``faces``: meshes made with the ``anny`` parametric human model.
 
 `anny <https://pypi.org/project/anny/>`_ (NAVER; Apache-2.0 code, CC0 MakeHuman assets) is an optional
-dependency: ``pip install "warpshape[anny]"``. Its first model build takes one to two minutes and about
-1.5 GB in its own cache (``$ANNY_CACHE_DIR``, default ``~/.cache/anny``); later builds take a second.
+dependency: ``pip install "warpshape[anny]"``. Its first model build is slow and fills a cache of its
+own (``$ANNY_CACHE_DIR``, default ``~/.cache/anny``); later builds read that cache.
 
 Subjects are phenotypes (``shape_params``, anny's order: gender, age, muscle, weight, height,
 proportions, each in [0, 1]): gender ``U(0, 1)``, age ``U(0.5, 1)`` (adults), the others
@@ -99,8 +99,8 @@ PEAK_RANGE = (0.7, 1.0)
 
 _SOURCES = {
     # name: (anny rig, default topology, default sizes, description)
-    # humans and hands: 160 subjects, as smal's default (there 144 training subjects were 2-4 mm better
-    # than 36), so a preset costs about what it costs on smal
+    # humans and hands: 160 subjects, as smal's default (there 144 training subjects did better than 36:
+    # docs/learning_curves.md), so a preset costs about what it costs on smal
     "humans": ("anny", "notoes_collapse10pc", dict(num_shapes=160, num_poses=24), "anny full body"),
     "hands": ("anny-hand.R", "hand.R", dict(num_shapes=160, num_poses=24), "anny right hand"),
     "faces": ("makehuman-head", "head-noeyes-notongue", dict(num_shapes=12, num_poses=10), "anny head"),

@@ -26,9 +26,9 @@ from .smal_model import ENV_MODEL
 
 QUADRUPED_VERSION = 1  # bump when the quadruped model changes, so old caches are not reused
 PRESETS = {
-    # trains in minutes on a laptop CPU. 160 subjects rather than 40: on 36 training subjects the
-    # held-out error was 2-4 mm worse at the same steps, and 16 held-out subjects (not 4) make a
-    # steadier test split (docs/learning_curves.md); the meshes take seconds to make, 115 MB of cache
+    # sized for a laptop CPU. 160 subjects rather than 40: on 36 training subjects the held-out error
+    # was worse at the same steps, and 16 held-out subjects (not 4) make a steadier test split
+    # (docs/learning_curves.md); the meshes are made once and cached
     "small": dict(num_shapes=160, num_poses=24, vertices=2500),
     # the paper's SMAL set: 100 shapes x 160 poses; SMAL's own template has 3889 vertices
     "paper": dict(num_shapes=100, num_poses=160, vertices=3889),
