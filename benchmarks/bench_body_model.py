@@ -159,7 +159,6 @@ def two_pass_moments(meshes):
 def child_norm(args) -> None:
     import numpy as np
 
-    import warpshape  # noqa: F401  (before torch)
     import torch
 
     from warpshape.datasets import load
@@ -185,7 +184,7 @@ def child_norm(args) -> None:
 def _child(mode: str, args) -> dict:
     cmd = [sys.executable, __file__, "--child", mode, "--data", str(args.data), "--frame-step", str(args.frame_step),
            "--batch", str(args.batch), "--steps", str(args.steps), "--norm-meshes", str(args.norm_meshes)]
-    r = subprocess.run(cmd, capture_output=True, text=True, env={**os.environ, "OMP_WAIT_POLICY": "PASSIVE"})
+    r = subprocess.run(cmd, capture_output=True, text=True)  # warpshape needs no environment (kernels/launch.py)
     line = [x for x in r.stdout.splitlines() if x.startswith("RESULT ")]
     if r.returncode or not line:
         raise SystemExit(f"{mode} failed:\n{r.stderr[-3000:]}")
@@ -212,8 +211,6 @@ def main() -> None:
     cache = tempfile.mkdtemp(prefix="bench-amass-cache-")
     os.environ["WARPSHAPE_CACHE"] = cache
     try:
-        import warpshape  # noqa: F401
-
         t = time.perf_counter()
         write_tree(args.data, args.sequences, args.frames, args.vertices)
         print(f"simulated tree under {args.data} ({time.perf_counter() - t:.0f} s to write or find)", flush=True)

@@ -19,9 +19,9 @@ as ``python -c "..."`` and as a test under ``python -m pytest``. The program imp
   op, ms per op, read after the runs (milliseconds where torch's workers spin, ~0.1 where they sleep).
 
 Two more rows show what the launches' handling of the OpenMP runtime (``kernels/launch.py``) is worth,
-torch imported first as a script: with it switched off (``quiet_openmp`` replaced by a no-op: the
-launches as they were before it, when only importing warpshape first helped), and with
-``OMP_WAIT_POLICY=PASSIVE`` in the environment (what importing warpshape first used to set).
+torch imported first as a script: with it switched off (``quiet_openmp`` replaced by a no-op, so torch's
+idle OpenMP threads spin as they do by default), and with ``OMP_WAIT_POLICY=PASSIVE`` in the environment
+(the variable a user could set instead, before Python starts).
 
 The configurations run ``--rounds`` times in turn, and each figure is the median of its rounds, so the
 load of other jobs on a shared machine falls on all of them alike; the line ``ratio`` divides every row

@@ -38,7 +38,6 @@ import time
 from pathlib import Path
 
 import numpy as np
-import warpshape  # noqa: F401  (before torch: it sets torch's OpenMP wait policy, warpshape/__init__.py)
 import torch
 
 from warpshape import load_model
