@@ -180,9 +180,9 @@ def test_outputs_that_cannot_be_written_are_refused_up_front(npz, run, meshes, t
     refused(commands.transfer_main, ["--checkpoint", str(run), "--shape", str(a), "--pose", str(b),
                                  "-o", str(blocker / "out.obj")], capsys, "is a file, not a folder")
     # Tests run as root, who may write anywhere: os.access stands in for a read-only folder.
-    import warpshape._cli
+    import warpshape.checks
 
-    monkeypatch.setattr(warpshape._cli.os, "access", lambda *args, **kw: False)
+    monkeypatch.setattr(warpshape.checks.os, "access", lambda *args, **kw: False)
     refused(train_cli.main, train_args(npz, tmp_path / "ro" / "run"), capsys, "is not writable")
     refused(commands.transfer_main, ["--checkpoint", str(run), "--shape", str(a), "--pose", str(b),
                                  "-o", str(tmp_path / "ro" / "out.obj")], capsys, "is not writable")
