@@ -45,7 +45,9 @@ def test_every_default_shows_in_the_help(prog):
     parser = PARSERS[prog]()
     formatter = parser._get_formatter()
     for action in parser._actions:
-        if action.help in (None, argparse.SUPPRESS) or action.default in (None, False, argparse.SUPPRESS):
+        # identity, not ==: a default of 0 equals False and is shown like any other
+        if (action.help in (None, argparse.SUPPRESS) or action.default is None or action.default is False
+                or action.default is argparse.SUPPRESS):
             continue
         if action.required or isinstance(action, argparse._HelpAction):
             continue

@@ -25,7 +25,9 @@ class HelpFormatter(argparse.RawDescriptionHelpFormatter):
 
     def _get_help_string(self, action):
         text = action.help or ""
-        if "default" in text or action.default in (None, False, argparse.SUPPRESS) or action.required:
+        # identity, not ==: a default of 0 equals False and must still be shown
+        if ("default" in text or action.default is None or action.default is False
+                or action.default is argparse.SUPPRESS or action.required):
             return text
         if not action.option_strings and action.nargs not in (argparse.OPTIONAL, argparse.ZERO_OR_MORE):
             return text
