@@ -30,3 +30,10 @@ def test_each_step_and_the_whole_iteration_match_the_reference():
     assert float((out.double() - ref).abs().max()) < 2e-5 * size
     assert torch.equal(torch.gather(out, 1, anchors[..., None].expand(-1, -1, 3)),
                        torch.gather(guess.float(), 1, anchors[..., None].expand(-1, -1, 3)))
+
+
+def test_the_earlier_import_path_is_the_same_code():
+    import warpshape.arap as arap_package
+    import warpshape.torch_arap as earlier
+
+    assert earlier.TorchARAP is arap_package.TorchARAP
