@@ -9,7 +9,7 @@ are its modules: ``warpshape.model``, ``warpshape.arap``, ``warpshape.datasets``
 it changes nothing in the environment.
 """
 
-__version__ = "0.1.0"
+__version__ = "0.2.0"
 
 __all__ = ["__version__", "load_model"]
 
