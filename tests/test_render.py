@@ -322,7 +322,7 @@ def test_cli_interpolation_strip_from_a_checkpoint(tmp_path, run, monkeypatch):
     rows = np.asarray(args[0])
     assert rows.shape[:2] == (2, 4) and kwargs["view"] == render.dataset_view("smal")
     test = load("smal", split="test", quiet=True, **TINY)
-    a, b = (torch.as_tensor(test.vertices[i][None]) for i in render.grid_indices(test, 2)[0])
+    a, b = (torch.as_tensor(test.vertices[i][None]) for i in render.strip_indices(test))
     model = load_model(run[0] / "checkpoint.pt")
     with torch.no_grad():
         np.testing.assert_allclose(rows[:, 0], centred(model(a)).expand(2, -1, -1).numpy(), atol=1e-5)
@@ -383,3 +383,24 @@ def test_cli_refuses_to_write_over_its_input_or_under_a_file(tmp_path, capsys):
             render.main(["--curves", str(metrics), "-o", str(out)])
         assert exit_.value.code == 2 and why in capsys.readouterr().err
     assert metrics.read_bytes() == before
+
+
+def test_strip_indices_pick_the_second_subjects_mesh_least_like_its_first():
+    """Two subjects whose meshes all start at the same rest pose: the strip ends at the one mesh of the
+    second subject that moved (a neutral-to-neutral strip would show no change of pose)."""
+    class Meshes:
+        def __init__(self, subjects, vertices):
+            self.subjects, self.vertices = subjects, vertices
+
+        def __len__(self):
+            return len(self.vertices)
+
+    rng = np.random.default_rng(0)
+    rest = rng.normal(size=(30, 3))
+    vertices = np.stack([rest, rest + 0.01, rest, rest * 1.1, rest * 1.1 + 0.2, rest * 1.1, rest * 1.1])
+    vertices[5, :10] += 0.5  # subject 7's third mesh: a part moved
+    ds = Meshes(np.array([3, 3, 3, 7, 7, 7, 7]), vertices)
+    # mesh 4 is mesh 3 moved as a whole, which centring removes; mesh 5 changed its pose
+    assert render.strip_indices(ds) == (0, 5)
+    with pytest.raises(ValueError, match="one subject"):
+        render.strip_indices(Meshes(np.zeros(3, int), vertices[:3]))

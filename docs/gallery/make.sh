@@ -6,7 +6,8 @@
 #   bash docs/gallery/make.sh SMAL_CK HUMANS_CK HANDS_CK FACES_CK
 #
 # Each argument is a warpshape-train checkpoint (or its run folder) of that domain; the README says
-# which runs made the pictures shown. Existing pictures are replaced (the command names them).
+# which runs made the pictures shown. The pictures of this folder are replaced (they are what the
+# script makes); each is stored with a 128-colour palette, which keeps it small for the repository.
 set -euo pipefail
 here="$(cd "$(dirname "$0")" && pwd)"
 if [ "$#" -ne 4 ]; then
@@ -20,5 +21,22 @@ for i in 0 1 2 3; do
     ck=${checkpoints[$i]}
     rm -f "$here/$d-grid.png" "$here/$d-strip.png"
     warpshape-render --checkpoint "$ck" --grid 4 -o "$here/$d-grid.png" --title "$d: pose transfer on held-out subjects"
-    warpshape-render --checkpoint "$ck" --strip 6 -o "$here/$d-strip.png" --title "$d: interpolation between two held-out subjects"
+    if [ "$d" = faces ]; then
+        # an extrapolation fold's model: every subject trained on (one expression class held out), and a
+        # faces test split has one subject, so the strip goes from one subject of all to another
+        warpshape-render --checkpoint "$ck" --split all --strip 6 -o "$here/$d-strip.png" --title "$d: from one subject to another"
+    else
+        warpshape-render --checkpoint "$ck" --strip 6 -o "$here/$d-strip.png" --title "$d: from one held-out subject to another"
+    fi
 done
+python - "$here" <<'PY'
+import sys
+from pathlib import Path
+
+from PIL import Image  # matplotlib's own dependency
+
+for png in sorted(Path(sys.argv[1]).glob("*-*.png")):
+    Image.open(png).convert("RGB").quantize(128, method=Image.Quantize.MEDIANCUT,
+                                            dither=Image.Dither.NONE).save(png, optimize=True)
+    print(png, png.stat().st_size // 1024, "KiB")
+PY

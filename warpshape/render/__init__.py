@@ -30,7 +30,7 @@ from .camera import VIEWS, View, dataset_view
 from .cli import main
 from .curves import training_curves
 from .figures import interpolation_strip, mesh_row, pose_transfer_grid, registration_figure, retrieval_rows
-from .model_grid import grid_indices, model_pose_transfer_grid, transfer_cells
+from .model_grid import grid_indices, model_pose_transfer_grid, strip_indices, transfer_cells
 from .raster import Drawn, render_mesh
 from .style import DPI, MARGIN_COLOR, PANEL_COLOR, PANEL_INCHES, RESULT_COLOR, SOURCE_COLOR
 
@@ -44,6 +44,7 @@ __all__ = [
     "pose_transfer_grid",
     "model_pose_transfer_grid",
     "grid_indices",
+    "strip_indices",
     "transfer_cells",
     "interpolation_strip",
     "retrieval_rows",

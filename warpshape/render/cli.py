@@ -14,7 +14,7 @@ from ..checks import check_writable, refuse_overwriting_inputs
 from .camera import VIEWS, View, dataset_view, resolve_view
 from .curves import training_curves
 from .figures import mesh_row
-from .model_grid import grid_indices, model_pose_transfer_grid
+from .model_grid import grid_indices, model_pose_transfer_grid, strip_indices
 
 EXAMPLES = (
     "warpshape-render a.obj b.ply c.off -o row.png",
@@ -144,16 +144,18 @@ def _checkpoint_data(args):
 
 
 def _checkpoint_strip(args) -> Path:
-    """Fig. 6 of a checkpoint: from the first mesh of one subject of ``--split`` to that of the next,
-    the shape code interpolated (pose kept) in one row, the pose code (shape kept) in the other."""
+    """Fig. 6 of a checkpoint: from the first mesh of one subject of ``--split`` to the mesh of the next
+    subject least like its own first (:func:`strip_indices`), the shape code interpolated (pose kept) in one
+    row, the pose code (shape kept) in the other."""
     from ..commands import interpolate
     from .figures import interpolation_strip
 
     path, _, model, ds, view = _checkpoint_data(args)
-    first = grid_indices(ds, 2)[0]
-    if len(first) < 2:
+    try:
+        first = strip_indices(ds)
+    except ValueError:
         raise ValueError(f"{path}: the {args.split} split has one subject; an interpolation needs two "
-                         "(pass --split all)")
+                         "(pass --split all)") from None
     a, b = (np.asarray(ds.vertices[i]) for i in first)
     rows = np.stack([interpolate(model, a, b, what, args.strip) for what in ("shape", "pose")])
     title = args.title or (f"{path.parent.name or path.name} ({ds.name}): subject {int(ds.subjects[first[0]])} "

@@ -50,6 +50,28 @@ def grid_indices(dataset, size: int) -> tuple[list[int], list[int]]:
     return rows, list(dict.fromkeys(cols))
 
 
+def strip_indices(dataset) -> tuple[int, int]:
+    """The two meshes of an interpolation strip (Fig. 6) on one dataset.
+
+    Returns:
+        ``(a, b)``: ``a`` the first mesh of the first subject; ``b`` the mesh of the second subject
+        (in order of first appearance) farthest from that subject's own first mesh, by the mean
+        per-vertex distance of the centred meshes, so that the pose row shows a change of pose even
+        where every subject starts at the same rest pose or neutral face.
+
+    Raises:
+        ValueError: if the dataset has fewer than two subjects.
+    """
+    rows, _ = grid_indices(dataset, 2)
+    if len(rows) < 2:
+        raise ValueError("one subject; an interpolation needs two")
+    second = np.flatnonzero(np.asarray(dataset.subjects) == dataset.subjects[rows[1]])
+    meshes = np.asarray(dataset.vertices[second], dtype=np.float64)
+    meshes = meshes - meshes.mean(axis=1, keepdims=True)
+    distance = np.linalg.norm(meshes - meshes[0], axis=-1).mean(axis=-1)
+    return rows[0], int(second[int(np.argmax(distance))])
+
+
 def can_build_truth(shape_rows: Sequence[tuple], poses) -> bool:
     """Whether ``poses.generate`` can rebuild every cell from the rows' shape parameters."""
     return (poses.parametric and poses.pose_params is not None
