@@ -404,3 +404,19 @@ def test_strip_indices_pick_the_second_subjects_mesh_least_like_its_first():
     assert render.strip_indices(ds) == (0, 5)
     with pytest.raises(ValueError, match="one subject"):
         render.strip_indices(Meshes(np.zeros(3, int), vertices[:3]))
+
+
+def test_strip_row_labels_are_wrapped_to_fit_short_rows(tmp_path, ball, monkeypatch):
+    """A long row label runs up a row as short as a long animal's panels: it is drawn in lines of at most
+    a dozen characters, and a label that already has its own line breaks is kept as written."""
+    from matplotlib.axes import Axes
+
+    drawn = []
+    original = Axes.text
+    monkeypatch.setattr(Axes, "text", lambda self, x, y, s, *a, **k: drawn.append(s) or original(self, x, y, s, *a, **k))
+    v, f = ball
+    flat = _poses(v, 4) * np.array([3.0, 0.3, 1.0])  # wide and low: short panels
+    render.interpolation_strip(np.stack([flat, flat]), f, tmp_path / "s.png",
+                               label=["shape code (pose kept)", "pose\ncode (shape kept)"])
+    assert "shape code\n(pose kept)" in drawn
+    assert "pose\ncode (shape kept)" in drawn

@@ -11,6 +11,7 @@
 
 from __future__ import annotations
 
+import textwrap
 from pathlib import Path
 
 import numpy as np
@@ -158,6 +159,9 @@ def interpolation_strip(meshes, faces, path, label=None, *, step_labels=None, ti
         labels = [label or ""] * rows if rows == 1 or label is None else [label] + [""] * (rows - 1)
     else:
         labels = check_titles(label, rows, "label", lambda i: "")
+    # A row label runs up the row, whose height is the panels' (short for a long animal): lines of a
+    # dozen characters fit the shortest rows drawn.
+    labels = [textwrap.fill(t, 12) if t and "\n" not in t else t for t in labels]
     steps = check_titles(step_labels, S, "step_labels", lambda i: f"t = {i / max(S - 1, 1):.2f}")
     window = Windows(list(m.reshape(-1, V, 3)), view, scale)
     left = 0.08 + (0.35 if any(labels) else 0.0)
