@@ -18,8 +18,8 @@ layer and the dispatcher's round trips) cost more a call than a small kernel run
 makes dozens of these calls (benchmarks/RESULTS.md).
 """
 
-from __future__ import annotations
-
+# No ``from __future__ import annotations`` here: torch.library.custom_op reads the annotations of the
+# ops below as types, and torch 2.4 refuses them as strings.
 from dataclasses import dataclass
 
 import numpy as np
