@@ -418,5 +418,7 @@ def test_strip_row_labels_are_wrapped_to_fit_short_rows(tmp_path, ball, monkeypa
     flat = _poses(v, 4) * np.array([3.0, 0.3, 1.0])  # wide and low: short panels
     render.interpolation_strip(np.stack([flat, flat]), f, tmp_path / "s.png",
                                label=["shape code (pose kept)", "pose\ncode (shape kept)"])
+    render.interpolation_strip(flat[None], f, tmp_path / "one.png", label="shape interpolation")
     assert "shape code\n(pose kept)" in drawn
+    assert "shape\ninterpolation" in drawn  # words are not cut
     assert "pose\ncode (shape kept)" in drawn

@@ -161,7 +161,8 @@ def interpolation_strip(meshes, faces, path, label=None, *, step_labels=None, ti
         labels = check_titles(label, rows, "label", lambda i: "")
     # A row label runs up the row, whose height is the panels' (short for a long animal): lines of a
     # dozen characters fit the shortest rows drawn.
-    labels = [textwrap.fill(t, 12) if t and "\n" not in t else t for t in labels]
+    labels = [textwrap.fill(t, 12, break_long_words=False, break_on_hyphens=False) if t and "\n" not in t else t
+              for t in labels]
     steps = check_titles(step_labels, S, "step_labels", lambda i: f"t = {i / max(S - 1, 1):.2f}")
     window = Windows(list(m.reshape(-1, V, 3)), view, scale)
     left = 0.08 + (0.35 if any(labels) else 0.0)

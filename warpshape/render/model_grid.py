@@ -57,7 +57,8 @@ def strip_indices(dataset) -> tuple[int, int]:
         ``(a, b)``: ``a`` the first mesh of the first subject; ``b`` the mesh of the second subject
         (in order of first appearance) farthest from that subject's own first mesh, by the mean
         per-vertex distance of the centred meshes, so that the pose row shows a change of pose even
-        where every subject starts at the same rest pose or neutral face.
+        where every subject starts at the same rest pose or neutral face. Of a subject with more than
+        256 meshes (an AMASS subject made on demand), 256 evenly spaced ones are the candidates.
 
     Raises:
         ValueError: if the dataset has fewer than two subjects.
@@ -66,6 +67,7 @@ def strip_indices(dataset) -> tuple[int, int]:
     if len(rows) < 2:
         raise ValueError("one subject; an interpolation needs two")
     second = np.flatnonzero(np.asarray(dataset.subjects) == dataset.subjects[rows[1]])
+    second = second[np.unique(np.linspace(0, len(second) - 1, min(len(second), 256)).round().astype(int))]
     meshes = np.asarray(dataset.vertices[second], dtype=np.float64)
     meshes = meshes - meshes.mean(axis=1, keepdims=True)
     distance = np.linalg.norm(meshes - meshes[0], axis=-1).mean(axis=-1)
