@@ -228,26 +228,25 @@ def int_at_least(low: int, why: str = ""):
     return parse
 
 
-def positive_float(text: str) -> float:
-    """An argparse ``type``: a finite number ``> 0``."""
+def _finite_number(text: str, above_zero: bool) -> float:
+    """``text`` as a finite float ``> 0`` (``above_zero``) or ``>= 0``, else an ``ArgumentTypeError``."""
     try:
         value = float(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not 0 < value < float("inf"):
-        raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {text}")
+    if not (0 < value if above_zero else 0 <= value) or not value < float("inf"):
+        raise argparse.ArgumentTypeError(f"must be a finite number {'>' if above_zero else '>='} 0, got {text}")
     return value
+
+
+def positive_float(text: str) -> float:
+    """An argparse ``type``: a finite number ``> 0``."""
+    return _finite_number(text, above_zero=True)
 
 
 def non_negative_float(text: str) -> float:
     """An argparse ``type``: a finite number ``>= 0``."""
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not 0 <= value < float("inf"):
-        raise argparse.ArgumentTypeError(f"must be a finite number >= 0, got {text}")
-    return value
+    return _finite_number(text, above_zero=False)
 
 
 def parse_device(spec: str, option: str = "--device"):
