@@ -1,12 +1,13 @@
 #!/usr/bin/env bash
-# The gallery of the README: for each domain, the paper's Fig. 5 (pose transfer on held-out subjects,
-# coloured by the error against the generator's truth) and Fig. 6 (interpolating the shape code, then
-# the pose code, from one held-out subject to another), drawn from trained models.
+# The gallery of docs/results.md (the README shows two of its rows): for each domain, the paper's
+# Fig. 5 (pose transfer on held-out subjects, coloured by the error against the generator's truth) and
+# Fig. 6 (interpolating the shape code, then the pose code, from one held-out subject to another), drawn
+# from trained models.
 #
 #   bash docs/gallery/make.sh SMAL_CK HUMANS_CK HANDS_CK FACES_CK
 #
-# Each argument is a warpshape-train checkpoint (or its run folder) of that domain; the README says
-# which runs made the pictures shown. The pictures of this folder are replaced (they are what the
+# Each argument is a warpshape-train checkpoint (or its run folder) of that domain; docs/results.md
+# says which runs made the pictures shown. The pictures of this folder are replaced (they are what the
 # script makes); each is stored with a 128-colour palette, which keeps it small for the repository.
 set -euo pipefail
 here="$(cd "$(dirname "$0")" && pwd)"
