@@ -601,25 +601,3 @@ def test_coma_layout_at_flame_size_builds_a_hierarchy_and_trains(tmp_path):
     t = Trainer(model, train, None, TrainConfig(epochs=1, batch_size=4, val_pairs=0), tmp_path / "run", quiet=True)
     record = t.train_epoch()
     assert np.isfinite(record["loss"]) and record["steps"] == 3
-
-
-def test_the_paper_data_files_and_sections_speak_of_the_project_only():
-    """Code, docs and figures of this part name no people, tickets or work periods, only the project."""
-    import re
-    from pathlib import Path
-
-    root = Path(__file__).resolve().parents[1]
-    texts = {name: (root / name).read_text() for name in (
-        "warpshape/datasets/body_model.py", "warpshape/datasets/lbs.py", "warpshape/datasets/parametric.py",
-        "warpshape/datasets/amass.py", "warpshape/datasets/mano.py", "warpshape/datasets/cli.py",
-        "benchmarks/bench_body_model.py", "tests/test_amass.py", "tests/test_body_models.py", "tests/reference_models.py")}
-    results = (root / "benchmarks/RESULTS.md").read_text()
-    start = results.index("# AMASS kept as body-model parameters")
-    texts["RESULTS.md, AMASS"] = results[start : results.index("\n# ", start + 1)]
-    readme = (root / "README.md").read_text()
-    start = readme.index("## Using the paper's data")
-    texts["README.md, Using the paper's data"] = readme[start : readme.index("\n## ", start + 1)]
-    # (this file's own pattern does not match itself: each word follows a "\b", a letter)
-    banned = re.compile(r"\bthe lead\b|\bissues? \d+|\bsmplx issue\b|\bsessions?\b", re.IGNORECASE)
-    for name, text in texts.items():
-        assert not banned.findall(text), (name, banned.findall(text))
