@@ -465,14 +465,13 @@ def test_triplet_sampler_properties():
     assert all(len(b) == 8 for b in sampler.batches(0, 8, drop_last=True))
 
 
-def test_triplet_sampler_is_vectorised_and_checks_input():
-    import time
-
-    subjects = np.repeat(np.arange(20_000), 50)  # a million meshes
-    start = time.perf_counter()
+def test_triplet_sampler_draws_for_a_million_meshes_and_checks_input():
+    # a dataset's size at which a per-mesh Python loop would show (its speed: benchmarks, not here)
+    subjects = np.repeat(np.arange(20_000), 50)
     t = TripletSampler(subjects).triplets(0)
-    assert time.perf_counter() - start < 5.0
-    assert np.all(subjects[t[:, 1]] == subjects) and np.all(subjects[t[:, 2]] != subjects)
+    np.testing.assert_array_equal(t[:, 0], np.arange(len(subjects)))
+    assert np.all(subjects[t[:, 1]] == subjects) and np.all(t[:, 1] != t[:, 0])
+    assert np.all(subjects[t[:, 2]] != subjects)
     with pytest.raises(ValueError, match="subject 5 has a single mesh"):
         TripletSampler(np.array([0, 0, 5, 1, 1]))
     with pytest.raises(ValueError, match="at least 2 subjects"):

@@ -206,12 +206,13 @@ def test_importing_warpshape_leaves_the_environment_alone():
     assert out.stdout.strip() == "[]"
 
 
-# Run in a fresh process: the CPU time that threads other than the main one burn in the pauses after a
-# small parallel torch op (an OpenMP worker that spins is busy for milliseconds after each op; one that
-# sleeps, for microseconds), before and after the first threaded Warp launch. CPU time, not wall time:
-# the spin is a fixed number of turns, so the figure does not depend on the machine's load.
-_SPIN_PROBE = """
-import sys, time
+# Run in a fresh process, torch or warpshape imported first: the idle OpenMP teams the threaded launches
+# start (kernels/launch.py), before any launch and after a few split ones, as JSON. libgomp shortens its
+# idle workers' spin to 100 turns while it manages more threads than the process has CPUs, so what makes
+# torch's workers sleep is a team on torch's libgomp that brings the count above the CPUs. What that is
+# worth in CPU time and speed is measured by benchmarks/bench_import_order.py (its column ``spin``).
+_OPENMP_PROBE = """
+import json, os, sys
 first = sys.argv[1]
 if first == "torch":
     import torch
@@ -223,64 +224,75 @@ torch.set_num_threads(2)
 from warpshape.kernels import launch as L
 from warpshape.ops import spiral_gather
 
-def spin_ms(ops=15, pause=0.03):
-    x = torch.randn(1 << 20)
-    x.add_(1)
-    t0 = time.process_time() - time.thread_time()
-    for _ in range(ops):
-        x.add_(1)
-        time.sleep(pause)
-    return (time.process_time() - time.thread_time() - t0) / ops * 1e3
-
-before = spin_ms()
+x = torch.randn(1 << 20)
+x.add_(1)  # torch's workers exist before the first launch, as in a training step
+teams_before = list(L._openmp_teams)
+tasks_before = set(os.listdir("/proc/self/task"))
 L.MIN_CHUNK_WORK = 1
 x = torch.randn(4, 3000, 8)
 table = torch.randint(0, 3000, (3000, 9))
 for _ in range(3):
     spiral_gather(x, table)  # the first launch builds the module; the later ones are split
-print(before, spin_ms(), len(L._openmp_teams))
+print(json.dumps({
+    "teams_before": len(teams_before),
+    "teams": [[runtime, size, thread.is_alive()] for runtime, size, thread in L._openmp_teams],
+    "extra": L._openmp_extra,
+    "new_tasks": len(set(os.listdir("/proc/self/task")) - tasks_before),
+    "runtimes": L.openmp_runtimes(),
+    "torch_lib": os.path.dirname(torch.__file__),
+    "cpus": L._available_cpus(),
+    "threads": torch.get_num_threads(),
+}))
 """
+
+
+def _openmp_probe(first, **env_extra):
+    import json
+    import os
+    import subprocess
+    import sys
+
+    env = {k: v for k, v in os.environ.items() if k not in ("OMP_WAIT_POLICY", "GOMP_SPINCOUNT", "KMP_BLOCKTIME")}
+    env.update(env_extra)
+    out = subprocess.run([sys.executable, "-c", _OPENMP_PROBE, first], env=env, capture_output=True, text=True,
+                         timeout=300)
+    assert out.returncode == 0, out.stderr
+    return json.loads(out.stdout.strip().splitlines()[-1])
 
 
 @pytest.mark.parametrize("first", ["torch", "warpshape"])
 def test_torchs_idle_openmp_threads_stop_spinning_whatever_the_import_order(first):
     """torch's OpenMP workers (GNU OpenMP) spin for milliseconds after every op, on the cores a threaded
-    Warp launch needs; from the first such launch on they sleep at once, whichever of torch and warpshape
-    was imported first, without any environment variable (kernels/launch.py)."""
+    Warp launch needs; from the first such launch on, a sleeping team on torch's own libgomp makes it
+    manage more threads than there are CPUs, so its workers sleep at once, whichever of torch and
+    warpshape was imported first, without any environment variable (kernels/launch.py)."""
     import os
-    import subprocess
-    import sys
 
     from warpshape.kernels.launch import _available_cpus
 
     if _available_cpus() < 2:
         pytest.skip("one CPU: torch has no OpenMP workers to spin")
-    env = {k: v for k, v in os.environ.items() if k not in ("OMP_WAIT_POLICY", "GOMP_SPINCOUNT", "KMP_BLOCKTIME")}
-    out = subprocess.run([sys.executable, "-c", _SPIN_PROBE, first], env=env, capture_output=True, text=True,
-                         timeout=300)
-    assert out.returncode == 0, out.stderr
-    before, after, teams = out.stdout.split()
-    before, after = float(before), float(after)
-    if before < 0.5:
-        pytest.skip(f"torch's OpenMP workers do not spin here ({before:.3f} ms of CPU after an op): not GNU "
-                    "OpenMP, or another policy")
-    assert int(teams) >= 1
-    assert after < before / 4, f"other threads' CPU time per op: {before:.3f} ms before, {after:.3f} ms after"
+    got = _openmp_probe(first)
+    gomp = [r for r in got["runtimes"] if os.path.basename(r).startswith("libgomp")]
+    if not gomp:
+        pytest.skip(f"torch's OpenMP runtime is not GNU OpenMP here: {got['runtimes']}")
+    assert got["teams_before"] == 0  # nothing happens at import, only at a launch
+    torch_gomp = [r for r in gomp if r.startswith(got["torch_lib"])] or gomp
+    assert {runtime for runtime, _, _ in got["teams"]} == set(gomp), got
+    assert set(torch_gomp) <= {runtime for runtime, _, _ in got["teams"]}
+    assert all(alive for _, _, alive in got["teams"]), "an idle team's thread ended: its workers are gone"
+    # the main thread, torch's threads - 1 workers and the idle workers: more than the CPUs
+    assert 1 + (got["threads"] - 1) + got["extra"] > got["cpus"], got
+    assert all(size == got["extra"] + 1 for _, size, _ in got["teams"]), got  # one new sleeper per missing one
+    # the team's holder thread and its size - 1 OpenMP workers exist (besides the launch's own workers)
+    assert got["new_tasks"] >= got["teams"][0][1], got
 
 
 def test_a_wait_policy_the_user_chose_is_kept():
     """With OMP_WAIT_POLICY (or GOMP_SPINCOUNT, KMP_BLOCKTIME) in the environment, the launches leave the
     OpenMP runtime as the user set it: no idle team is started."""
-    import os
-    import subprocess
-    import sys
-
-    env = {k: v for k, v in os.environ.items() if k not in ("OMP_WAIT_POLICY", "GOMP_SPINCOUNT", "KMP_BLOCKTIME")}
-    env["GOMP_SPINCOUNT"] = "10000"
-    code = _SPIN_PROBE.replace("before = spin_ms()", "before = 0.0").replace("spin_ms(), len", "0.0, len")
-    out = subprocess.run([sys.executable, "-c", code, "torch"], env=env, capture_output=True, text=True, timeout=300)
-    assert out.returncode == 0, out.stderr
-    assert out.stdout.split()[2] == "0"
+    got = _openmp_probe("torch", GOMP_SPINCOUNT="10000")
+    assert got["teams"] == [] and got["extra"] == 0, got
 
 
 def test_an_openmp_runtime_that_cannot_be_quietened_is_named_once(monkeypatch):
