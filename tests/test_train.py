@@ -310,6 +310,7 @@ def _ddp_worker(rank, world, port, x1, x2, a1, a2, state, out):
     assert not left, f"rank {rank}: {left} still running after the process group ended"
 
 
+@pytest.mark.distributed
 def test_ddp_two_processes_average_to_the_joint_batch(data, tmp_path):
     """Two ranks of two threads each, eight times over (a fault that struck one run in two would pass
     eight in a row once in 256): each time the gradients equal the joint batch's, and the process group
@@ -410,6 +411,7 @@ def _epoch_losses(out):
             for r in map(json.loads, (out / "metrics.jsonl").read_text().splitlines())]
 
 
+@pytest.mark.distributed
 @pytest.mark.skipif(not os.path.isdir("/proc"), reason="finds the ranks' processes through /proc")
 def test_torchrun_two_cpu_processes_stop_together_and_resume_exactly(tmp_path):
     """Two ranks under the real torchrun: SIGTERM to one rank alone stops both at the same step
