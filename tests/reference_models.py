@@ -1,5 +1,6 @@
-"""What the body-model tests share: an obviously-correct skinning to compare the one LBS with, and a
-stand-in for chumpy so that tests can write pickles holding chumpy objects, as the released ones do."""
+"""What the body-model tests share: an obviously-correct skinning and smplx's (the field's reference LBS,
+written independently of warpshape) to compare the one LBS with, and a stand-in for chumpy so that tests
+can write pickles holding chumpy objects, as the released ones do."""
 
 from __future__ import annotations
 
@@ -40,6 +41,60 @@ def naive_skinning(arrays: dict, parents, betas, pose, rows=slice(None)) -> np.n
         for j in range(len(R)):
             out[k] += arrays["weights"][i, j] * (G[j] @ np.append(v[i] - J[j], 1.0))[:3]
     return out
+
+
+def _float64(a):
+    import torch
+
+    return torch.as_tensor(np.asarray(a, dtype=np.float64))
+
+
+def smplx_skinning(vertices, joints, rotations, parents, weights) -> np.ndarray:
+    """Linear blend skinning as ``smplx.lbs.lbs`` does it (its chain, ``batch_rigid_transform``, then
+    its blend of 4 x 4 transforms), for joints given per mesh rather than regressed.
+
+    Args:
+        vertices: ``(M, V, 3)`` rest vertices; joints: ``(M, J, 3)``; rotations: ``(M, J, 3, 3)``;
+        parents: ``(J,)`` (the root's ignored); weights: ``(V, J)``.
+
+    Returns:
+        ``(M, V, 3)`` float64 posed vertices.
+    """
+    import torch
+    from smplx.lbs import batch_rigid_transform
+
+    v, rot = _float64(vertices), _float64(rotations)
+    m, j = rot.shape[:2]
+    _, A = batch_rigid_transform(rot, _float64(joints), torch.as_tensor(np.asarray(parents), dtype=torch.long),
+                                 dtype=torch.float64)
+    T = torch.matmul(_float64(weights).expand(m, -1, -1), A.reshape(m, j, 16)).reshape(m, -1, 4, 4)
+    homogeneous = torch.cat([v, torch.ones(m, v.shape[1], 1, dtype=torch.float64)], dim=2)
+    return torch.matmul(T, homogeneous[..., None])[:, :, :3, 0].numpy()
+
+
+def smplx_body(arrays: dict, parents, betas, pose) -> np.ndarray:
+    """An SMPL-family model posed by ``smplx.lbs.lbs`` itself, on rotation matrices from SciPy.
+
+    Args:
+        arrays: ``v_template (V, 3)``, ``shapedirs (V, 3, B)``, ``posedirs (V, 3, 9 (J - 1))``,
+            ``J_regressor (J, V)``, ``weights (V, J)``; parents: ``(J,)``; betas: ``(M, B)``;
+            pose: ``(M, 3 J)`` axis-angle (radians).
+
+    Returns:
+        ``(M, V, 3)`` float64 posed vertices, not centred.
+    """
+    import torch
+    from scipy.spatial.transform import Rotation
+    from smplx.lbs import lbs
+
+    m, j = len(betas), len(parents)
+    rot = Rotation.from_rotvec(np.asarray(pose, dtype=np.float64).reshape(-1, 3)).as_matrix().reshape(m, j, 9)
+    posedirs = np.asarray(arrays["posedirs"], dtype=np.float64)
+    verts, _ = lbs(_float64(betas), _float64(rot), _float64(arrays["v_template"])[None],
+                   _float64(arrays["shapedirs"]), _float64(posedirs.reshape(-1, posedirs.shape[-1]).T),
+                   _float64(arrays["J_regressor"]), torch.as_tensor(np.asarray(parents), dtype=torch.long),
+                   _float64(arrays["weights"]), pose2rot=False)
+    return verts.numpy()
 
 
 def fake_chumpy(monkeypatch):

@@ -1,44 +1,22 @@
 """Linear blend skinning (``warpshape.datasets.lbs``): its properties, and that the quadruped and the
-SMAL model, which both pose through it, give the results of the chains each had before, bit for bit."""
+SMAL model, which both pose through it, give the meshes of smplx's LBS (the field's reference
+implementation, written apart from warpshape: ``tests/reference_models.py``)."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
+from reference_models import smplx_body, smplx_skinning
+from scipy.spatial.transform import Rotation
 
 from warpshape.datasets import quadruped as Q
 from warpshape.datasets.lbs import joint_transforms, linear_blend_skinning, rodrigues
 
 
-def _old_quadruped_pose(weights, joints, rest, theta):
-    """``Quadruped.pose`` as it was before ``lbs.py`` (blended 3 x 4 transforms)."""
-    R = rodrigues(np.asarray(theta, dtype=np.float64).reshape(len(joints), Q.NUM_JOINTS, 3))
-    G_R = np.empty_like(R)
-    G_t = np.empty_like(joints)
-    G_R[:, 0], G_t[:, 0] = R[:, 0], joints[:, 0]
-    for j in range(1, Q.NUM_JOINTS):
-        p = Q.PARENTS[j]
-        G_R[:, j] = G_R[:, p] @ R[:, j]
-        G_t[:, j] = G_t[:, p] + np.einsum("mab,mb->ma", G_R[:, p], joints[:, j] - joints[:, p])
-    A = np.concatenate([G_R, (G_t - np.einsum("mjab,mjb->mja", G_R, joints))[..., None]], axis=-1)
-    T = np.einsum("vj,mjab->mvab", weights, A)
-    return np.einsum("mvab,mvb->mva", T[..., :3], rest) + T[..., 3]
-
-
-def _old_smal_skinning(weights, parents, joints, v, R):
-    """The skinning part of ``SMALModel.generate`` as it was before ``lbs.py`` (rotation and
-    translation blended separately)."""
-    G_R = np.empty_like(R)
-    G_t = np.empty_like(joints)
-    G_R[:, 0], G_t[:, 0] = R[:, 0], joints[:, 0]
-    for j in range(1, len(parents)):
-        p = parents[j]
-        G_R[:, j] = G_R[:, p] @ R[:, j]
-        G_t[:, j] = G_t[:, p] + np.einsum("mab,mb->ma", G_R[:, p], joints[:, j] - joints[:, p])
-    A_t = G_t - np.einsum("mjab,mjb->mja", G_R, joints)
-    T_R = np.einsum("vj,mjab->mvab", weights, G_R)
-    T_t = np.einsum("vj,mja->mva", weights, A_t)
-    return np.einsum("mvab,mvb->mva", T_R, v) + T_t
+def _rotations(theta):
+    """``(M, J, 3)`` axis-angle -> ``(M, J, 3, 3)`` by SciPy, not by the ``rodrigues`` under test."""
+    theta = np.asarray(theta, dtype=np.float64)
+    return Rotation.from_rotvec(theta.reshape(-1, 3)).as_matrix().reshape(theta.shape + (3,))
 
 
 def _rig(seed=0, m=4, v=200):
@@ -98,25 +76,27 @@ def test_rodrigues_is_a_rotation():
     np.testing.assert_allclose(rodrigues(np.array([0.0, 0.0, np.pi / 2])) @ [1.0, 0, 0], [0, 1.0, 0], atol=1e-15)
 
 
-def test_both_callers_give_their_old_results_bit_for_bit(quadruped):
+def test_both_callers_pose_as_the_reference_lbs(quadruped):
     weights, joints, rest, theta = _rig(4)
-    # the SMAL path and the quadruped path on the same inputs: one function now, the same numbers
-    smal = _old_smal_skinning(weights, Q.PARENTS, joints, rest, rodrigues(theta))
-    quad = _old_quadruped_pose(weights, joints, rest, theta)
-    new = linear_blend_skinning(rest, joints, rodrigues(theta), Q.PARENTS, weights)
-    np.testing.assert_array_equal(new, quad)
-    np.testing.assert_array_equal(new, smal)
-    # the quadruped itself
+    reference = smplx_skinning(rest, joints, _rotations(theta), Q.PARENTS, weights)
+    np.testing.assert_allclose(linear_blend_skinning(rest, joints, rodrigues(theta), Q.PARENTS, weights),
+                               reference, rtol=0, atol=1e-12)
+    # the quadruped itself, and through the shared function (the SMAL path's), bit for bit
     rng = np.random.default_rng(5)
     beta, _ = Q.Quadruped.sample_shapes(3, rng)
     theta = Q.Quadruped.sample_poses(3, rng)
     shaped_joints, shaped_rest = quadruped.shape(beta)
-    np.testing.assert_array_equal(quadruped.pose(shaped_joints, shaped_rest, theta),
-                                  _old_quadruped_pose(quadruped.weights, shaped_joints, shaped_rest, theta))
+    posed = quadruped.pose(shaped_joints, shaped_rest, theta)
+    np.testing.assert_allclose(posed, smplx_skinning(shaped_rest, shaped_joints,
+                                                     _rotations(np.reshape(theta, (3, Q.NUM_JOINTS, 3))),
+                                                     Q.PARENTS, quadruped.weights), rtol=0, atol=1e-12)
+    R = rodrigues(np.asarray(theta, dtype=np.float64).reshape(3, Q.NUM_JOINTS, 3))
+    np.testing.assert_array_equal(posed, linear_blend_skinning(shaped_rest, shaped_joints, R, Q.PARENTS,
+                                                               quadruped.weights))
 
 
 def test_smal_model_poses_through_the_shared_chain(tmp_path):
-    """A SMAL-format pickle of a made-up model: ``SMALModel.generate`` equals the old chain."""
+    """A SMAL-format pickle of a made-up model: ``SMALModel`` poses it as smplx's ``lbs`` does."""
     import pickle
 
     from warpshape.datasets.smal_model import SMALModel
@@ -130,18 +110,19 @@ def test_smal_model_poses_through_the_shared_chain(tmp_path):
     J_regressor /= J_regressor.sum(axis=1, keepdims=True)
     posedirs = 1e-3 * rng.standard_normal((len(v_template), 3, 9 * (j - 1)))
     kintree = np.stack([np.where(Q.PARENTS < 0, 2**32 - 1, Q.PARENTS), np.arange(j)])
+    arrays = dict(v_template=v_template, f=np.array([[0, 1, 2]]), weights=weights, kintree_table=kintree,
+                  J_regressor=J_regressor, shapedirs=shapedirs, posedirs=posedirs)
     path = tmp_path / "smal_like.pkl"
     with open(path, "wb") as fh:
-        pickle.dump(dict(v_template=v_template, f=np.array([[0, 1, 2]]), weights=weights, kintree_table=kintree,
-                         J_regressor=J_regressor, shapedirs=shapedirs, posedirs=posedirs), fh, protocol=2)
+        pickle.dump(arrays, fh, protocol=2)
     model = SMALModel(path)
+    np.testing.assert_array_equal(model.parents[1:], Q.PARENTS[1:])  # the kinematic tree read from the file
     betas = rng.standard_normal((3, 4))
     pose = theta.reshape(3, -1)
-    # the old generate, step by step
-    R = rodrigues(pose.reshape(3, j, 3))
-    v = v_template + np.einsum("vkb,mb->mvk", shapedirs, betas)
-    J = np.einsum("jv,mvk->mjk", J_regressor, v)
-    v = v + np.einsum("vkp,mp->mvk", posedirs, (R[:, 1:] - np.eye(3)).reshape(3, -1))
-    old = _old_smal_skinning(weights, model.parents, J, v, R)
-    old = (old - old.mean(axis=1, keepdims=True)).astype(np.float32)
-    np.testing.assert_array_equal(model.generate(betas, pose), old)
+    reference = smplx_body(arrays, Q.PARENTS, betas, pose)
+    np.testing.assert_allclose(model.pose(betas, pose), reference, rtol=0, atol=1e-12)
+    # generate: the same meshes, centred, in float32 (within float32's rounding of them)
+    centred = reference - reference.mean(axis=1, keepdims=True)
+    out = model.generate(betas, pose)
+    assert out.dtype == np.float32
+    np.testing.assert_allclose(out, centred, rtol=0, atol=4 * np.finfo(np.float32).eps * np.abs(centred).max())
