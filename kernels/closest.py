@@ -1,6 +1,6 @@
 """Closest points on triangle meshes through Warp's BVH (``wp.Mesh``), for a batch of meshes at once.
 
-The registration (``warpshape/register.py``) needs, every iteration, the closest point on one surface
+The registration (``warpshape/register/``) needs, every iteration, the closest point on one surface
 to every vertex of another, in both directions: the input's vertices on each decoded template mesh of
 a batch of starts, and each decoded mesh's vertices on the input. A query returns the face and the
 barycentric coordinates of the closest point, not its position, so that the caller can rebuild the
