@@ -313,7 +313,8 @@ def test_bad_input_is_one_line_and_exit_2(amass, tmp_path, capsys):
 
 
 def test_train_eval_and_retrieve_on_amass(amass, tmp_path, capsys, monkeypatch):
-    from warpshape.commands import eval_main, retrieve_main
+    from warpshape.cli.eval import main as eval_main
+    from warpshape.cli.retrieve import main as retrieve_main
     from warpshape.checkpoint import read_checkpoint
     from warpshape.evaluation import pose_transfer_pairs
     from warpshape.mesh import save_mesh

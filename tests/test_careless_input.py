@@ -9,7 +9,7 @@ import stat
 import numpy as np
 import pytest
 
-from warpshape import commands
+from warpshape.cli import transfer as transfer_cli, interpolate as interpolate_cli, retrieve as retrieve_cli
 from warpshape.datasets import load
 from warpshape.synthetic import write_amass_sequence
 from warpshape.train import cli as train_cli
@@ -19,7 +19,7 @@ from test_robustness import meshes, npz, refused, run, snapshot, train_args  # n
 
 def test_an_interpolation_of_too_many_steps_is_refused(run, meshes, tmp_path, capsys):
     a, b = meshes
-    refused(commands.interpolate_main, ["--checkpoint", str(run), "--from", str(a), "--to", str(b), "--what", "pose",
+    refused(interpolate_cli.main, ["--checkpoint", str(run), "--from", str(a), "--to", str(b), "--what", "pose",
                                         "--steps", "100000", "--out", str(tmp_path / "i")], capsys, "must be <= 1000")
     assert not (tmp_path / "i").exists()
 
@@ -38,10 +38,10 @@ def test_string_typed_arrays_in_an_npz_are_named(tmp_path, capsys):
 def test_two_outputs_of_one_command_on_one_path(run, meshes, tmp_path, capsys):
     a, b = meshes
     x = tmp_path / "x.obj"
-    refused(commands.transfer_main, ["--checkpoint", str(run), "--shape", str(a), "--pose", str(b), "-o", str(x),
+    refused(transfer_cli.main, ["--checkpoint", str(run), "--shape", str(a), "--pose", str(b), "-o", str(x),
                                      "--png", str(x)], capsys, f"-o {x} and --png {x} name the same file")
     out = tmp_path / "interp"
-    refused(commands.interpolate_main, ["--checkpoint", str(run), "--from", str(a), "--to", str(b), "--what",
+    refused(interpolate_cli.main, ["--checkpoint", str(run), "--from", str(a), "--to", str(b), "--what",
                                         "shape", "--steps", "4", "--out", str(out), "--png",
                                         str(out / "step_002.obj")], capsys, "name the same file")
     assert not x.exists() and not out.exists()
@@ -83,7 +83,7 @@ def test_a_huge_seed_is_refused_as_a_seed(npz, tmp_path, capsys):
 def test_extreme_scales_are_refused_up_front(run, meshes, tmp_path, capsys):
     a, b = meshes
     for scale in ("1e300", "1e-300", "1e39"):
-        refused(commands.transfer_main, ["--checkpoint", str(run), "--shape", str(a), "--pose", str(b), "-o",
+        refused(transfer_cli.main, ["--checkpoint", str(run), "--shape", str(a), "--pose", str(b), "-o",
                                          str(tmp_path / "o.obj"), "--scale", scale], capsys,
                 "a unit factor to metres lies between 1e-06 and 1e+06")
     assert not (tmp_path / "o.obj").exists()
@@ -149,5 +149,5 @@ def test_a_gallery_of_only_the_query_is_one_line(run, meshes, tmp_path, capsys):
     a, _ = meshes
     (tmp_path / "gallery").mkdir()
     shutil.copy(a, tmp_path / "gallery" / "A.obj")
-    refused(commands.retrieve_main, ["--checkpoint", str(run), "--query", str(a), "--by", "pose", "--folder",
+    refused(retrieve_cli.main, ["--checkpoint", str(run), "--query", str(a), "--by", "pose", "--folder",
                                      str(tmp_path / "gallery")], capsys, "the gallery holds only the query itself")

@@ -10,19 +10,20 @@ import shlex
 import pytest
 import torch
 
-from warpshape import commands, experiments, profiler
-from warpshape._cli import DEVICE_HELP, best_device, device_from
-from warpshape.render import cli as render_cli
+from warpshape import experiments, profiler
+from warpshape.cli import (eval as eval_cli, transfer as transfer_cli, interpolate as interpolate_cli,
+                           retrieve as retrieve_cli, register as register_cli, render as render_cli)
+from warpshape.cli.common import DEVICE_HELP, best_device, device_from
 from warpshape.train import cli as train_cli
 
 PARSERS = {
     "warpshape-train": train_cli.build_parser,
     "warpshape-experiment": experiments.build_parser,
-    "warpshape-eval": commands.eval_parser,
-    "warpshape-transfer": commands.transfer_parser,
-    "warpshape-interpolate": commands.interpolate_parser,
-    "warpshape-retrieve": commands.retrieve_parser,
-    "warpshape-register": commands.register_parser,
+    "warpshape-eval": eval_cli.build_parser,
+    "warpshape-transfer": transfer_cli.build_parser,
+    "warpshape-interpolate": interpolate_cli.build_parser,
+    "warpshape-retrieve": retrieve_cli.build_parser,
+    "warpshape-register": register_cli.build_parser,
     "warpshape-render": render_cli.build_parser,
     "warpshape-profile": profiler.build_parser,
 }
@@ -93,7 +94,7 @@ def test_interpolate_refuses_o_for_its_folder(tmp_path, capsys):
     argv = ["--checkpoint", str(tmp_path / "missing.pt"), "--from", "a.obj", "--to", "b.obj", "--what", "pose",
             "-o", str(out)]
     with pytest.raises(SystemExit) as exit_:
-        commands.interpolate_main(argv)
+        interpolate_cli.main(argv)
     err = capsys.readouterr().err
     assert exit_.value.code == 2 and len(err.strip().splitlines()) == 1
     assert err.startswith("warpshape-interpolate: error: -o:") and "--out DIR" in err

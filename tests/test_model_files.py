@@ -14,7 +14,8 @@ import numpy as np
 import pytest
 import torch
 
-from warpshape import commands, experiments
+from warpshape import experiments
+from warpshape.cli import eval as eval_cli, retrieve as retrieve_cli
 from warpshape.datasets import load
 from warpshape.datasets.body_model import read_model_file
 from warpshape.synthetic import body_model_arrays, write_amass_sequence, write_body_model
@@ -164,13 +165,13 @@ def test_body_model_options_of_every_command(tmp_path, marker, capsys, amass_roo
     data = ["--dataset", "amass", "--amass-root", str(amass_root), "--body-model", str(hostile)]
     message = f"refusing to load {RUNSTRING}"
     refused(train_cli.main, [*data, "--quiet", "--out", str(tmp_path / "run")], capsys, message)
-    refused(commands.eval_main, ["--checkpoint", str(small_run), *data], capsys, message)
+    refused(eval_cli.main, ["--checkpoint", str(small_run), *data], capsys, message)
     query = tmp_path / "q.obj"
     from warpshape.mesh import save_mesh
 
     v = np.load(small_run.parent / "tiny.npz")
     save_mesh(query, v["vertices"][0], v["faces"])
-    refused(commands.retrieve_main, ["--checkpoint", str(small_run), "--query", str(query), "--by", "pose", *data], capsys, message)
+    refused(retrieve_cli.main, ["--checkpoint", str(small_run), "--query", str(query), "--by", "pose", *data], capsys, message)
     refused(experiments.main, ["table1", *data, "--out", str(tmp_path / "exp")], capsys, message)
     assert not (tmp_path / "run").exists() and not (tmp_path / "exp").exists()
 
@@ -211,7 +212,7 @@ def test_a_checkpoint_naming_a_hostile_model_file(tmp_path, marker, capsys, amas
     ckpt["dataset"] = {"name": "amass", "options": {"root": str(amass_root), "body_model": str(hostile)}}
     torch.save(ckpt, tmp_path / "named.pt")
     with pytest.raises(SystemExit) as e:
-        commands.eval_main(["--checkpoint", str(tmp_path / "named.pt")])
+        eval_cli.main(["--checkpoint", str(tmp_path / "named.pt")])
     said, refusal = capsys.readouterr().err.strip().splitlines()
     assert e.value.code == 2
     assert said == (f"warpshape-eval: {tmp_path / 'named.pt'}: its data reads the model file {hostile} (body_model; "

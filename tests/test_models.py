@@ -12,7 +12,9 @@ import pytest
 import torch
 
 import warpshape
-from warpshape import commands, export, models
+from warpshape import export, models
+from warpshape.cli import export as export_cli
+from warpshape.cli import eval as eval_cli, transfer as transfer_cli
 from warpshape.checkpoint import read_checkpoint
 from warpshape.mesh import load_mesh
 from warpshape.model import load_model
@@ -72,7 +74,7 @@ def test_a_path_that_exists_wins_over_a_name(shipped, run, tmp_path, monkeypatch
 
 
 def test_an_unknown_name_is_one_line_listing_the_shipped_ones(shipped, capsys):
-    refused(commands.eval_main, ["--checkpoint", "humanz"], capsys,
+    refused(eval_cli.main, ["--checkpoint", "humanz"], capsys,
             "humanz: no such checkpoint, and no shipped model of that name (shipped: tiny; warpshape-models lists")
     with pytest.raises(ValueError, match=r"shipped: tiny"):
         load_model("humanz")
@@ -90,7 +92,7 @@ def test_a_shipped_model_is_not_resumed(shipped, npz, tmp_path, capsys):
 
 def test_exported_meshes_are_read_back_in_the_template_topology(shipped, npz, tmp_path, capsys):
     out = tmp_path / "meshes"
-    assert export.main(["--checkpoint", "tiny", "--count", "2", "--out", str(out)]) == 0
+    assert export_cli.main(["--checkpoint", "tiny", "--count", "2", "--out", str(out)]) == 0
     said = capsys.readouterr().out
     assert f"wrote {out / 'tiny_0.obj'} (held-out mesh" in said
     model = load_model("tiny")
@@ -101,20 +103,20 @@ def test_exported_meshes_are_read_back_in_the_template_topology(shipped, npz, tm
         np.testing.assert_array_equal(f, model.faces.numpy())
         np.testing.assert_allclose(v, samples["vertices"][rows[k]], atol=1e-6)
     # --seed picks other samples
-    assert export.main(["--checkpoint", "tiny", "--count", "1", "--seed", "5", "--out", str(tmp_path / "s5")]) == 0
+    assert export_cli.main(["--checkpoint", "tiny", "--count", "1", "--seed", "5", "--out", str(tmp_path / "s5")]) == 0
     np.testing.assert_allclose(load_mesh(tmp_path / "s5" / "tiny_0.obj")[0],
                                samples["vertices"][export.pick_meshes(samples["subjects"], 1, seed=5)[0]], atol=1e-6)
     capsys.readouterr()
-    assert commands.transfer_main(["--checkpoint", "tiny", "--shape", str(out / "tiny_0.obj"), "--pose",
-                                   str(out / "tiny_1.obj"), "-o", str(tmp_path / "posed.obj")]) == 0
+    assert transfer_cli.main(["--checkpoint", "tiny", "--shape", str(out / "tiny_0.obj"), "--pose",
+                              str(out / "tiny_1.obj"), "-o", str(tmp_path / "posed.obj")]) == 0
     posed, faces = load_mesh(tmp_path / "posed.obj")
     assert posed.shape == (model.num_vertices, 3) and np.array_equal(faces, model.faces.numpy())
     # not replaced unless asked; more meshes than the samples come from the dataset
-    refused(export.main, ["--checkpoint", "tiny", "--count", "2", "--out", str(out)], capsys,
+    refused(export_cli.main, ["--checkpoint", "tiny", "--count", "2", "--out", str(out)], capsys,
             "tiny_0.obj (and 1 more) exists; pass --overwrite")
-    refused(export.main, ["--checkpoint", "tiny", "--count", "9", "--out", str(out)], capsys,
+    refused(export_cli.main, ["--checkpoint", "tiny", "--count", "9", "--out", str(out)], capsys,
             "holds 3 held-out meshes; pass --dataset")
-    assert export.main(["--dataset", str(npz), "--split", "all", "--count", "5", "--out", str(tmp_path / "all")]) == 0
+    assert export_cli.main(["--dataset", str(npz), "--split", "all", "--count", "5", "--out", str(tmp_path / "all")]) == 0
     written = sorted((tmp_path / "all").glob("tiny_*.obj"))
     assert len(written) == 5
     subjects = [int(line.rsplit("subject ", 1)[1].rstrip(")")) for line in capsys.readouterr().out.splitlines()]
@@ -173,7 +175,7 @@ def test_the_wheel_holds_the_shipped_models(tmp_path):
 
 
 def test_warpshape_models_lists_and_shows_the_cards(shipped, capsys):
-    from warpshape.models import cli
+    from warpshape.cli import models as cli
 
     assert cli.main([]) == 0
     assert capsys.readouterr().out == "tiny     quick preset, 1 epochs; held out: n/a; 1 KiB. a test model\n"

@@ -13,7 +13,8 @@ import numpy as np
 import pytest
 import torch
 
-from warpshape import commands
+from warpshape.cli import (transfer as transfer_cli, interpolate as interpolate_cli, retrieve as retrieve_cli,
+                           register as register_cli)
 from warpshape.datasets import load
 from warpshape.mesh import load_mesh, save_mesh
 from warpshape.model import ModelConfig
@@ -165,8 +166,8 @@ def test_meshes_as_simplifiers_and_scans_leave_them_register(trained, decoded, r
     clean = np.linalg.norm(registered.vertices - truth, axis=1).mean() * 1000
     assert err <= 1.2 * clean + 1.0, (err, clean)
     save_mesh(tmp_path / "fins.ply", vv, ff)
-    assert commands.register_main(["--checkpoint", str(ckpt), "--mesh", str(tmp_path / "fins.ply"), "-o",
-                                   str(tmp_path / "r.ply")]) == 0
+    assert register_cli.main(["--checkpoint", str(ckpt), "--mesh", str(tmp_path / "fins.ply"), "-o",
+                              str(tmp_path / "r.ply")]) == 0
     assert "removed 1 degenerate face and 3 duplicate faces" in capsys.readouterr().out
 
 
@@ -212,23 +213,23 @@ def test_a_registration_says_when_it_failed(trained, decoded, registered, tmp_pa
         save_mesh(tmp_path / f"{name}.ply", v, f)
         out = tmp_path / f"{name}.out.ply"
         capsys.readouterr()
-        code = commands.register_main(["--checkpoint", str(ckpt), "--mesh", str(tmp_path / f"{name}.ply"), "-o",
-                                       str(out), "--correspondence", str(tmp_path / f"{name}.npz")])
+        code = register_cli.main(["--checkpoint", str(ckpt), "--mesh", str(tmp_path / f"{name}.ply"), "-o",
+                                  str(out), "--correspondence", str(tmp_path / f"{name}.npz")])
         err = capsys.readouterr().err.strip().splitlines()
         assert code == 1 and len(err) == 1 and "the registration failed" in err[0] and "nothing written" in err[0]
         assert not out.exists() and not (tmp_path / f"{name}.npz").exists()
     # kept when asked, with the figures and the reason in the correspondence file
-    assert commands.register_main(["--checkpoint", str(ckpt), "--mesh", str(tmp_path / "sphere.ply"), "-o",
-                                   str(tmp_path / "kept.ply"), "--correspondence", str(tmp_path / "kept.npz"),
-                                   "--keep-failed"]) == 1
+    assert register_cli.main(["--checkpoint", str(ckpt), "--mesh", str(tmp_path / "sphere.ply"), "-o",
+                              str(tmp_path / "kept.ply"), "--correspondence", str(tmp_path / "kept.npz"),
+                              "--keep-failed"]) == 1
     c = np.load(tmp_path / "kept.npz")
     assert str(c["failed"]) and 0 <= float(c["trust_coverage_template"]) <= 1 and (tmp_path / "kept.ply").exists()
     # a transfer onto such a mesh is refused, not a deformed sphere
     _, good, gf = decoded
     save_mesh(tmp_path / "good.ply", good, gf)
     with pytest.raises(SystemExit) as e:
-        commands.transfer_main(["--checkpoint", str(ckpt), "--shape", str(tmp_path / "sphere.ply"), "--pose",
-                                str(tmp_path / "good.ply"), "-o", str(tmp_path / "t.ply")])
+        transfer_cli.main(["--checkpoint", str(ckpt), "--shape", str(tmp_path / "sphere.ply"), "--pose",
+                           str(tmp_path / "good.ply"), "-o", str(tmp_path / "t.ply")])
     assert e.value.code == 2 and "its registration onto the model's template failed" in capsys.readouterr().err
 
 
@@ -291,7 +292,7 @@ def test_register_cli(trained, decoded, tmp_path, capsys):
     out = tmp_path / "out" / "registered.obj"
     argv = ["--checkpoint", str(ckpt), "--mesh", str(tmp_path / "scan.ply"), "-o", str(out), "--scale", "0.01",
             "--correspondence", str(tmp_path / "c.npz"), "--png", str(tmp_path / "reg.png")]
-    assert commands.register_main(argv) == 0
+    assert register_cli.main(argv) == 0
     said = capsys.readouterr().out
     assert "registered" in said and "residual mean" in said and "coverage" in said
     rv, rf = load_mesh(out)
@@ -325,28 +326,28 @@ def test_register_cli_refuses_bad_input_before_any_work(trained, decoded, tmp_pa
              ("zero.obj", "the file was written with 0-based face indices")]
     for name, message in cases:
         out = tmp_path / f"{name}.out.ply"
-        _refused(commands.register_main, ["--checkpoint", str(ckpt), "--mesh", str(tmp_path / name), "-o", str(out)],
+        _refused(register_cli.main, ["--checkpoint", str(ckpt), "--mesh", str(tmp_path / name), "-o", str(out)],
                  capsys, message)
         assert not out.exists()
-    _refused(commands.register_main, ["--checkpoint", str(ckpt), "--mesh", str(tmp_path / "mm.ply"), "-o",
+    _refused(register_cli.main, ["--checkpoint", str(ckpt), "--mesh", str(tmp_path / "mm.ply"), "-o",
                                   str(tmp_path / "mm.ply")], capsys, "is also an input")
-    _refused(commands.register_main, ["--checkpoint", str(ckpt), "--mesh", str(tmp_path / "mm.ply"), "-o",
+    _refused(register_cli.main, ["--checkpoint", str(ckpt), "--mesh", str(tmp_path / "mm.ply"), "-o",
                                   str(tmp_path / "o.ply"), "--up", "w"], capsys, "expected an axis")
-    _refused(commands.register_main, ["--checkpoint", str(ckpt), "--mesh", str(tmp_path / "mm.ply"), "-o",
+    _refused(register_cli.main, ["--checkpoint", str(ckpt), "--mesh", str(tmp_path / "mm.ply"), "-o",
                                   str(tmp_path / "o.ply"), "--scale", "0"], capsys, "must be a finite number > 0")
     for extreme in ("1e300", "1e-300", "1e39"):
-        _refused(commands.register_main, ["--checkpoint", str(ckpt), "--mesh", str(tmp_path / "mm.ply"), "-o",
+        _refused(register_cli.main, ["--checkpoint", str(ckpt), "--mesh", str(tmp_path / "mm.ply"), "-o",
                                           str(tmp_path / "o.ply"), "--scale", extreme], capsys,
                  "a unit factor to metres lies between 1e-06 and 1e+06")
     for where in ("/proc/c.npz", "/sys/c.npz"):  # root passes the permission bits; no file can be made there
-        _refused(commands.register_main, ["--checkpoint", str(ckpt), "--mesh", str(tmp_path / "mm.ply"), "-o",
+        _refused(register_cli.main, ["--checkpoint", str(ckpt), "--mesh", str(tmp_path / "mm.ply"), "-o",
                                           str(tmp_path / "o.ply"), "--scale", "0.001", "--correspondence", where],
                  capsys, "takes no new file")
-    _refused(commands.register_main, ["--checkpoint", str(ckpt), "--mesh", str(tmp_path / "mm.ply"), "-o",
+    _refused(register_cli.main, ["--checkpoint", str(ckpt), "--mesh", str(tmp_path / "mm.ply"), "-o",
                                       str(tmp_path / "o.ply"), "--scale", "0.001", "--correspondence",
                                       str(tmp_path / "x.npz"), "--png", str(tmp_path / "x.npz")], capsys,
              "name the same file")
-    _refused(commands.register_main, ["--checkpoint", str(ckpt), "--mesh", str(tmp_path / "mm.ply"), "-o",
+    _refused(register_cli.main, ["--checkpoint", str(ckpt), "--mesh", str(tmp_path / "mm.ply"), "-o",
                                       str(tmp_path / "o.ply"), "--seed", str(2**70)], capsys, "a seed is at most")
     assert not (tmp_path / "o.ply").exists() and not (tmp_path / "x.npz").exists()
 
@@ -367,7 +368,7 @@ def test_transfer_onto_a_foreign_mesh_keeps_its_own_vertices_and_faces(trained, 
     out = tmp_path / "out.ply"
     argv = ["--checkpoint", str(ckpt), "--shape", str(tmp_path / "shape.ply"), "--pose", str(tmp_path / "pose.obj"),
             str(tmp_path / "pose_other.ply"), "-o", str(out), "--scale", "0.01"]
-    assert commands.transfer_main(argv) == 0
+    assert transfer_cli.main(argv) == 0
     for k in range(2):
         rv, rf = load_mesh(tmp_path / f"out_{k:04d}.ply")
         assert rv.shape == v.shape
@@ -378,7 +379,8 @@ def test_transfer_onto_a_foreign_mesh_keeps_its_own_vertices_and_faces(trained, 
     capsys.readouterr()
     # The template-topology result is what the carried displacement follows: carrying the registered
     # mesh's own pose changes the input by no more than the model's auto-encoding error.
-    from warpshape.commands import read_model_mesh, transfer
+    from warpshape.applications import transfer
+    from warpshape.inputs import read_model_mesh
     from warpshape.register import carry_displacement
 
     canonical, reg = read_model_mesh(tmp_path / "shape.ply", model, 0.01)
@@ -398,11 +400,11 @@ def test_retrieve_and_interpolate_take_foreign_meshes(trained, decoded, tmp_path
     (tmp_path / "gallery").mkdir()
     for i in range(2):
         save_mesh(tmp_path / "gallery" / f"g{i}.obj", val.vertices[i + 1], val.faces)
-    assert commands.retrieve_main(["--checkpoint", str(ckpt), "--query", str(tmp_path / "q.ply"), "--by", "shape",
-                               "--folder", str(tmp_path / "gallery"), "--k", "2"]) == 0
+    assert retrieve_cli.main(["--checkpoint", str(ckpt), "--query", str(tmp_path / "q.ply"), "--by", "shape",
+                          "--folder", str(tmp_path / "gallery"), "--k", "2"]) == 0
     assert len(capsys.readouterr().out.strip().splitlines()) == 3
-    assert commands.interpolate_main(["--checkpoint", str(ckpt), "--from", str(tmp_path / "q.ply"), "--to",
-                                  str(tmp_path / "gallery" / "g0.obj"), "--what", "pose", "--steps", "3",
-                                  "--out", str(tmp_path / "interp")]) == 0
+    assert interpolate_cli.main(["--checkpoint", str(ckpt), "--from", str(tmp_path / "q.ply"), "--to",
+                             str(tmp_path / "gallery" / "g0.obj"), "--what", "pose", "--steps", "3",
+                             "--out", str(tmp_path / "interp")]) == 0
     steps = sorted((tmp_path / "interp").iterdir())
     assert len(steps) == 3 and load_mesh(steps[0])[0].shape == val.vertices[0].shape

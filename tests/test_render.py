@@ -14,6 +14,7 @@ matplotlib = pytest.importorskip("matplotlib")
 trimesh = pytest.importorskip("trimesh")
 
 from warpshape import render  # noqa: E402
+from warpshape.cli import render as render_cli  # noqa: E402
 from warpshape.mesh import save_mesh  # noqa: E402
 
 
@@ -143,7 +144,7 @@ def test_bad_input_raises(tmp_path, ball):
 
 
 def _cli(*args):
-    return subprocess.run([sys.executable, "-m", "warpshape.render", *map(str, args)],
+    return subprocess.run([sys.executable, "-m", "warpshape.cli.render", *map(str, args)],
                           capture_output=True, text=True, timeout=120)
 
 
@@ -178,7 +179,7 @@ def test_cli_mesh_row_and_curves(tmp_path, ball):
 def test_cli_bad_arguments_exit_2_with_one_line(tmp_path, monkeypatch, capsys, args):
     monkeypatch.chdir(tmp_path)
     with pytest.raises(SystemExit) as exit_:
-        render.main(args)
+        render_cli.main(args)
     assert exit_.value.code == 2
     lines = capsys.readouterr().err.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("warpshape-render: error:"), lines
@@ -293,7 +294,7 @@ def test_grid_captions_are_the_errors_warpshape_eval_reports(tmp_path, run, monk
     seen = []
     monkeypatch.setattr(model_grid, "pose_transfer_grid", lambda *a, **k: seen.append((a, k)) or tmp_path / "g.png")
     # three shape rows: two test subjects, one topped up from the training split
-    assert render.main(["--checkpoint", str(folder), "--grid", "3", "-o", str(tmp_path / "g.png")]) == 0
+    assert render_cli.main(["--checkpoint", str(folder), "--grid", "3", "-o", str(tmp_path / "g.png")]) == 0
     assert "1 shape row(s) come from the train split" in capsys.readouterr().err
     (args, kwargs), = seen
     rows, cols = render.grid_indices(test, 3)
@@ -317,7 +318,7 @@ def test_cli_interpolation_strip_from_a_checkpoint(tmp_path, run, monkeypatch):
     original = figures.interpolation_strip
     monkeypatch.setattr(figures, "interpolation_strip", lambda *a, **k: seen.append((a, k)) or original(*a, **k))
     out = tmp_path / "strip.png"
-    assert render.main(["--checkpoint", str(run[0]), "--strip", "4", "-o", str(out)]) == 0
+    assert render_cli.main(["--checkpoint", str(run[0]), "--strip", "4", "-o", str(out)]) == 0
     _not_blank(_image(out))
     (args, kwargs), = seen
     rows = np.asarray(args[0])
@@ -381,7 +382,7 @@ def test_cli_refuses_to_write_over_its_input_or_under_a_file(tmp_path, capsys):
     before = metrics.read_bytes()
     for out, why in ((metrics, "is also an input"), (metrics / "x.png", "is a file")):
         with pytest.raises(SystemExit) as exit_:
-            render.main(["--curves", str(metrics), "-o", str(out)])
+            render_cli.main(["--curves", str(metrics), "-o", str(out)])
         assert exit_.value.code == 2 and why in capsys.readouterr().err
     assert metrics.read_bytes() == before
 

@@ -19,7 +19,9 @@ import pytest
 import torch
 import trimesh
 
-from warpshape import commands, experiments
+from warpshape import experiments
+from warpshape.cli import (eval as eval_cli, transfer as transfer_cli, interpolate as interpolate_cli,
+                           retrieve as retrieve_cli)
 from warpshape.files import atomic_write
 from warpshape.mesh import save_mesh
 from warpshape.model import load_model
@@ -178,14 +180,14 @@ def test_outputs_that_cannot_be_written_are_refused_up_front(npz, run, meshes, t
     refused(train_cli.main, train_args(npz, blocker / "run"), capsys, f"{blocker} is a file, not a folder")
     refused(experiments.main, ["table1", "--dataset", str(npz), "--out", str(blocker / "x")], capsys,
             "is a file, not a folder")
-    refused(commands.transfer_main, ["--checkpoint", str(run), "--shape", str(a), "--pose", str(b),
+    refused(transfer_cli.main, ["--checkpoint", str(run), "--shape", str(a), "--pose", str(b),
                                  "-o", str(blocker / "out.obj")], capsys, "is a file, not a folder")
     # Tests run as root, who may write anywhere: os.access stands in for a read-only folder.
     import warpshape.checks
 
     monkeypatch.setattr(warpshape.checks.os, "access", lambda *args, **kw: False)
     refused(train_cli.main, train_args(npz, tmp_path / "ro" / "run"), capsys, "is not writable")
-    refused(commands.transfer_main, ["--checkpoint", str(run), "--shape", str(a), "--pose", str(b),
+    refused(transfer_cli.main, ["--checkpoint", str(run), "--shape", str(a), "--pose", str(b),
                                  "-o", str(tmp_path / "ro" / "out.obj")], capsys, "is not writable")
     assert blocker.read_text() == "x" and not (tmp_path / "ro").exists()
 
@@ -193,11 +195,11 @@ def test_outputs_that_cannot_be_written_are_refused_up_front(npz, run, meshes, t
 def test_no_command_overwrites_its_input(run, meshes, tmp_path, capsys):
     a, b = meshes
     before = b.read_bytes()
-    refused(commands.transfer_main, ["--checkpoint", str(run), "--shape", str(a), "--pose", str(b), "-o", str(b)],
+    refused(transfer_cli.main, ["--checkpoint", str(run), "--shape", str(a), "--pose", str(b), "-o", str(b)],
             capsys, f"{b}: is also an input")
-    refused(commands.transfer_main, ["--checkpoint", str(run), "--shape", str(a), "--pose", str(b),
+    refused(transfer_cli.main, ["--checkpoint", str(run), "--shape", str(a), "--pose", str(b),
                                  "-o", str(tmp_path / "out.obj"), "--png", str(a)], capsys, "is also an input")
-    refused(commands.eval_main, ["--checkpoint", str(run), "--json", str(run / "checkpoint.pt")], capsys,
+    refused(eval_cli.main, ["--checkpoint", str(run), "--json", str(run / "checkpoint.pt")], capsys,
             "is also an input")
     assert b.read_bytes() == before
 
@@ -208,12 +210,12 @@ def test_devices_this_machine_lacks(npz, run, meshes, tmp_path, capsys, monkeypa
     monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
     for device in ("cuda", "cuda:7"):
         refused(train_cli.main, train_args(npz, tmp_path / "r", "--device", device), capsys, "CUDA is not available")
-        refused(commands.eval_main, ["--checkpoint", str(run), "--device", device], capsys, "CUDA is not available")
-        refused(commands.transfer_main, [*transfer, "--device", device], capsys, "CUDA is not available")
+        refused(eval_cli.main, ["--checkpoint", str(run), "--device", device], capsys, "CUDA is not available")
+        refused(transfer_cli.main, [*transfer, "--device", device], capsys, "CUDA is not available")
     monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
     monkeypatch.setattr(torch.cuda, "device_count", lambda: 1)
-    for main, argv in ((train_cli.main, train_args(npz, tmp_path / "r")), (commands.transfer_main, transfer),
-                       (commands.eval_main, ["--checkpoint", str(run)])):
+    for main, argv in ((train_cli.main, train_args(npz, tmp_path / "r")), (transfer_cli.main, transfer),
+                       (eval_cli.main, ["--checkpoint", str(run)])):
         refused(main, [*argv, "--device", "cuda:7"], capsys, "--device cuda:7: this machine has 1 CUDA device (cuda:0)")
     refused(train_cli.main, train_args(npz, tmp_path / "r", "--device", "gpu"), capsys, "not a device name")
     assert not (tmp_path / "r").exists() and not (tmp_path / "o.obj").exists()
@@ -235,10 +237,10 @@ def test_data_that_cannot_make_a_model(tmp_path, capsys):
 # --------------------------------------------------------------------------------------------------
 def test_npz_datasets_work_in_every_tool(npz, run, meshes, tmp_path, capsys, monkeypatch):
     a, _ = meshes
-    assert commands.eval_main(["--checkpoint", str(run), "--json", str(tmp_path / "eval.json")]) == 0
+    assert eval_cli.main(["--checkpoint", str(run), "--json", str(tmp_path / "eval.json")]) == 0
     assert json.loads((tmp_path / "eval.json").read_text())["reconstruction_mm"]["mean"] > 0
-    assert commands.retrieve_main(["--checkpoint", str(run), "--query", str(a), "--by", "pose", "--k", "2",
-                               "--dataset", str(npz)]) == 0
+    assert retrieve_cli.main(["--checkpoint", str(run), "--query", str(a), "--by", "pose", "--k", "2",
+                          "--dataset", str(npz)]) == 0
     assert len([line for line in capsys.readouterr().out.splitlines() if "tiny.npz[" in line]) == 2
     monkeypatch.chdir(tmp_path)
     common = ["--dataset", str(npz), "--test-fraction", "0.25", "--epochs", "1", "--batch-size", "4",
@@ -301,7 +303,7 @@ def test_edited_checkpoint_buffers_are_refused(run, meshes, tmp_path, capsys):
             load_model(path)
         assert message in str(e.value), (message, str(e.value))
     path = edit(cases[1][0])
-    refused(commands.transfer_main, ["--checkpoint", str(path), "--shape", str(a), "--pose", str(b),
+    refused(transfer_cli.main, ["--checkpoint", str(path), "--shape", str(a), "--pose", str(b),
                                  "-o", str(tmp_path / "o.obj")], capsys, "out of range")
     assert not (tmp_path / "o.obj").exists()
 
@@ -354,12 +356,12 @@ def test_careless_arguments_are_refused_before_any_data_is_made(npz, run, meshes
         (train_cli.main, train_args(npz, out, "--seed", "-1"), "argument --seed: must be >= 0, got -1"),
         (train_cli.main, ["--dataset-seed", "-3", "--out", str(out)], "argument --dataset-seed: must be >= 0, got -3"),
         (experiments.main, ["table1", "--seed", "-1", "--out", str(out)], "argument --seed: must be >= 0"),
-        (commands.eval_main, ["--checkpoint", str(run), "--seed", "-1"], "argument --seed: must be >= 0, got -1"),
+        (eval_cli.main, ["--checkpoint", str(run), "--seed", "-1"], "argument --seed: must be >= 0, got -1"),
         (train_cli.main, train_args(npz, out, "--lr", "inf"), "argument --lr: must be a finite number > 0, got inf"),
         (train_cli.main, train_args(npz, out, "--lr", "nan"), "must be a finite number > 0, got nan"),
-        (commands.transfer_main, [*transfer, "--scale", "0"], "argument --scale: must be a finite number > 0, got 0"),
-        (commands.transfer_main, [*transfer, "--scale", "-0.001"], "must be a finite number > 0, got -0.001"),
-        (commands.interpolate_main, ["--checkpoint", str(run), "--from", str(a), "--to", str(b), "--what", "pose",
+        (transfer_cli.main, [*transfer, "--scale", "0"], "argument --scale: must be a finite number > 0, got 0"),
+        (transfer_cli.main, [*transfer, "--scale", "-0.001"], "must be a finite number > 0, got -0.001"),
+        (interpolate_cli.main, ["--checkpoint", str(run), "--from", str(a), "--to", str(b), "--what", "pose",
                                  "--out", str(out), "--scale", "-1"], "argument --scale: must be a finite number > 0"),
         (train_cli.main, train_args(npz, out, "--num-shapes", "3", "--vertices", "900"),
          f"--num-shapes --vertices do not apply to --dataset {npz} (it takes --dataset-seed, --test-fraction, "
@@ -442,26 +444,26 @@ def test_meshes_orders_of_magnitude_from_the_training_size_are_warned_about(run,
         save_mesh(path, data["vertices"][i] * 1000, data["faces"])  # the same meshes, in millimetres
     args = ["--checkpoint", str(run), "--shape", str(mm[0]), "--pose", str(mm[1])]
     capsys.readouterr()
-    assert commands.transfer_main([*args, "-o", str(tmp_path / "giant.obj")]) == 0
+    assert transfer_cli.main([*args, "-o", str(tmp_path / "giant.obj")]) == 0
     # a message of the command, not a Python warning a filter could hide
     assert re.search(r"warpshape-transfer: warning: .*A_mm\.obj \(and 1 more\): \d+x the size of the meshes the "
                      r"model was trained on .* pass --scale 0\.001 \(a file in millimetres\)", capsys.readouterr().err)
-    assert commands.transfer_main([*args, "-o", str(tmp_path / "ok.obj"), "--scale", "0.001"]) == 0
+    assert transfer_cli.main([*args, "-o", str(tmp_path / "ok.obj"), "--scale", "0.001"]) == 0
     assert "warning" not in capsys.readouterr().err  # at the right scale: no warning
-    commands.retrieve_main(["--checkpoint", str(run), "--query", str(mm[0]), "--by", "pose", "--k", "1",
-                            "--dataset", str(npz)])
+    retrieve_cli.main(["--checkpoint", str(run), "--query", str(mm[0]), "--by", "pose", "--k", "1",
+                       "--dataset", str(npz)])
     assert "pass --scale 0.001" in capsys.readouterr().err
     # metres read as millimetres: the advice is metres, not millimetres again
     metres = tmp_path / "A.obj"
     save_mesh(metres, data["vertices"][0], data["faces"])
-    assert commands.transfer_main(["--checkpoint", str(run), "--shape", str(metres), "--pose", str(metres),
-                                   "--scale", "0.001", "-o", str(tmp_path / "tiny.obj")]) == 0
+    assert transfer_cli.main(["--checkpoint", str(run), "--shape", str(metres), "--pose", str(metres),
+                              "--scale", "0.001", "-o", str(tmp_path / "tiny.obj")]) == 0
     assert "pass --scale 1 (a file in metres)" in capsys.readouterr().err
     # 10,000x too small: no unit explains it
     small = tmp_path / "small.obj"
     save_mesh(small, data["vertices"][0] * 1e-4, data["faces"])
-    assert commands.transfer_main(["--checkpoint", str(run), "--shape", str(small), "--pose", str(small),
-                                   "-o", str(tmp_path / "s.obj")]) == 0
+    assert transfer_cli.main(["--checkpoint", str(run), "--shape", str(small), "--pose", str(small),
+                              "-o", str(tmp_path / "s.obj")]) == 0
     assert "no common unit explains that" in capsys.readouterr().err
 
 
@@ -521,7 +523,7 @@ def test_unreadable_checkpoints_get_one_line_and_nothing_in_them_runs(run, tmp_p
         ("notes.pt", "not a readable checkpoint: not a checkpoint file at all"),
     ]
     for name, message in cases:
-        err = refused(commands.eval_main, ["--checkpoint", str(tmp_path / name)], capsys, message)
+        err = refused(eval_cli.main, ["--checkpoint", str(tmp_path / name)], capsys, message)
         assert "weights_only" not in err
     assert not marker.exists()
 

@@ -22,7 +22,7 @@ import sys
 import threading
 from pathlib import Path
 
-from warpshape._cli import DEVICE_HELP, ArgumentParser, os_error_message
+from warpshape.cli.common import DEVICE_HELP, ArgumentParser, os_error_message
 from warpshape.checks import (check_replaceable, check_writable, int_at_least, non_negative_float, parse_device,
                               positive_float, seed_number)
 

@@ -10,6 +10,7 @@ import json
 import pickle
 import re
 import zipfile
+from dataclasses import dataclass
 from pathlib import Path
 
 import torch
@@ -143,3 +144,61 @@ def load_data(info: dict, split: str, path, **reading):
     dataset = load(info["name"], split=split, **reading, **options)
     check_data(info, dataset, path)
     return dataset
+
+
+@dataclass
+class Trained:
+    """A checkpoint read once, with what the commands take from it.
+
+    Attributes:
+        model: the :class:`~warpshape.model.ShapePoseAutoencoder`, in eval mode, on the device asked for.
+        path: the checkpoint as given (a file, a run folder or a shipped model's name), for messages.
+        checkpoint: the whole checkpoint dict (:func:`read_checkpoint`), weights included.
+        dataset: its ``"dataset"`` entry (``name``, ``options``, ``resolved``; empty if it records none).
+        view: the camera of that dataset (:func:`warpshape.render.dataset_view`), whose ``up`` is the
+            template's up axis.
+    """
+
+    model: object
+    path: str
+    checkpoint: dict
+    dataset: dict
+    view: object
+
+    def data(self, split: str, **reading):
+        """The data the model was trained on, split ``split`` (:func:`load_data`); ``reading``:
+        ``quiet``, ``cache``. Raises ``ValueError`` if the checkpoint names no dataset."""
+        if "name" not in self.dataset:
+            raise ValueError(f"{self.path}: the checkpoint does not say which dataset it was trained on")
+        return load_data(self.dataset, split, self.path, **reading)
+
+    @property
+    def device(self):
+        """The ``torch.device`` the model's parameters are on."""
+        return next(self.model.parameters()).device
+
+
+def load_trained(path, device=None) -> Trained:
+    """Read a checkpoint (or a shipped model) once and rebuild its model: :class:`Trained`.
+
+    Args:
+        path: as for :func:`read_checkpoint`; device: where to put the model (default: CPU).
+
+    Raises:
+        ValueError: in one line naming ``path``, as :func:`read_checkpoint`, or if the model cannot be
+            rebuilt from it.
+    """
+    from .model import ShapePoseAutoencoder
+    from .render.camera import dataset_view
+
+    ckpt = read_checkpoint(path)
+    for key in ("model_export", "model"):
+        if key not in ckpt:
+            raise ValueError(f"{path}: the checkpoint has no {key!r}")
+    try:
+        model = ShapePoseAutoencoder.from_export(ckpt["model_export"])
+        model.load_state_dict(ckpt["model"])
+    except ValueError as exc:
+        raise ValueError(f"{path}: {exc}") from None
+    info = dict(ckpt.get("dataset") or {})
+    return Trained(model.to(device or "cpu").eval(), str(path), ckpt, info, dataset_view(info.get("name")))

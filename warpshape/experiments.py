@@ -31,7 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ._cli import DEVICE_HELP, ArgumentParser
+from .cli.common import DEVICE_HELP, ArgumentParser
 from .checks import check_writable, int_at_least, non_negative_float, parse_device, seed_number
 from .files import atomic_write
 

@@ -448,20 +448,11 @@ def load_model(path, device=None) -> ShapePoseAutoencoder:
         device: where to put the model (default: CPU).
 
     Returns:
-        The model in eval mode.
+        The model in eval mode (:func:`warpshape.checkpoint.load_trained` also gives its dataset and view).
     """
-    from .checkpoint import read_checkpoint
+    from .checkpoint import load_trained
 
-    ckpt = read_checkpoint(path)
-    for key in ("model_export", "model"):
-        if key not in ckpt:
-            raise ValueError(f"{path}: the checkpoint has no {key!r}")
-    try:
-        model = ShapePoseAutoencoder.from_export(ckpt["model_export"])
-        model.load_state_dict(ckpt["model"])
-    except ValueError as exc:
-        raise ValueError(f"{path}: {exc}") from None
-    return model.to(device or "cpu").eval()
+    return load_trained(path, device).model
 
 
 __all__ = ["ModelConfig", "ShapePoseAutoencoder", "default_code_sizes", "load_model"]

@@ -57,7 +57,7 @@ import warnings
 import numpy as np
 import torch
 
-from ._cli import ArgumentParser, add_device_argument, device_from
+from .cli.common import ArgumentParser, add_device_argument, device_from
 from .checks import int_at_least
 from .synthetic import closed_mesh, deformed_batch, random_anchors, synthetic_dataset
 from .arap import TorchARAP, rotations_from_svd

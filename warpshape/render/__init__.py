@@ -22,12 +22,11 @@ an elevation above the ground. :data:`VIEWS` holds one per built-in dataset, and
 
 Modules: :mod:`.camera` (views), :mod:`.raster` (one mesh into an Axes: shading, depth order, shadow),
 :mod:`.layout` (sheets of panels, shared scale, PNG writing), :mod:`.figures` (the figure layouts),
-:mod:`.model_grid` (a model's grid on a dataset), :mod:`.curves` (training curves), :mod:`.cli` (the
-command), :mod:`.style` (colours and sizes), :mod:`.checks` (input checks).
+:mod:`.model_grid` (a model's grid on a dataset), :mod:`.curves` (training curves), :mod:`.style`
+(colours and sizes); the ``warpshape-render`` command is :mod:`warpshape.cli.render`.
 """
 
 from .camera import VIEWS, View, dataset_view
-from .cli import main
 from .curves import training_curves
 from .figures import interpolation_strip, mesh_row, pose_transfer_grid, registration_figure, retrieval_rows
 from .model_grid import grid_indices, model_pose_transfer_grid, strip_indices, transfer_cells
@@ -50,7 +49,6 @@ __all__ = [
     "retrieval_rows",
     "registration_figure",
     "training_curves",
-    "main",
     "DPI",
     "PANEL_INCHES",
     "PANEL_COLOR",

@@ -4,12 +4,13 @@ from __future__ import annotations
 
 import sys
 
-from . import card, card_markdown, names
+import argparse
+
+from ..models import card, card_markdown, names
+from .common import ArgumentParser
 
 
-def _parser():
-    from .._cli import ArgumentParser
-
+def build_parser() -> argparse.ArgumentParser:
     p = ArgumentParser(
         prog="warpshape-models",
         description="List the trained models shipped with warpshape (each usable as --checkpoint NAME in every "
@@ -30,7 +31,7 @@ def _line(name: str) -> str:
 
 
 def main(argv=None) -> int:
-    parser = _parser()
+    parser = build_parser()
     args = parser.parse_args(argv)
     shipped = names()
     if args.name is not None and args.name not in shipped:

@@ -9,12 +9,12 @@ from pathlib import Path
 
 import numpy as np
 
-from .._cli import ArgumentParser, refuse_option
 from ..checks import check_writable, refuse_overwriting_inputs
-from .camera import VIEWS, View, dataset_view, resolve_view
-from .curves import training_curves
-from .figures import mesh_row
-from .model_grid import grid_indices, model_pose_transfer_grid, strip_indices
+from ..render.camera import VIEWS, View, dataset_view, resolve_view
+from ..render.curves import training_curves
+from ..render.figures import mesh_row
+from ..render.model_grid import grid_indices, model_pose_transfer_grid, strip_indices
+from .common import ArgumentParser, refuse_option, run
 
 EXAMPLES = (
     "warpshape-render a.obj b.ply c.off -o row.png",
@@ -83,37 +83,34 @@ def _view_from(args, default) -> View:
 
 
 def main(argv=None) -> int:
+    """``warpshape-render (MESH ... | --curves METRICS.jsonl | --checkpoint CK [--grid N | --strip S]) -o OUT.png``."""
     parser = build_parser()
-    args = parser.parse_args(argv)
-    modes = [bool(args.meshes), args.curves is not None, args.checkpoint is not None]
-    if sum(modes) != 1:
-        parser.error("give exactly one of: MESH files, --curves METRICS.jsonl, --checkpoint CK")
-    if not args.output.lower().endswith(".png"):
-        parser.error(f"--output must end in .png, got {args.output!r}")
-    if args.grid < 1 or args.grid > 12:
-        parser.error(f"--grid must be between 1 and 12, got {args.grid}")
-    if args.strip is not None and not 2 <= args.strip <= 12:
-        parser.error(f"--strip must be between 2 and 12, got {args.strip}")
-    if args.strip is not None and args.checkpoint is None:
-        parser.error("--strip draws a checkpoint's interpolations: give --checkpoint CK")
-    try:
+
+    def body(args):
+        modes = [bool(args.meshes), args.curves is not None, args.checkpoint is not None]
+        if sum(modes) != 1:
+            parser.error("give exactly one of: MESH files, --curves METRICS.jsonl, --checkpoint CK")
+        if not args.output.lower().endswith(".png"):
+            parser.error(f"--output must end in .png, got {args.output!r}")
+        if args.grid < 1 or args.grid > 12:
+            parser.error(f"--grid must be between 1 and 12, got {args.grid}")
+        if args.strip is not None and not 2 <= args.strip <= 12:
+            parser.error(f"--strip must be between 2 and 12, got {args.strip}")
+        if args.strip is not None and args.checkpoint is None:
+            parser.error("--strip draws a checkpoint's interpolations: give --checkpoint CK")
         _view_from(args, "smal")  # a bad --view, axis or angle fails here, before any loading
         check_writable(args.output, "--output")
         inputs = list(args.meshes) + [x for x in (args.curves, args.checkpoint) if x is not None]
         refuse_overwriting_inputs([args.output], inputs)
-    except ValueError as exc:
-        parser.error(str(exc))
-    try:
         if args.curves is not None:
             out = training_curves(args.curves, args.output, title=args.title)
         elif args.checkpoint is not None:
             out = _checkpoint_grid(args) if args.strip is None else _checkpoint_strip(args)
         else:
             out = _mesh_files(args)
-    except ValueError as exc:
-        parser.error(str(exc).splitlines()[0] if str(exc) else type(exc).__name__)
-    print(f"wrote {out}")
-    return 0
+        print(f"wrote {out}")
+
+    return run(parser, body, argv)
 
 
 def _mesh_files(args) -> Path:
@@ -128,30 +125,30 @@ def _mesh_files(args) -> Path:
 
 
 def _checkpoint_data(args):
-    """``(path, info, model, dataset, view)`` of ``--checkpoint`` on the split ``--split`` of its dataset."""
-    from ..checkpoint import load_data, read_checkpoint
-    from ..model import load_model
+    """``(path, trained, dataset, view)`` of ``--checkpoint`` on the split ``--split`` of its dataset, the
+    checkpoint read once (:func:`warpshape.checkpoint.load_trained`)."""
+    from ..checkpoint import load_trained
 
     path = Path(args.checkpoint)
-    info = read_checkpoint(path).get("dataset") or {}
-    if "name" not in info:
+    trained = load_trained(path)
+    if "name" not in trained.dataset:
         raise ValueError(f"{path}: the checkpoint does not say which dataset it was trained on")
-    view = _view_from(args, dataset_view(info["name"]))
-    model = load_model(path)
-    ds = load_data(info, args.split, path)
-    if ds.num_vertices != model.num_vertices:
-        raise ValueError(f"{path}: the model has {model.num_vertices} vertices, the dataset {ds.num_vertices}")
-    return path, info, model, ds, view
+    view = _view_from(args, trained.view)
+    ds = trained.data(args.split)
+    if ds.num_vertices != trained.model.num_vertices:
+        raise ValueError(f"{path}: the model has {trained.model.num_vertices} vertices, the dataset {ds.num_vertices}")
+    return path, trained, ds, view
 
 
 def _checkpoint_strip(args) -> Path:
     """Fig. 6 of a checkpoint: from the first mesh of one subject of ``--split`` to the mesh of the next
     subject least like its own first (:func:`strip_indices`), the shape code interpolated (pose kept) in one
     row, the pose code (shape kept) in the other."""
-    from ..commands import interpolate
-    from .figures import interpolation_strip
+    from ..applications import interpolate
+    from ..render.figures import interpolation_strip
 
-    path, _, model, ds, view = _checkpoint_data(args)
+    path, trained, ds, view = _checkpoint_data(args)
+    model = trained.model
     try:
         first = strip_indices(ds)
     except ValueError:
@@ -168,9 +165,8 @@ def _checkpoint_strip(args) -> Path:
 
 def _checkpoint_grid(args) -> Path:
     """The pose-transfer grid of a checkpoint on the split ``--split`` of the dataset it was trained on."""
-    from ..checkpoint import load_data
-
-    path, info, model, ds, view = _checkpoint_data(args)
+    path, trained, ds, view = _checkpoint_data(args)
+    model = trained.model
     n = args.grid
 
     # Shape rows: one mesh per subject; pose columns: meshes of the split spread over it.
@@ -178,7 +174,7 @@ def _checkpoint_grid(args) -> Path:
     rows = [(ds, i) for i in first]
     if len(rows) < n and args.split != "all":
         other_split = "train" if args.split == "test" else "test"
-        other = load_data(info, other_split, path)
+        other = trained.data(other_split)
         extra = grid_indices(other, n - len(rows))[0]
         rows += [(other, i) for i in extra]
         print(f"warpshape-render: the {args.split} split has {len(rows) - len(extra)} subject(s); "
