@@ -16,7 +16,8 @@ import scipy.sparse.linalg as spla
 
 from .mesh import Template
 
-__all__ = ["marching_tetrahedra", "cotangent_laplacian", "relax_tangentially", "bone_heat_weights", "clean_faces"]
+__all__ = ["marching_tetrahedra", "cotangent_laplacian", "relax_tangentially", "bone_heat_weights", "clean_faces",
+           "face_areas"]
 
 
 # The six tetrahedra of the Kuhn (Freudenthal) split of a unit cube: walking from corner 000 to 111
@@ -189,6 +190,20 @@ def bone_heat_weights(vertices: np.ndarray, faces: np.ndarray, nearest: np.ndarr
     w = np.clip(w, 0.0, None)
     w[w < cutoff] = 0.0
     return w / w.sum(axis=1, keepdims=True)
+
+
+def face_areas(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """The area of each triangle.
+
+    Args:
+        vertices: ``(V, 3)`` float64; faces: ``(F, 3)`` int64.
+
+    Returns:
+        ``(F,)`` float64, in the vertices' units squared (torch, per vertex:
+        :func:`~warpshape.surface.vertex_areas`).
+    """
+    v, f = vertices, faces
+    return 0.5 * np.linalg.norm(np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]), axis=1)
 
 
 def clean_faces(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, dict]:

@@ -197,9 +197,10 @@ def _fitted(model, p, f, tfaces, scale, up, model_up, config, oriented) -> Regis
     y = refine(prep, fit.rest)
     refine_seconds = time.perf_counter() - clock
     m = measure(prep, y, fit.rest, fit.loss)
-    # x_in = (x_model - t) @ R + c, so x_model = R (x_in - c) + t; the canonical mesh is centred.
+    # An oriented input's own frame is the model's: the fit's turn trades off against the pose code.
     rot, trans = (np.eye(3), prep.c.copy()) if oriented else (fit.rotation, fit.translation)
     yv = y[0].double().cpu().numpy()
+    # x_in = (x_model - t) @ R + c, so x_model = R (x_in - c) + t; the canonical mesh is centred.
     canonical = (yv - prep.c) @ rot.T + trans
     shift = canonical.mean(0)
     canonical -= shift

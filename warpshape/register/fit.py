@@ -38,7 +38,7 @@ def distance(prep: Prepared, y: torch.Tensor, bvh: SurfaceBVH, max_dist: float) 
         through the queries), differentiable in ``y``.
     """
     bvh.update(y)
-    q = prep.p[prep.sample]
+    q = prep.sample_p
     fi, bary = bvh.closest(q, max_dist)
     on_y = surface_points(y, prep.tfaces, fi.clamp_min(0), bary)
     d_in = ((q[None] - on_y) ** 2).sum(-1) * (fi >= 0)  # (B, S)
@@ -70,8 +70,7 @@ def encode_projections(prep: Prepared, beta, theta, r, t, s=None):
         y = prep.to_input(prep.model.decode(beta, theta), r, t, s if k == 0 else None)
         fj, bary = prep.input_bvh.closest(y)
         on_p = surface_points(prep.p[None].expand(len(y), -1, -1), prep.f, fj, bary)
-        c = torch.as_tensor(prep.c, dtype=y.dtype, device=y.device)
-        x = (on_p - c) @ r.transpose(1, 2) + t[:, None, :]
+        x = (on_p - prep.centroid) @ r.transpose(1, 2) + t[:, None, :]
         beta, theta = prep.model.encode(x - x.mean(dim=1, keepdim=True))
         if k + 1 in depths:
             betas.append(beta)
@@ -159,7 +158,8 @@ def fit_latent(prep: Prepared, starts: RigidStarts) -> LatentFit:
     seconds = time.perf_counter() - clock
     best = int(torch.argmin(dist))
     rest = prep.to_input(x[best : best + 1].detach(), r[best : best + 1].detach(), t[best : best + 1].detach())
-    return LatentFit(rotation=r[best].detach().double().cpu().numpy(), translation=t[best].detach().double().cpu().numpy(),
+    return LatentFit(rotation=r[best].detach().double().cpu().numpy(),
+                     translation=t[best].detach().double().cpu().numpy(),
                      rest=rest, beta=beta[best].detach(), theta=theta[best].detach(), loss=float(dist[best]),
                      projected_loss=ranked.cpu().numpy().tolist(), losses=dist.cpu().numpy().tolist(),
                      seconds=seconds)

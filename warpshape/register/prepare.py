@@ -11,7 +11,7 @@ import numpy as np
 import torch
 
 from ..checks import SCALE_RANGE, check_faces
-from ..geometry import clean_faces
+from ..geometry import clean_faces, face_areas
 from ..surface import SurfaceBVH, face_normals, surface_points, vertex_areas
 from ..units import SIZE_RATIO_LIMIT, mesh_size, scale_advice
 from .config import RegisterConfig
@@ -103,14 +103,6 @@ def rms_radius(x: np.ndarray) -> float:
     return math.sqrt(float(((x - x.mean(0)) ** 2).sum(1).mean()))
 
 
-def _face_areas(p: np.ndarray, f: np.ndarray) -> np.ndarray:
-    return 0.5 * np.linalg.norm(np.cross(p[f[:, 1]] - p[f[:, 0]], p[f[:, 2]] - p[f[:, 0]]), axis=1)
-
-
-def _surface_centroid(p: np.ndarray, f: np.ndarray, areas: np.ndarray) -> np.ndarray:
-    return (areas[:, None] * p[f].mean(axis=1)).sum(0) / areas.sum()
-
-
 def _subset(n: int, k: int, weights: torch.Tensor, seed) -> tuple[torch.Tensor, torch.Tensor]:
     """``k`` of ``n`` indices (all where ``n <= k``), seeded, and their ``weights`` normalised to sum 1."""
     if n > k:
@@ -131,16 +123,19 @@ class Prepared:
         config: the :class:`~warpshape.register.config.RegisterConfig`.
 
     Attributes (on the model's device unless numpy):
-        p, f: ``(N, 3)`` float32 metres, ``(M, 3)`` int64; p_np, f_np: the same in numpy (float64).
+        p, f: ``(N, 3)`` float32 metres, ``(M, 3)`` int64; p_np: ``p`` in numpy float64.
         input_bvh: the input's :class:`~warpshape.surface.SurfaceBVH`.
         input_normals: ``(M, 3)`` float32 unit face normals; input_vertex_normals: ``(N, 3)`` the unit
             sums of each vertex's face normals.
-        areas: ``(N, 3)`` float32 vertex areas (m^2, :func:`~warpshape.surface.vertex_areas`); areas_np
-            the same in float64.
-        c: ``(3,)`` float64 metres, the input's surface centroid; the input's frame is centred on it.
+        areas: ``(N,)`` float32 vertex areas (m^2, :func:`~warpshape.surface.vertex_areas`); areas_np:
+            ``(N,)`` float64 numpy, the same to more digits.
+        c: ``(3,)`` float64 numpy metres, the input's surface centroid (the rigid stage turns the input
+            about it); centroid: the same, float32.
         sample, sample_w: ``(S,)`` input vertices the fit measures and their area weights (sum 1);
             rigid_sample, rigid_sample_w: the fewer the rigid stage measures; refine_sample,
-            refine_sample_w: the refinement's pulls (weights in m^2, summing to the input's area).
+            refine_sample_w: the refinement's pulls (weights in m^2, summing to the input's area);
+            sample_p, rigid_sample_p, refine_sample_p: ``(S, 3)`` those vertices, refine_sample_normals
+            their vertex normals.
         tfaces: ``(F, 3)`` int64, the template's faces.
         z0: the codes ``(1, shape_dim)``, ``(1, pose_dim)`` of the model's mean mesh; mean_mesh: ``(V, 3)``
             float32 its decoding (metres, model frame); mean_np: the same in float64 numpy.
@@ -153,47 +148,53 @@ class Prepared:
 
     def __init__(self, model, p: np.ndarray, f: np.ndarray, config: RegisterConfig):
         self.model, self.config = model, config
-        self.device = model.data_mean.device
-        dev = self.device
-        self.p_np, self.f_np = p, f
+        self.device = dev = model.data_mean.device
+        self.p_np = p
         self.p = torch.as_tensor(p, dtype=torch.float32, device=dev)
         self.f = torch.as_tensor(f, device=dev)
         self.tfaces = model.faces
         self.input_bvh = SurfaceBVH(self.p, self.f)
         self.input_normals = face_normals(self.p, self.f)
-        area = vertex_areas(self.p, self.f)
-        self.areas = area
-        self.c = _surface_centroid(p, f, _face_areas(p, f))
-        # The input vertices the fit measures (all, or a seeded subset of large inputs), and fewer for
-        # the rigid stage, which only needs to find the coarse alignment.
-        self.sample, self.sample_w = _subset(len(p), config.fit_points, area, [config.seed, 31])
-        self.rigid_sample, self.rigid_sample_w = _subset(len(p), config.rigid_points, area, [config.seed, 32])
-        # The refinement's pulls from the input: its vertices, or a subset of a large input, each standing
-        # for its share of the surface (so the pulls weigh as the template's own closest points do).
-        self.refine_sample, share = _subset(len(p), config.refine_points, area, [config.seed, 33])
-        self.refine_sample_w = share * area.sum()
         vn = torch.zeros_like(self.p).index_add_(0, self.f.reshape(-1), self.input_normals.repeat_interleave(3, 0))
         self.input_vertex_normals = torch.nn.functional.normalize(vn, dim=-1)
+        # The input's areas in the three forms the published figures were measured with: per vertex in
+        # float32 (the fit's weights, its size, the trust measure), per vertex in float64 (the principal
+        # axes), per face in float64 (the centroid). The fit is chaotic: one float32 ulp in a weight or in
+        # the centroid ends it in another minimum, so they are not derived from one another.
+        self.areas = vertex_areas(self.p, self.f)
+        self.areas_np = vertex_areas(torch.as_tensor(p), torch.as_tensor(f)).numpy()
+        fa = face_areas(p, f)
+        self.c = (fa[:, None] * p[f].mean(axis=1)).sum(0) / fa.sum()
+        self.centroid = torch.as_tensor(self.c, dtype=torch.float32, device=dev)
+        # The input vertices the fit measures (all, or a seeded subset of large inputs), and fewer for
+        # the rigid stage, which only needs to find the coarse alignment.
+        self.sample, self.sample_w = _subset(len(p), config.fit_points, self.areas, [config.seed, 31])
+        self.rigid_sample, self.rigid_sample_w = _subset(len(p), config.rigid_points, self.areas, [config.seed, 32])
+        # The refinement's pulls from the input: its vertices, or a subset of a large input, each standing
+        # for its share of the surface (so the pulls weigh as the template's own closest points do).
+        self.refine_sample, share = _subset(len(p), config.refine_points, self.areas, [config.seed, 33])
+        self.refine_sample_w = share * self.areas.sum()
+        self.sample_p, self.rigid_sample_p = self.p[self.sample], self.p[self.rigid_sample]
+        self.refine_sample_p = self.p[self.refine_sample]
+        self.refine_sample_normals = self.input_vertex_normals[self.refine_sample]
         with torch.no_grad():
             self.z0 = [z.detach() for z in model.encode(model.template[None])]
-            mean_mesh = model.decode(*self.z0)[0]
-        self.mean_mesh = mean_mesh
-        self.t_areas = vertex_areas(mean_mesh.double(), self.tfaces).float()
+            self.mean_mesh = model.decode(*self.z0)[0]
+        self.mean_np = mm = self.mean_mesh.double().cpu().numpy()
+        self.t_areas = vertex_areas(self.mean_mesh.double(), self.tfaces).float()
         self.t_w = self.t_areas / self.t_areas.sum()
+        self.t_w_np = self.t_w.double().cpu().numpy()
         V = model.num_vertices
         self.t_sample, self.t_sample_w = _subset(V, config.template_points, self.t_areas, [config.seed, 37])
         self.rigid_t_sample, self.rigid_t_sample_w = _subset(V, config.rigid_points, self.t_areas, [config.seed, 38])
-        mm = mean_mesh.double().cpu().numpy()
-        self.mean_np = mm
         self.radius = rms_radius(mm)
-        a_in = area.double().cpu().numpy()
-        self.size_ratio = math.sqrt(float((a_in @ ((p - self.c) ** 2).sum(1)) / a_in.sum())) / math.sqrt(
-            float((self.t_w.double().cpu().numpy() @ ((mm - mm.mean(0)) ** 2).sum(1))))
-        self.t_centroid = (self.t_w.double().cpu().numpy() @ mm)
-        self.t_w_np = self.t_w.double().cpu().numpy()
-        self.areas_np = vertex_areas(torch.as_tensor(p), torch.as_tensor(f)).numpy()
+        self.t_centroid = self.t_w_np @ mm
+        a = self.areas.double().cpu().numpy()
+        self.size_ratio = math.sqrt(float((a @ ((p - self.c) ** 2).sum(1)) / a.sum())) / math.sqrt(
+            float((self.t_w_np @ ((mm - mm.mean(0)) ** 2).sum(1))))
 
-    def to_input(self, x: torch.Tensor, r: torch.Tensor, t: torch.Tensor, s: torch.Tensor | None = None) -> torch.Tensor:
+    def to_input(self, x: torch.Tensor, r: torch.Tensor, t: torch.Tensor,
+                 s: torch.Tensor | None = None) -> torch.Tensor:
         """Meshes of the model's frame -> the input's frame: ``s R^T (x - t) + c``.
 
         Args:
@@ -203,9 +204,8 @@ class Prepared:
         Returns:
             ``(B, V, 3)`` in ``x``'s dtype, metres.
         """
-        c = torch.as_tensor(self.c, dtype=x.dtype, device=x.device)
         y = (x - t[:, None, :]) @ r
-        return (y if s is None else s[:, None, None] * y) + c
+        return (y if s is None else s[:, None, None] * y) + self.centroid
 
     def to_input_distance(self, y: torch.Tensor, weights: torch.Tensor, max_dist: float) -> torch.Tensor:
         """``(B,)`` the ``weights`` ``(T,)``-weighted sum of the squared distances (m^2) of template points

@@ -43,13 +43,13 @@ def targets(prep: Prepared, y: torch.Tensor, bvh: SurfaceBVH) -> tuple[torch.Ten
     weight = a_t * hit_j
     pull = pull * hit_j[:, None]
     # The input's vertices pull the corners of the face their closest point lies on.
-    q = prep.p[prep.refine_sample]
+    q = prep.refine_sample_p
     fi, bary = bvh.closest(q, 0.5 * prep.radius)
     hit = (fi >= 0)[0]
     on_y = surface_points(y, prep.tfaces, fi.clamp_min(0), bary)[0]
     a_in = prep.refine_sample_w * hit
     corners = prep.tfaces[fi[0].clamp_min(0)]  # (N, 3)
-    ok = ((prep.input_vertex_normals[prep.refine_sample][:, None, :] * normals[corners]).sum(-1)
+    ok = ((prep.refine_sample_normals[:, None, :] * normals[corners]).sum(-1)
           >= cfg.confident_normal)  # (N, 3)
     contrib = bary[0] * a_in[:, None] * ok  # (N, 3)
     d = q - on_y  # (N, 3)

@@ -23,8 +23,8 @@ __all__ = ["axis_angle_matrix", "kabsch", "rotation_candidates", "turn", "RigidS
 
 
 def axis_angle_matrix(w: torch.Tensor) -> torch.Tensor:
-    """``(..., 3)`` axis-angle vectors (radians) -> ``(..., 3, 3)`` rotation matrices (Rodrigues),
-    differentiable, including at zero (series expansion below 1e-4 rad)."""
+    """``(..., 3)`` axis-angle vectors (radians) -> ``(..., 3, 3)`` rotation matrices in ``w``'s dtype
+    (Rodrigues), differentiable, including at zero (series expansion below 1e-4 rad)."""
     theta2 = (w * w).sum(-1, keepdim=True)[..., None]  # (..., 1, 1)
     theta = theta2.clamp_min(1e-16).sqrt()
     small = theta2 < 1e-8
@@ -131,8 +131,8 @@ def rotation_candidates(source: np.ndarray, source_w: np.ndarray, target: np.nda
 
 
 def turn(w: torch.Tensor, vertical: torch.Tensor | None) -> torch.Tensor:
-    """``(B, 3, 3)`` the fit's correction of each start's rotation, from ``w`` ``(B, 3)`` (axis-angle,
-    radians) or, with ``vertical`` ``(3,)``, ``(B, 1)`` (an angle about it, radians)."""
+    """``(B, 3, 3)`` the fit's correction of each start's rotation (``w``'s dtype), from ``w`` ``(B, 3)``
+    (axis-angle, radians) or, with ``vertical`` ``(3,)`` (unit), ``(B, 1)`` (an angle about it, radians)."""
     return axis_angle_matrix(w if vertical is None else w * vertical)
 
 
@@ -164,20 +164,20 @@ class RigidStarts:
         return 3 if self.vertical is None else 1
 
 
-def rigid_distance(prep: Prepared, x0_bvh: SurfaceBVH, x0, r, t, s, max_dist: float):
-    """:func:`~warpshape.register.fit.distance` for one fixed mesh ``x0 (V, 3)`` (model frame) under the
-    motions ``r (B, 3, 3)``, ``t (B, 3)`` and size factors ``s (B,)``: the input's points are moved into
-    the model's frame instead, so that one tree of ``x0`` serves every start and no tree is refitted.
+def rigid_distance(prep: Prepared, x0_bvh: SurfaceBVH, x0, x0_sample, r, t, s, max_dist: float):
+    """:func:`~warpshape.register.fit.distance` for one fixed mesh ``x0 (V, 3)`` (model frame; its
+    vertices ``prep.rigid_t_sample``: ``x0_sample (T, 3)``) under the motions ``r (B, 3, 3)``, ``t (B, 3)``
+    and size factors ``s (B,)``: the input's points are moved into the model's frame instead, so that
+    one tree of ``x0`` serves every start and no tree is refitted.
 
     Returns:
         ``(B,)`` in template radii squared, differentiable in ``r``, ``t``, ``s``.
     """
-    c = torch.as_tensor(prep.c, dtype=x0.dtype, device=x0.device)
-    q = (prep.p[prep.rigid_sample] - c) @ r.transpose(1, 2) / s[:, None, None] + t[:, None, :]  # model frame
+    q = (prep.rigid_sample_p - prep.centroid) @ r.transpose(1, 2) / s[:, None, None] + t[:, None, :]  # model frame
     fi, bary = x0_bvh.closest(q, max_dist / float(s.detach().min()))
     on_x = surface_points(x0[None].expand(len(q), -1, -1), prep.tfaces, fi.clamp_min(0), bary)
     d_in = ((q - on_x) ** 2).sum(-1) * (fi >= 0) * s[:, None] ** 2  # in the input's units
-    y = prep.to_input(x0[prep.rigid_t_sample][None].expand(len(q), -1, -1), r, t, s)
+    y = prep.to_input(x0_sample[None].expand(len(q), -1, -1), r, t, s)
     to_input = prep.to_input_distance(y, prep.rigid_t_sample_w, max_dist)
     return ((d_in * prep.rigid_sample_w).sum(-1) + to_input) / prep.radius**2
 
@@ -211,19 +211,19 @@ def fit_rigid(prep: Prepared, up: np.ndarray | None, model_up: np.ndarray, orien
     # the encoders find it once the mean shape, scaled, is projected onto the input.
     log_s = torch.full((B,), math.log(prep.size_ratio), device=dev, requires_grad=True)
     x0 = prep.mean_mesh
-    x0_bvh = SurfaceBVH(x0, prep.tfaces)
+    x0_bvh, x0_sample = SurfaceBVH(x0, prep.tfaces), x0[prep.rigid_t_sample]
     opt = torch.optim.Adam([{"params": [w], "lr": cfg.lr_rotation},
                             {"params": [t], "lr": cfg.lr_translation * prep.radius},
                             {"params": [log_s], "lr": cfg.lr_translation}])
     for _ in range(cfg.rigid_iterations):
         r = turn(w, vertical) @ r0
-        loss = rigid_distance(prep, x0_bvh, x0, r, t, log_s.exp(), 2.0 * prep.radius)
+        loss = rigid_distance(prep, x0_bvh, x0, x0_sample, r, t, log_s.exp(), 2.0 * prep.radius)
         opt.zero_grad()
         loss.sum().backward()
         opt.step()
     with torch.no_grad():
         r = turn(w, vertical) @ r0
-        loss = rigid_distance(prep, x0_bvh, x0, r, t, log_s.exp(), 2.0 * prep.radius)
+        loss = rigid_distance(prep, x0_bvh, x0, x0_sample, r, t, log_s.exp(), 2.0 * prep.radius)
     size = log_s.detach().exp()
     return RigidStarts(rotation=r.detach(), translation=t.detach() * size[:, None],  # model frame, input's size
                        size=size, vertical=vertical, loss=loss.detach(), seconds=time.perf_counter() - clock)

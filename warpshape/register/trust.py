@@ -117,9 +117,8 @@ def measure(prep: Prepared, y: torch.Tensor, rest: torch.Tensor, fit_loss: float
     fj, bary_j = prep.input_bvh.closest(y0)
     on_p = surface_points(prep.p[None], prep.f, fj, bary_j)[0]
     res_t = ((y0 - on_p).norm(dim=-1) * 1000.0).cpu().numpy()
-    a_in = vertex_areas(prep.p, prep.f).double().cpu().numpy()
-    trust = trust_figures(res, a_in, res_t, vertex_areas(y0.double(), prep.tfaces).cpu().numpy(), prep.radius,
-                          fit_loss)
+    t_areas = vertex_areas(y0.double(), prep.tfaces).cpu().numpy()
+    trust = trust_figures(res, prep.areas.double().cpu().numpy(), res_t, t_areas, prep.radius, fit_loss)
     trust["refine_mm"] = float((y - rest).norm(dim=-1).mean()) * 1000.0
     trust["refine_share"] = trust["refine_mm"] / (1000.0 * prep.radius)
     return Measured(faces=fi[0].cpu().numpy(), bary=bary[0].cpu().numpy(), residuals_mm=res,
