@@ -155,7 +155,7 @@ def warp_optim_cg(rest, guess, faces, anchors, meshes: int = 2):
     import warp.sparse as wsp
     from warp.optim.linear import cg, preconditioner
 
-    from warpshape import _warp
+    from warpshape import warp_runtime as _warp
     from warpshape.arap import reference_operators, reference_rhs, reference_rotations
 
     _warp.init()

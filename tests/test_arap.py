@@ -107,7 +107,7 @@ def test_rotations_are_proper_and_match_numpy():
     """wp.svd3's sign convention: ``V U^T`` must be the reflection-fixed Kabsch rotation."""
     import warp as wp
 
-    from warpshape import _warp
+    from warpshape import warp_runtime as _warp
     from warpshape.kernels.arap import fit_rotations
 
     _warp.init()

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from warpshape import _warp
+from warpshape import warp_runtime as _warp
 
 KERNEL_MODULES = ("spiral", "sparse", "arap", "cg", "closest")
 
@@ -175,7 +175,7 @@ def test_a_forked_child_can_still_launch(monkeypatch):
 def test_per_call_matrices_are_not_kept_as_static_views():
     """Only module buffers get cached Warp views: a CSR made per call (a transpose built on the fly) must
     not fill the cache with tensors it keeps alive."""
-    from warpshape import _warp as W
+    from warpshape import warp_runtime as W
     from warpshape.ops import CSR, sparse_matmul
 
     a = CSR.from_coo(np.arange(50), (np.arange(50) * 7) % 50, np.ones(50), (50, 50))

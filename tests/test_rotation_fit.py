@@ -11,7 +11,7 @@ import pytest
 import warp as wp
 from scipy.spatial.transform import Rotation
 
-from warpshape import _warp
+from warpshape import warp_runtime as _warp
 
 _warp.init()
 from warpshape.kernels.arap import rotation_from_covariance  # noqa: E402

@@ -26,7 +26,7 @@ import numpy as np
 import torch
 import warp as wp
 
-from . import _warp
+from . import warp_runtime as _warp
 from .checks import OPS_BACKENDS as BACKENDS  # noqa: F401  (warpshape.ops.BACKENDS)
 from .checks import check_backend, check_features, check_spirals
 from .kernels import sparse, spiral
@@ -45,7 +45,7 @@ class CSR:
         values: ``(nnz,)`` float32 or float64.
         shape: ``(rows, cols)``.
         static: the tensors are long-lived (a module's buffers), so their Warp views are made once and
-            cached (:func:`warpshape._warp.static_view`); a CSR built per call leaves it ``False``.
+            cached (:func:`warpshape.warp_runtime.static_view`); a CSR built per call leaves it ``False``.
     """
 
     indptr: torch.Tensor

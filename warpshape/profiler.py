@@ -448,7 +448,7 @@ def main(argv=None) -> int:
 
     import warp as wp
 
-    from warpshape import _warp
+    from warpshape import warp_runtime as _warp
 
     fresh = tempfile.TemporaryDirectory(prefix="warpshape-kernel-cache-") if args.fresh_cache else None
     if fresh is not None:

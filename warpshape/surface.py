@@ -18,7 +18,7 @@ import torch
 
 import warp as wp
 
-from . import _warp
+from . import warp_runtime as _warp
 from .checks import check_faces
 from .kernels.closest import closest_points
 from .kernels.launch import START, launch

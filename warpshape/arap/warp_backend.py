@@ -16,7 +16,7 @@ import numpy as np
 import torch
 import warp as wp
 
-from .. import _warp
+from .. import warp_runtime as _warp
 from ..kernels import cg
 from ..kernels.arap import accumulate_covariances, assemble_rhs, fit_rotations, fit_rotations_fused
 from ..kernels.launch import START, launch
