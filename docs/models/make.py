@@ -82,9 +82,9 @@ def main() -> int:
         card["file_kib"] = out.stat().st_size // 1024
         models.pack(run, out, card)
     torch.set_num_threads(1)
-    from warpshape.models.cli import _page
+    from warpshape.cli.models import page
 
-    (ROOT / "docs" / "models.md").write_text(_page(models.names()) + "\n")
+    (ROOT / "docs" / "models.md").write_text(page(models.names()) + "\n")
     print(models.card_markdown(args.name))
     return 0
 

@@ -37,7 +37,7 @@ def main(argv=None) -> int:
     if args.name is not None and args.name not in shipped:
         parser.error(f"{args.name}: no shipped model of that name (shipped: {', '.join(shipped) or 'none'})")
     if args.markdown:
-        print(_page(shipped))
+        print(page(shipped))
     elif args.name:
         print(card_markdown(args.name))
     else:
@@ -46,7 +46,8 @@ def main(argv=None) -> int:
     return 0
 
 
-def _page(shipped) -> str:
+def page(shipped) -> str:
+    """The Markdown page of the cards of the models named in ``shipped`` (docs/models.md)."""
     head = ["# Shipped models", "",
             "Trained models that come with warpshape: `--checkpoint NAME` in every command, "
             "`warpshape.load_model(NAME)` in Python, `warpshape-export --checkpoint NAME` for held-out meshes to "
