@@ -19,10 +19,12 @@ def _run(*args, timeout=120):
                           timeout=timeout)
 
 
-def test_cli_tiny_run_writes_records(tmp_path):
+def test_cli_tiny_run_writes_records(tmp_path, capsys):
+    from warpshape.profiler import main  # in-process; the last test starts the program itself
+
     out = tmp_path / "profile.json"
-    proc = _run("--vertices", "600", "--batch", "2", "--repeat", "1", "--train-step", "--json", str(out))
-    assert proc.returncode == 0, proc.stderr
+    assert main(["--vertices", "600", "--batch", "2", "--repeat", "1", "--train-step", "--json", str(out)]) == 0
+    stdout = capsys.readouterr().out
     records = json.loads(out.read_text())
     assert isinstance(records, list) and records
     for r in records:
@@ -35,13 +37,25 @@ def test_cli_tiny_run_writes_records(tmp_path):
         assert {"warp", "torch", "numpy"} <= {r["backend"] for r in records if r["op"] == op}, op
     for part in ("data", "forward", "arap", "backward", "optimizer", "total"):
         assert {"warp", "torch"} <= {r["backend"] for r in records if r["op"] == f"train step: {part}"}, part
-    assert "x warp" in proc.stdout and "first call" in proc.stdout
+    assert "x warp" in stdout and "first call" in stdout
 
 
 @pytest.mark.parametrize("args", [["--batch", "0"], ["--vertices", "abc"], ["--device", "tpu"], ["--bogus"],
                                   ["--json", "/no/such/folder/out.json"]])
-def test_cli_bad_args_exit_2_in_one_line(args):
-    proc = _run(*args, timeout=60)
+def test_cli_bad_args_exit_2_in_one_line(args, capsys):
+    from warpshape.profiler import main  # in-process, as above
+
+    with pytest.raises(SystemExit) as exc:
+        main(args)
+    err = capsys.readouterr().err
+    assert exc.value.code == 2, err
+    assert len(err.strip().splitlines()) == 1, err
+    assert err.startswith("warpshape-profile: error:")
+
+
+def test_a_bad_argument_to_the_program_is_one_line_too():
+    """Started as a program, nothing else reaches stderr (no start-up message, no traceback)."""
+    proc = _run("--bogus", timeout=60)
     assert proc.returncode == 2
     assert len(proc.stderr.strip().splitlines()) == 1, proc.stderr
     assert proc.stderr.startswith("warpshape-profile: error:")
