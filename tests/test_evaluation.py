@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -189,12 +187,29 @@ def test_evaluate_report(trained):
     assert "cross_reconstruction_mm" in report
 
 
-def _run(tool, *args):
-    code = f"import sys; from warpshape.cli.{tool} import main; sys.exit(main(sys.argv[1:]))"
-    return subprocess.run([sys.executable, "-c", code, *args], capture_output=True, text=True, timeout=300)
+@pytest.fixture
+def cli(capsys):
+    """``cli(tool, *args)``: ``warpshape.cli.<tool>.main(args)`` in this process (a fresh Python costs
+    more than most of these runs), reported as ``subprocess.run`` would: returncode, stdout, stderr."""
+    import importlib
+    import types
+
+    def run(tool, *args):
+        main = importlib.import_module(f"warpshape.cli.{tool}").main
+        capsys.readouterr()
+        try:
+            code = main(list(args))
+        except SystemExit as exc:
+            code = exc.code
+        out = capsys.readouterr()
+        if isinstance(code, str):  # sys.exit("message"): printed, exit status 1
+            return types.SimpleNamespace(returncode=1, stdout=out.out, stderr=out.err + code + "\n")
+        return types.SimpleNamespace(returncode=code or 0, stdout=out.out, stderr=out.err)
+
+    return run
 
 
-def test_cli_eval_transfer_interpolate_retrieve(trained, tmp_path):
+def test_cli_eval_transfer_interpolate_retrieve(trained, tmp_path, cli):
     ckpt, model, val = trained
     faces = val.faces
     for i in range(3):
@@ -202,13 +217,13 @@ def test_cli_eval_transfer_interpolate_retrieve(trained, tmp_path):
     save_mesh(tmp_path / "motion" / "a.ply", val.vertices[4], faces)
     save_mesh(tmp_path / "motion" / "b.ply", val.vertices[5], faces)
 
-    r = _run("eval", "--checkpoint", str(ckpt), "--json", str(tmp_path / "r.json"), "--pairs", "8")
+    r = cli("eval", "--checkpoint", str(ckpt), "--json", str(tmp_path / "r.json"), "--pairs", "8")
     assert r.returncode == 0, r.stderr
     assert "pose transfer (mm)" in r.stdout
     report = json.loads((tmp_path / "r.json").read_text())
     assert report["pose_transfer_mm"]["mean"] > 0
 
-    r = _run("transfer", "--checkpoint", str(ckpt), "--shape", str(tmp_path / "in" / "m0.obj"),
+    r = cli("transfer", "--checkpoint", str(ckpt), "--shape", str(tmp_path / "in" / "m0.obj"),
              "--pose", str(tmp_path / "in" / "m1.obj"), "-o", str(tmp_path / "out.obj"))
     assert r.returncode == 0, r.stderr
     from warpshape.mesh import load_mesh
@@ -220,13 +235,13 @@ def test_cli_eval_transfer_interpolate_retrieve(trained, tmp_path):
     np.testing.assert_allclose(v, (expect - expect.mean(0)).numpy(), atol=1e-5)
     np.testing.assert_array_equal(f, faces)
 
-    r = _run("transfer", "--checkpoint", str(ckpt), "--shape", str(tmp_path / "in" / "m0.obj"),
+    r = cli("transfer", "--checkpoint", str(ckpt), "--shape", str(tmp_path / "in" / "m0.obj"),
              "--pose", str(tmp_path / "motion"), "-o", str(tmp_path / "seq" / "out.obj"),
              "--png", str(tmp_path / "png" / "transfer.png"))
     assert r.returncode == 0, r.stderr
     assert sorted(p.name for p in (tmp_path / "seq").iterdir()) == ["out_0000.obj", "out_0001.obj"]
 
-    r = _run("interpolate", "--checkpoint", str(ckpt), "--from", str(tmp_path / "in" / "m0.obj"),
+    r = cli("interpolate", "--checkpoint", str(ckpt), "--from", str(tmp_path / "in" / "m0.obj"),
              "--to", str(tmp_path / "in" / "m2.obj"), "--what", "pose", "--steps", "4", "--out", str(tmp_path / "interp"),
              "--png", str(tmp_path / "png" / "interp.png"))
     assert r.returncode == 0, r.stderr
@@ -236,7 +251,7 @@ def test_cli_eval_transfer_interpolate_retrieve(trained, tmp_path):
         auto = model(torch.as_tensor(val.vertices[:1]))[0]
     np.testing.assert_allclose(load_mesh(steps[0])[0], (auto - auto.mean(0)).numpy(), atol=1e-5)
 
-    r = _run("retrieve", "--checkpoint", str(ckpt), "--query", str(tmp_path / "in" / "m0.obj"),
+    r = cli("retrieve", "--checkpoint", str(ckpt), "--query", str(tmp_path / "in" / "m0.obj"),
              "--by", "shape", "--k", "3")
     assert r.returncode == 0, r.stderr
     lines = r.stdout.strip().splitlines()
@@ -247,7 +262,7 @@ def test_cli_eval_transfer_interpolate_retrieve(trained, tmp_path):
         not in [row.split(None, 2)[2] for row in rows]
     assert float(rows[0].split()[1]) > 0
 
-    r = _run("retrieve", "--checkpoint", str(ckpt), "--query", str(tmp_path / "in" / "m0.obj"),
+    r = cli("retrieve", "--checkpoint", str(ckpt), "--query", str(tmp_path / "in" / "m0.obj"),
              "--by", "pose", "--folder", str(tmp_path / "motion"), "--k", "5", "--png", str(tmp_path / "png" / "ret.png"))
     assert r.returncode == 0, r.stderr
     assert len(r.stdout.strip().splitlines()) == 4  # header, two meshes, the PNG line
@@ -258,7 +273,7 @@ def test_cli_eval_transfer_interpolate_retrieve(trained, tmp_path):
         assert img[..., :3].std() > 0.05, name
 
 
-def test_cli_topology_and_argument_errors(trained, tmp_path):
+def test_cli_topology_and_argument_errors(trained, tmp_path, cli):
     ckpt, _, val = trained
     import trimesh
 
@@ -276,12 +291,12 @@ def test_cli_topology_and_argument_errors(trained, tmp_path):
         args = ["--checkpoint", str(ckpt), *extra]
         if "-o" not in extra:
             args += ["-o", str(tmp_path / "o.obj")]
-        r = _run("transfer", *args)
+        r = cli("transfer", *args)
         assert r.returncode == 2 and message in r.stderr, (extra, r.stderr)
         assert "Traceback" not in r.stderr
-    r = _run("eval", "--checkpoint", str(tmp_path / "missing.pt"))
+    r = cli("eval", "--checkpoint", str(tmp_path / "missing.pt"))
     assert r.returncode == 2 and "no such checkpoint" in r.stderr and "shipped:" in r.stderr
-    r = _run("eval")  # argparse's own errors are one line too
+    r = cli("eval")  # argparse's own errors are one line too
     assert r.returncode == 2 and r.stderr.strip().splitlines() == [
         "warpshape-eval: error: the following arguments are required: --checkpoint"]
 
