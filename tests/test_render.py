@@ -148,19 +148,33 @@ def _cli(*args):
                           capture_output=True, text=True, timeout=120)
 
 
-def test_cli_mesh_row_and_curves(tmp_path, ball):
+def _main(capsys, *args):
+    """``warpshape-render ARGS`` in this process (a fresh Python costs more than a picture), reported as
+    :func:`_cli` reports the program: returncode, stdout, stderr."""
+    import types
+
+    capsys.readouterr()
+    try:
+        code = render_cli.main([str(a) for a in args])
+    except SystemExit as exc:
+        code = exc.code
+    out = capsys.readouterr()
+    return types.SimpleNamespace(returncode=code or 0, stdout=out.out, stderr=out.err)
+
+
+def test_cli_mesh_row_and_curves(tmp_path, ball, capsys):
     v, f = ball
     files = []
     for i, m in enumerate(_poses(v, 2)):
         files.append(tmp_path / f"m{i}.{('obj', 'ply')[i]}")
         save_mesh(files[-1], m, f)
     out = tmp_path / "pics" / "row.png"
-    r = _cli(*files, "-o", out, "--azimuth", "10", "--up", "z", "--forward", "x")
+    r = _main(capsys, *files, "-o", out, "--azimuth", "10", "--up", "z", "--forward", "x")
     assert r.returncode == 0, r.stderr
     _not_blank(_image(out))
     metrics = tmp_path / "metrics.jsonl"
     metrics.write_text(json.dumps({"epoch": 1, "loss": 0.2, "loss_cross": 0.1, "loss_self": 0.3, "seconds": 1}))
-    r = _cli("--curves", metrics, "-o", tmp_path / "curves.png")
+    r = _main(capsys, "--curves", metrics, "-o", tmp_path / "curves.png")
     assert r.returncode == 0, r.stderr
     assert (tmp_path / "curves.png").stat().st_size > 1000
 
@@ -266,9 +280,9 @@ def _eval_errors(checkpoint, rows, cols):
     return pose_transfer_errors(load_model(checkpoint), ds, pairs).reshape(len(rows), len(cols))
 
 
-def test_cli_pose_transfer_grid_from_a_checkpoint(tmp_path, run):
+def test_cli_pose_transfer_grid_from_a_checkpoint(tmp_path, run, capsys):
     out = tmp_path / "grid.png"
-    r = _cli("--checkpoint", run[0], "--grid", "2", "-o", out)
+    r = _main(capsys, "--checkpoint", run[0], "--grid", "2", "-o", out)
     assert r.returncode == 0, r.stderr
     assert r.stdout.strip().splitlines()[-1] == f"wrote {out}"  # as every other command says it
     img = _image(out)
@@ -305,7 +319,7 @@ def test_grid_captions_are_the_errors_warpshape_eval_reports(tmp_path, run, monk
     assert np.abs(truth.mean(axis=-2)).max() < 1e-6 and np.abs(np.asarray(args[2]).mean(axis=-2)).max() < 1e-6
 
 
-def test_cli_interpolation_strip_from_a_checkpoint(tmp_path, run, monkeypatch):
+def test_cli_interpolation_strip_from_a_checkpoint(tmp_path, run, monkeypatch, capsys):
     """``--strip S``: Fig. 6 between two held-out subjects: the shape row ends in the second subject's
     shape in the first one's pose, the pose row in the reverse, and both start at the first mesh's
     reconstruction."""
@@ -330,9 +344,9 @@ def test_cli_interpolation_strip_from_a_checkpoint(tmp_path, run, monkeypatch):
         np.testing.assert_allclose(rows[:, 0], centred(model(a)).expand(2, -1, -1).numpy(), atol=1e-5)
         np.testing.assert_allclose(rows[0, -1], centred(model.transfer(b, a))[0].numpy(), atol=1e-5)
         np.testing.assert_allclose(rows[1, -1], centred(model.transfer(a, b))[0].numpy(), atol=1e-5)
-    r = _cli("--strip", "1", "--checkpoint", run[0], "-o", tmp_path / "x.png")
+    r = _main(capsys, "--strip", "1", "--checkpoint", run[0], "-o", tmp_path / "x.png")
     assert r.returncode == 2 and "--strip must be between 2 and 12" in r.stderr
-    r = _cli("a.obj", "--strip", "3", "-o", tmp_path / "x.png")
+    r = _main(capsys, "a.obj", "--strip", "3", "-o", tmp_path / "x.png")
     assert r.returncode == 2 and "give --checkpoint" in r.stderr
 
 
