@@ -187,32 +187,22 @@ def test_per_call_matrices_are_not_kept_as_static_views():
     assert len(W._STATIC) == before
 
 
-def test_importing_warpshape_leaves_the_environment_alone():
+@pytest.mark.parametrize("first", ["torch", "warpshape"])
+def test_importing_warpshape_leaves_the_environment_alone(first):
     """warpshape changes no environment variable of the process, imported before torch or after, nor
     when it launches (the OpenMP settings it once wrote are now handled at the first threaded launch)."""
-    import os
-    import subprocess
-    import sys
-
-    env = {k: v for k, v in os.environ.items() if k not in ("OMP_WAIT_POLICY", "GOMP_SPINCOUNT", "KMP_BLOCKTIME")}
-    code = ("import os\nbefore = dict(os.environ)\n"
-            "import warpshape, torch, warpshape.ops, warpshape.arap, warpshape.model, warpshape.train.trainer\n"
-            "from warpshape.ops import spiral_gather\n"
-            "torch.set_num_threads(2)\n"
-            "spiral_gather(torch.randn(4, 3000, 8), torch.randint(0, 3000, (3000, 9)))\n"
-            "print(sorted(set(os.environ.items()) ^ set(before.items())))\n")
-    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=300)
-    assert out.returncode == 0, out.stderr
-    assert out.stdout.strip() == "[]"
+    assert _openmp_probe(first)["environ_changes"] == []
 
 
 # Run in a fresh process, torch or warpshape imported first: the idle OpenMP teams the threaded launches
-# start (kernels/launch.py), before any launch and after a few split ones, as JSON. libgomp shortens its
+# start (kernels/launch.py), before any launch and after a few split ones, and the environment variables
+# that changed from the start, as JSON. libgomp shortens its
 # idle workers' spin to 100 turns while it manages more threads than the process has CPUs, so what makes
 # torch's workers sleep is a team on torch's libgomp that brings the count above the CPUs. What that is
 # worth in CPU time and speed is measured by benchmarks/bench_import_order.py (its column ``spin``).
 _OPENMP_PROBE = """
 import json, os, sys
+before = dict(os.environ)
 first = sys.argv[1]
 if first == "torch":
     import torch
@@ -220,6 +210,7 @@ if first == "torch":
 else:
     import warpshape
     import torch
+import warpshape.ops, warpshape.arap, warpshape.model, warpshape.train.trainer
 torch.set_num_threads(2)
 from warpshape.kernels import launch as L
 from warpshape.ops import spiral_gather
@@ -242,8 +233,10 @@ print(json.dumps({
     "torch_lib": os.path.dirname(torch.__file__),
     "cpus": L._available_cpus(),
     "threads": torch.get_num_threads(),
+    "environ_changes": sorted(set(os.environ.items()) ^ set(before.items())),
 }))
 """
+_OPENMP_PROBES: dict = {}  # one fresh process per import order and environment serves every test of it
 
 
 def _openmp_probe(first, **env_extra):
@@ -252,12 +245,15 @@ def _openmp_probe(first, **env_extra):
     import subprocess
     import sys
 
-    env = {k: v for k, v in os.environ.items() if k not in ("OMP_WAIT_POLICY", "GOMP_SPINCOUNT", "KMP_BLOCKTIME")}
-    env.update(env_extra)
-    out = subprocess.run([sys.executable, "-c", _OPENMP_PROBE, first], env=env, capture_output=True, text=True,
-                         timeout=300)
-    assert out.returncode == 0, out.stderr
-    return json.loads(out.stdout.strip().splitlines()[-1])
+    key = (first, tuple(sorted(env_extra.items())))
+    if key not in _OPENMP_PROBES:
+        env = {k: v for k, v in os.environ.items() if k not in ("OMP_WAIT_POLICY", "GOMP_SPINCOUNT", "KMP_BLOCKTIME")}
+        env.update(env_extra)
+        out = subprocess.run([sys.executable, "-c", _OPENMP_PROBE, first], env=env, capture_output=True, text=True,
+                             timeout=300)
+        assert out.returncode == 0, out.stderr
+        _OPENMP_PROBES[key] = json.loads(out.stdout.strip().splitlines()[-1])
+    return _OPENMP_PROBES[key]
 
 
 @pytest.mark.parametrize("first", ["torch", "warpshape"])
