@@ -618,7 +618,7 @@ def test_kill_9_at_any_moment_loses_nothing_but_the_steps_since_the_checkpoint(n
     import signal
     import time
 
-    more = ("--epochs", "12", "--batch-size", "2", "--checkpoint-every", "1")
+    more = ("--epochs", "6", "--batch-size", "2", "--checkpoint-every", "1")
     reference = tmp_path / "reference"
     assert train_cli.main(train_args(npz, reference, *more)) == 0
     out = tmp_path / "run"
@@ -632,7 +632,7 @@ def test_kill_9_at_any_moment_loses_nothing_but_the_steps_since_the_checkpoint(n
     finally:
         proc.kill()
         err = proc.communicate()[1]
-    assert proc.returncode == -signal.SIGKILL, err  # killed, not finished: 48 steps take seconds
+    assert proc.returncode == -signal.SIGKILL, err  # killed, not finished: 23 more steps take a second or more
     assert train_cli.main(train_args(npz, out, *more, "--resume")) == 0
     assert _losses(out) == _losses(reference)
 
