@@ -154,7 +154,7 @@ def cotangent_laplacian(vertices: np.ndarray, faces: np.ndarray):
     n = len(vertices)
     W = sp.coo_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(n, n)).tocsr()
     L = sp.diags(np.asarray(W.sum(axis=1)).ravel()) - W
-    area = 0.5 * np.linalg.norm(np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]), axis=1)
+    area = face_areas(vertices, faces)
     mass = np.zeros(n)
     for k in range(3):
         np.add.at(mass, faces[:, k], area / 3.0)
@@ -224,7 +224,7 @@ def clean_faces(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, di
     v = np.asarray(vertices, dtype=np.float64)
     f = np.asarray(faces, dtype=np.int64)
     repeats = (f[:, 0] == f[:, 1]) | (f[:, 1] == f[:, 2]) | (f[:, 2] == f[:, 0])
-    area2 = np.linalg.norm(np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]), axis=1)
+    area2 = 2.0 * face_areas(v, f)  # exactly the cross product's norm: the halving and doubling are exact
     scale = max(float(np.ptp(v, axis=0).max()), np.finfo(np.float64).tiny) if len(v) else 1.0
     flat = area2 <= 1e-12 * scale**2
     degenerate = repeats | flat

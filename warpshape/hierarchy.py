@@ -24,6 +24,7 @@ from scipy.spatial import cKDTree
 
 from .cache import cache_dir, hash_key, load_npz, save_npz
 from .checks import check_csr, check_faces, check_index, check_vertices
+from .geometry import face_areas
 
 _CACHE_VERSION = "hierarchy-v1"
 
@@ -91,7 +92,7 @@ def build_hierarchy(vertices, faces, factors=(4, 4, 4, 4), use_cache: bool = Tru
     extent = float(np.ptp(v, axis=0).max())
     if not extent > 0:
         raise ValueError(f"vertices: all {len(v)} vertices are at one point; a mesh hierarchy needs a surface")
-    area = 0.5 * np.linalg.norm(np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]), axis=1)
+    area = face_areas(v, f)
     if not area.sum() > 1e-12 * extent**2:
         raise ValueError(f"faces: all {len(f)} faces have zero area; a mesh hierarchy needs a surface")
     sizes = level_sizes(len(v), factors)

@@ -49,6 +49,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ..inputs import has_template_topology
 from ..units import SIZE_RATIO_LIMIT, mesh_size
 from .config import RegisterConfig
 from .fit import fit_latent
@@ -171,7 +172,7 @@ def register(model, vertices, faces, *, scale: float = 1.0, up=None, model_up="y
     p, f, notes = check_input(vertices, faces, scale, float(mesh_size(mean)))
     up_vec = None if up is None else parse_axis(up, "up")
     model_up_vec = parse_axis(model_up, "model_up")
-    if known_correspondence and len(p) == model.num_vertices and f.shape == tfaces.shape and np.array_equal(f, tfaces):
+    if known_correspondence and has_template_topology(p, f, model):
         rotation, translation, canonical = known_frame(model, p, mean, config, oriented)
         face_of, bary = vertex_correspondence(tfaces, len(p))
         zeros = np.zeros(len(p), dtype=np.float32)
