@@ -345,7 +345,23 @@ def _cli(*args, env_extra=None, timeout=600):
                           timeout=timeout, env=env)
 
 
-def test_cli_bad_arguments(tmp_path):
+def _main(capsys, *args):
+    """``warpshape-train ARGS`` in this process (a fresh Python costs more than most of these runs),
+    reported as :func:`_cli` reports the program: returncode, stdout, stderr."""
+    import types
+
+    from warpshape.train import cli as train_cli
+
+    capsys.readouterr()
+    try:
+        code = train_cli.main(list(args))
+    except SystemExit as exc:
+        code = exc.code
+    out = capsys.readouterr()
+    return types.SimpleNamespace(returncode=code or 0, stdout=out.out, stderr=out.err)
+
+
+def test_cli_bad_arguments(tmp_path, capsys):
     tiny = ["--num-shapes", "6", "--num-poses", "4", "--vertices", "500", "--quiet", "--out", str(tmp_path)]
     cases = [
         (["--dataset", "nonsense"], "not a dataset name"),
@@ -356,27 +372,27 @@ def test_cli_bad_arguments(tmp_path):
         (["--dataset", "smal", *tiny, "--vertices", "300"], "too few to keep one closed surface"),
         (["--dataset", "smal", "--bogus"], "unrecognized arguments: --bogus"),
     ]
-    for args, message in cases:
-        r = _cli(*args)
+    for k, (args, message) in enumerate(cases):
+        r = _cli(*args) if k == len(cases) - 1 else _main(capsys, *args)  # the last one as a program
         assert r.returncode == 2, (args, r.stderr)
         assert message in r.stderr, (args, r.stderr)
         assert "Traceback" not in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
 
 
-def test_cli_trains_and_resumes(tmp_path):
+def test_cli_trains_and_resumes(tmp_path, capsys):
     args = ["--dataset", "smal", "--num-shapes", "6", "--num-poses", "4", "--vertices", "500",
             "--test-fraction", "0.34", "--batch-size", "8", "--quiet", "--out", str(tmp_path),
             "--shape-dim", "4", "--pose-dim", "8"]
     r = _cli(*args, "--epochs", "1")
     assert r.returncode == 0, r.stderr
     assert "not SMAL" in r.stdout and "epoch 1" in r.stdout
-    r = _cli(*args, "--epochs", "2", "--resume")
+    r = _main(capsys, *args, "--epochs", "2", "--resume")  # in this process: the program started above
     assert r.returncode == 0, r.stderr
     lines = (tmp_path / "metrics.jsonl").read_text().splitlines()
     assert [json.loads(x)["epoch"] for x in lines] == [1, 2]
     assert "epoch 1 " not in r.stdout and "epoch 2" in r.stdout
     # Without --epochs, --resume finishes the run as it was started, not to the preset's epochs.
-    r = _cli(*args, "--resume")
+    r = _main(capsys, *args, "--resume")
     assert r.returncode == 0, r.stderr
     assert "nothing to train" in r.stdout and "already holds 2 epochs" in r.stdout
     # The end of training draws the validation pose-transfer grid and the curves.
