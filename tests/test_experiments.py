@@ -17,11 +17,28 @@ TINY = ["--num-shapes", "6", "--num-poses", "4", "--vertices", "500", "--test-fr
 NO_EPOCHS = [a for k, a in enumerate(TINY) if "--epochs" not in TINY[max(k - 1, 0) : k + 1]]  # the preset's
 
 
-def test_table1_then_table2_reuse_runs(tmp_path, capsys, monkeypatch):
+@pytest.fixture(scope="module")
+def table1_folder(tmp_path_factory):
+    """A folder where ``table1`` ran once with the default --out (``experiments/smal``), at one thread:
+    the tables below read it, and the --jobs test compares its own runs with it bit for bit."""
+    import torch
+
+    folder = tmp_path_factory.mktemp("table1")
+    saved = torch.get_num_threads()
+    torch.set_num_threads(1)  # so --jobs 2 gives each process 1 // 2 -> 1 thread, like this run
+    try:
+        with pytest.MonkeyPatch.context() as m:
+            m.chdir(folder)
+            assert main(["table1", "--dataset", "smal", *TINY]) == 0
+    finally:
+        torch.set_num_threads(saved)
+    return folder
+
+
+def test_table1_then_table2_reuse_runs(table1_folder, capsys, monkeypatch):
     # Default --out: table2 must find table1's full run by itself, as the README says.
-    monkeypatch.chdir(tmp_path)
-    out = tmp_path / "experiments" / "smal"
-    assert main(["table1", "--dataset", "smal", *TINY]) == 0
+    monkeypatch.chdir(table1_folder)
+    out = table1_folder / "experiments" / "smal"
     table = (out / "table1.md").read_text()
     for variant, paper in (("full", "19.43"), ("no-arap", "20.27"), ("no-self-consistency", "23.83"),
                            ("supervised", "15.44")):
@@ -133,15 +150,15 @@ def _checkpoint_tensors(path):
     return torch.load(path, weights_only=True)["model"]
 
 
-def test_table1_jobs_trains_variants_side_by_side_with_the_same_result(tmp_path, capsys):
+def test_table1_jobs_trains_variants_side_by_side_with_the_same_result(table1_folder, tmp_path, capsys):
     """``--jobs 2`` runs the variants in two processes; at one thread each the runs are the ones that
     ``--jobs 1`` trains at one thread, bit for bit."""
     import torch
 
+    one_folder = table1_folder / "experiments" / "smal"  # --jobs 1, at one thread
     saved = torch.get_num_threads()
     torch.set_num_threads(1)  # so --jobs 2 gives each process 1 // 2 -> 1 thread, like this process
     try:
-        assert main(["table1", "--dataset", "smal", *TINY, "--out", str(tmp_path / "one")]) == 0
         capsys.readouterr()
         assert main(["table1", "--dataset", "smal", *TINY, "--jobs", "2", "--out", str(tmp_path / "two")]) == 0
         log = capsys.readouterr().out  # this process's lines only: the workers write to the file descriptor
@@ -149,12 +166,12 @@ def test_table1_jobs_trains_variants_side_by_side_with_the_same_result(tmp_path,
         torch.set_num_threads(saved)
     for variant in ("full", "no-arap", "no-self-consistency", "supervised"):
         assert f"{variant}: already trained" in log, variant  # trained by the workers, not again here
-    one = json.loads((tmp_path / "one" / "table1.json").read_text())["results"]
+    one = json.loads((one_folder / "table1.json").read_text())["results"]
     two = json.loads((tmp_path / "two" / "table1.json").read_text())["results"]
     assert set(two) == {"full", "no-arap", "no-self-consistency", "supervised"}
     for variant in one:
         assert one[variant]["pose_transfer_mm"] == two[variant]["pose_transfer_mm"], variant
-        a = _checkpoint_tensors(tmp_path / "one" / variant / "checkpoint.pt")
+        a = _checkpoint_tensors(one_folder / variant / "checkpoint.pt")
         b = _checkpoint_tensors(tmp_path / "two" / variant / "checkpoint.pt")
         assert all(torch.equal(a[k], b[k]) for k in a), variant
     # The preset's schedule on runs of another length: refused before any process starts, in one line.
