@@ -10,7 +10,9 @@ guess ``Y``, uniform weights ``w_ij = 1`` and the one-ring ``N(i)``, one ARAP it
   anchors held at their positions in ``Y`` (Dirichlet values). Its matrix is the uniform graph
   Laplacian restricted to the free vertices, symmetric positive definite.
 
-Three backends with one signature, :func:`arap`'s ``backend``, each in its own module:
+:func:`refine` is the one entry point: any backend, one result (:class:`ARAPResult`: the refined
+meshes and the :class:`ARAPStats` of their global steps); :func:`arap` returns its meshes alone.
+Three backends with one signature, :func:`refine`'s ``backend``, each in its own module:
 
 * ``"warp"``, :mod:`.warp_backend` (:class:`ARAPSolver`): Warp kernels, the global step by a batched
   Jacobi-preconditioned conjugate gradient warm-started from the current iterate;
@@ -19,9 +21,9 @@ Three backends with one signature, :func:`arap`'s ``backend``, each in its own m
 * ``"numpy"``, :mod:`.reference`: NumPy/SciPy with a sparse LU factorisation, written independently of
   the kernels, for checking the other two (and :func:`arap_energy`).
 
-What they share (:class:`ARAPStats`, the input checks, the CG report) is in :mod:`.common`, the
-components without an anchor in :mod:`.components`; no backend imports another. Vertices no face uses
-have no one-ring; every backend keeps them at the guess, like anchors.
+What they share (:class:`ARAPResult`, :class:`ARAPStats`, the input checks, the CG report) is in
+:mod:`.common`, the components without an anchor in :mod:`.components`; no backend imports another.
+Vertices no face uses have no one-ring; every backend keeps them at the guess, like anchors.
 """
 
 from __future__ import annotations
@@ -31,15 +33,15 @@ import torch
 
 from ..checks import check_faces
 from ..mesh import Template
-from .common import ARAPStats, check_anchors, check_options, check_points, warn_unconverged
+from .common import ARAPResult, ARAPStats, check_anchors, check_options, check_points, warn_unconverged
 from .components import Components
 from .reference import arap_energy, arap_reference, reference_operators, reference_rhs, reference_rotations
 from .torch_backend import TorchARAP, rotations_from_svd
 from .warp_backend import ARAPSolver, ARAPWorkspace
 
-__all__ = ["arap", "arap_energy", "ARAPSolver", "ARAPStats", "ARAPWorkspace", "TorchARAP", "Components",
-           "solver_for", "reference_operators", "reference_rotations", "reference_rhs", "rotations_from_svd",
-           "BACKENDS"]
+__all__ = ["arap", "arap_energy", "refine", "ARAPResult", "ARAPSolver", "ARAPStats", "ARAPWorkspace", "TorchARAP",
+           "Components", "solver_for", "reference_operators", "reference_rotations", "reference_rhs",
+           "rotations_from_svd", "BACKENDS"]
 
 BACKENDS = ("warp", "numpy", "torch")
 
@@ -60,9 +62,10 @@ def solver_for(faces: np.ndarray, num_vertices: int, device, backend: str = "war
     return solver
 
 
-def arap(rest, guess, faces, anchors, iterations: int = 1, backend: str = "warp", tol: float = 1e-6,
-         max_iter: int | None = None) -> torch.Tensor:
-    """Make ``guess`` as rigid as possible with respect to ``rest``, anchors held at the guess.
+def refine(rest, guess, faces, anchors, iterations: int = 1, backend: str = "warp", tol: float = 1e-6,
+           max_iter: int | None = None) -> ARAPResult:
+    """Make ``guess`` as rigid as possible with respect to ``rest``, anchors held at the guess: the
+    refined meshes and the statistics of their global steps, from any backend.
 
     Args:
         rest: ``(B, V, 3)`` or ``(V, 3)`` float32/float64 tensor, the mesh(es) whose local shape is kept
@@ -73,24 +76,42 @@ def arap(rest, guess, faces, anchors, iterations: int = 1, backend: str = "warp"
         anchors: ``(K,)`` vertex indices shared by the batch, or ``(B, K)`` one set per sample; ``K >= 1``,
             no index twice in a set.
         iterations: ARAP iterations (local + global step); the paper uses 1 per training step.
-        backend: ``"warp"`` (Warp kernels + conjugate gradient, on the tensors' device), ``"torch"`` (the
-            same Jacobi-preconditioned CG in plain torch ops, :class:`TorchARAP`, on
-            the tensors' device: no Warp kernel) or ``"numpy"`` (NumPy/SciPy reference with a sparse LU
-            factorisation, on the CPU).
+        backend: ``"warp"`` (Warp kernels + conjugate gradient, on the tensors' device, by the
+            :class:`ARAPSolver` of the topology, kept between calls), ``"torch"`` (the same
+            Jacobi-preconditioned CG in plain torch ops, :class:`TorchARAP`, on the tensors' device: no
+            Warp kernel) or ``"numpy"`` (NumPy/SciPy reference with a sparse LU factorisation, on the CPU).
         tol: relative residual ``||f - L_ff y_f|| / ||f||`` at which each CG system (mesh x coordinate)
             stops (``"warp"`` and ``"torch"`` alike). Ignored by ``"numpy"``, which solves directly.
         max_iter: CG iteration cap per global step; default ``max(200, 20 sqrt(V))``. Systems still above
             ``tol`` at the cap are reported with a ``RuntimeWarning``.
 
     Returns:
-        A new tensor shaped, typed and placed like ``guess``, equal to it at the anchors (bit-exactly), no
-        gradient. Its attribute ``arap_stats`` is an :class:`ARAPStats` (CG iterations and residuals).
+        An :class:`ARAPResult`: ``vertices``, a new tensor shaped, typed and placed like ``guess``, equal to
+        it at the anchors (bit-exactly), no gradient; ``stats``, the :class:`ARAPStats` of the call (CG
+        iterations and residuals: ``result.cg_iterations``, ``result.residuals``).
 
     Raises:
         ValueError: naming the problem, for mismatched shapes/dtypes/devices, ``V`` smaller than the faces
             need, anchors out of range, repeated, non-integer or empty, NaN/inf coordinates, an unknown
             backend or bad options.
     """
+    result = _refine(rest, guess, faces, anchors, iterations, backend, tol, max_iter)
+    warn_unconverged(result.stats)  # pointing at the caller's line
+    return result
+
+
+def arap(rest, guess, faces, anchors, iterations: int = 1, backend: str = "warp", tol: float = 1e-6,
+         max_iter: int | None = None) -> torch.Tensor:
+    """:func:`refine`'s refined meshes alone, for callers that want a tensor: the same arguments, and
+    the same tensor, with the call's :class:`ARAPStats` as its attribute ``arap_stats``."""
+    result = _refine(rest, guess, faces, anchors, iterations, backend, tol, max_iter)
+    warn_unconverged(result.stats)
+    result.vertices.arap_stats = result.stats
+    return result.vertices
+
+
+def _refine(rest, guess, faces, anchors, iterations, backend, tol, max_iter) -> ARAPResult:
+    """:func:`refine` but for its warning of systems that did not converge."""
     if backend not in BACKENDS:
         raise ValueError(f"backend: expected one of {BACKENDS}, got {backend!r}")
     rest, guess = check_points(rest, guess, None)
@@ -100,9 +121,7 @@ def arap(rest, guess, faces, anchors, iterations: int = 1, backend: str = "warp"
         raise ValueError(f"faces: index {int(f.max())} out of range for {v} vertices in rest/guess")
     if backend == "warp":
         solver = solver_for(f, v, rest.device)
-        out = solver(rest, guess, anchors, iterations, tol, max_iter)
-        out.arap_stats = solver.last_stats
-        return out
+        return ARAPResult(*solver.solve(rest, guess, anchors, iterations, tol, max_iter))
     batched = rest.ndim == 3
     a = check_anchors(anchors, rest.shape[0] if batched else 1, v, batched)
     iterations, tol, max_iter = check_options(iterations, tol, max_iter)
@@ -114,6 +133,4 @@ def arap(rest, guess, faces, anchors, iterations: int = 1, backend: str = "warp"
     else:
         with torch.no_grad():
             out, stats = arap_reference(rest, guess, f, a, iterations, tol)
-    warn_unconverged(stats)
-    out.arap_stats = stats
-    return out
+    return ARAPResult(out, stats)

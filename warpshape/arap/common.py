@@ -1,5 +1,6 @@
-"""What every ARAP backend shares: the statistics it reports, the checks of its inputs and options, the
-warning for systems that did not converge, the CG report and the power-of-two scale.
+"""What every ARAP backend shares: the statistics it reports and the result that carries them, the checks
+of its inputs and options, the warning for systems that did not converge, the CG report and the
+power-of-two scale.
 
 Public so that the three backends (:mod:`.warp_backend`, :mod:`.torch_backend`, :mod:`.reference`)
 import one module and no backend imports another.
@@ -10,11 +11,12 @@ from __future__ import annotations
 import math
 import warnings
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import numpy as np
 import torch
 
-__all__ = ["ARAPStats", "as_tensor", "check_points", "check_anchors", "check_options", "warn_unconverged",
+__all__ = ["ARAPResult", "ARAPStats", "as_tensor", "check_points", "check_anchors", "check_options", "warn_unconverged",
            "cg_report", "power_of_two_scale"]
 
 
@@ -50,6 +52,34 @@ class ARAPStats:
         """Every system met ``tol`` and every result is finite."""
         return bool(np.all(self.residuals <= self.tol))
 
+
+class ARAPResult(NamedTuple):
+    """What :func:`~warpshape.arap.refine` returns, whichever backend solved: the refined meshes and
+    what their global steps did (as ``warp.optim.linear.cg`` returns its iterations and residual).
+
+    Attributes:
+        vertices: the refined meshes, shaped, typed and placed like the guess; no gradient.
+        stats: the :class:`ARAPStats` of the call; :attr:`cg_iterations` and :attr:`residuals` are its.
+    """
+
+    vertices: torch.Tensor
+    stats: ARAPStats
+
+    @property
+    def cg_iterations(self) -> np.ndarray:
+        """``(iterations, B, 3)`` int64 CG iterations of every system (0 for the direct ``"numpy"``)."""
+        return self.stats.cg_iterations
+
+    @property
+    def residuals(self) -> np.ndarray:
+        """``(iterations, B, 3)`` float64 final relative residuals of every system."""
+        return self.stats.residuals
+
+    @property
+    def solved_by_cg(self) -> bool:
+        """Whether a conjugate gradient solved the global steps (``"warp"``, ``"torch"``), so that
+        :attr:`cg_iterations` counts something; ``False`` for the direct ``"numpy"`` solve."""
+        return self.stats.max_iter is not None
 
 
 def as_tensor(x, name: str) -> torch.Tensor:

@@ -139,6 +139,15 @@ class ARAPSolver:
         return rest, guess
 
     def __call__(self, rest, guess, anchors, iterations: int = 1, tol: float = 1e-6, max_iter: int | None = None):
+        """:meth:`solve`'s refined meshes, with a ``RuntimeWarning`` for systems that did not converge."""
+        out, stats = self.solve(rest, guess, anchors, iterations, tol, max_iter)
+        warn_unconverged(stats)
+        return out
+
+    def solve(self, rest, guess, anchors, iterations: int = 1, tol: float = 1e-6, max_iter: int | None = None):
+        """``(y, stats)``: ``rest`` and ``guess`` ``(B, V, 3)`` or ``(V, 3)`` on this solver's device,
+        ``anchors`` ``(K,)`` or ``(B, K)``, refined as :func:`~warpshape.arap.refine` does; ``y`` is shaped
+        like ``guess``, ``stats`` the :class:`ARAPStats` (also kept as ``last_stats``). No warning."""
         rest, guess = self.check_points(rest, guess)
         batched = rest.ndim == 3
         r3 = rest if batched else rest[None]
@@ -150,8 +159,7 @@ class ARAPSolver:
             work = ARAPWorkspace(self, r3, g3, anchors, tol, max_iter)
             out = work.solve(iterations)
         self.last_stats = work.stats
-        warn_unconverged(self.last_stats)
-        return out if batched else out[0]
+        return (out if batched else out[0]), work.stats
 
 
 class ARAPWorkspace:
