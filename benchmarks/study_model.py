@@ -32,7 +32,7 @@ import sys
 from torch import nn
 from warpshape.model import ModelConfig
 from warpshape.layers import SpiralConv
-from warpshape.train import trainer as T
+from warpshape.train import config
 
 
 def he_reset(self: SpiralConv) -> None:
@@ -67,7 +67,7 @@ def main() -> int:
     if args.no_normalize:
         change["normalize"] = False
     for preset in ("quick", "long"):
-        T.PRESET_MODELS[preset] = {**T._CPU_MODEL, **change}
+        config.PRESET_MODELS[preset] = {**config.CPU_MODEL, **change}
     if args.init == "he":
         SpiralConv.reset_parameters = he_reset
     print(f"study_model: {args.width:g}x the release's widths, normalize={not args.no_normalize}, "

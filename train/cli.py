@@ -28,8 +28,8 @@ from warpshape.checks import (check_replaceable, check_writable, int_at_least, n
 
 from . import distributed
 from .rundir import PICTURES, RUN_FILES, RunLock, RunLocked, clear_run, holds_run
-from .trainer import (PRESET_MODELS, PRESETS, VARIANTS, TrainConfig, Trainer, TrainingDiverged, TrainingStopped,
-                      build_model, default_device, default_noise)
+from .config import PRESETS, VARIANTS, config_from_preset, preset_data_options
+from .trainer import Trainer, TrainingDiverged, TrainingStopped, build_model, default_device
 
 DEFAULT_OUT = "runs"
 
@@ -242,13 +242,10 @@ def _prepare(args, parser, rank: int, device=None):
     """The data, schedule and fresh model the arguments ask for (each refused in one line; a model too
     large for the device's memory before it is allocated)."""
     from warpshape.datasets import dataset_options, load
-    from warpshape.model import ModelConfig, default_code_sizes, training_bytes
+    from warpshape.model import training_bytes
     from warpshape.resources import format_bytes, memory_bytes, where
 
-    options = dataset_options(args)
-    # The paper schedule trains on the paper's 100 x 160 animals unless --data-preset says otherwise.
-    if args.preset == "paper" and args.dataset == "smal":
-        options.setdefault("preset", "paper")
+    options = preset_data_options(args.preset, args.dataset, dataset_options(args))
     if args.quiet or rank:
         options["quiet"] = True
     try:
@@ -256,19 +253,13 @@ def _prepare(args, parser, rank: int, device=None):
         val_set = _monitored(args.dataset, options)
     except (ValueError, ImportError) as exc:
         parser.error(str(exc))
-    schedule = dict(PRESETS[args.preset])
-    for key in ("epochs", "batch_size", "lr"):
-        if getattr(args, key) is not None:
-            schedule[key] = getattr(args, key)
-    schedule["noise"] = args.noise if args.noise is not None else default_noise(train_set)
     try:
-        config = TrainConfig(**schedule, variant=args.variant, arap_backend=args.arap_backend,
-                             seed=args.seed, val_pairs=args.val_pairs, preset=args.preset)
+        config, model_config = config_from_preset(
+            args.preset, train_set, epochs=args.epochs, batch_size=args.batch_size, lr=args.lr, noise=args.noise,
+            shape_dim=args.shape_dim, pose_dim=args.pose_dim, kernels=args.kernels, variant=args.variant,
+            arap_backend=args.arap_backend, seed=args.seed, val_pairs=args.val_pairs)
     except ValueError as exc:
         parser.error(str(exc))
-    shape_dim, pose_dim = default_code_sizes(train_set)
-    model_config = ModelConfig(**PRESET_MODELS[args.preset], shape_dim=args.shape_dim or shape_dim,
-                               pose_dim=args.pose_dim or pose_dim, kernels=args.kernels)
     need, have = training_bytes(model_config, train_set.num_vertices), memory_bytes(device)
     if have is not None and need > have:
         parser.error(f"a model with codes of {model_config.shape_dim} + {model_config.pose_dim} on "

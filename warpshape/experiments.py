@@ -402,7 +402,7 @@ def extrapolation(args, all_set, info, schedule, model_config, device, log) -> d
 
 def build_parser() -> argparse.ArgumentParser:
     from .datasets import add_dataset_arguments
-    from .train.trainer import PRESETS, VARIANTS
+    from .train.config import PRESETS, VARIANTS
 
     p = ArgumentParser(
         prog="warpshape-experiment",
@@ -444,8 +444,8 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv=None) -> int:
     from .cache import cache_dir
     from .datasets import check_dataset_arguments, dataset_options, load
-    from .model import ModelConfig, default_code_sizes
-    from .train.trainer import PRESET_MODELS, PRESETS, TrainingDiverged, default_device, default_noise
+    from .train.config import config_from_preset, preset_data_options, preset_schedule
+    from .train.trainer import TrainingDiverged, default_device
 
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -455,13 +455,7 @@ def main(argv=None) -> int:
         if args.variant and len(set(args.variant)) > 1:
             parser.error("extrapolation trains one variant per fold; give --variant once")
         args.variant = (args.variant or ["full"])[0]
-    schedule = dict(PRESETS[args.preset])
-    for key in ("epochs", "batch_size"):
-        if getattr(args, key) is not None:
-            schedule[key] = getattr(args, key)
-    options = dataset_options(args)
-    if args.preset == "paper" and args.dataset == "smal":
-        options.setdefault("preset", "paper")
+    options = preset_data_options(args.preset, args.dataset, dataset_options(args))
     args.out = Path(args.out or Path(DEFAULT_OUT) / Path(str(args.dataset)).name)
     try:
         device = parse_device(args.device) if args.device else default_device()
@@ -477,16 +471,16 @@ def main(argv=None) -> int:
     try:
         if args.experiment == "extrapolation":
             all_set = load(args.dataset, split="all", quiet=True, **options)
-            schedule["noise"] = args.noise if args.noise is not None else default_noise(all_set)
-            shape_dim, pose_dim = default_code_sizes(all_set)
-            model_config = ModelConfig(**PRESET_MODELS[args.preset], shape_dim=shape_dim, pose_dim=pose_dim)
+            config, model_config = config_from_preset(args.preset, all_set, epochs=args.epochs,
+                                                      batch_size=args.batch_size, noise=args.noise)
+            schedule = preset_schedule(config)
             out = extrapolation(args, all_set, info, schedule, model_config, device, print)
         else:
             train_set = load(args.dataset, split="train", quiet=True, **options)
             val_set = load(args.dataset, split="test", quiet=True, **options)
-            schedule["noise"] = args.noise if args.noise is not None else default_noise(train_set)
-            shape_dim, pose_dim = default_code_sizes(train_set)
-            model_config = ModelConfig(**PRESET_MODELS[args.preset], shape_dim=shape_dim, pose_dim=pose_dim)
+            config, model_config = config_from_preset(args.preset, train_set, epochs=args.epochs,
+                                                      batch_size=args.batch_size, noise=args.noise)
+            schedule = preset_schedule(config)
             run = table1 if args.experiment == "table1" else table2
             out = run(args, train_set, val_set, info, schedule, model_config, device, print)
     except (ValueError, ImportError) as exc:
