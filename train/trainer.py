@@ -13,9 +13,7 @@ repeats the uninterrupted one exactly on CPU from there too.
 
 from __future__ import annotations
 
-import dataclasses
 import itertools
-import json
 import os
 import signal
 import time
@@ -26,12 +24,13 @@ import torch
 import torch.distributed as dist
 from tqdm.auto import tqdm
 
-from warpshape.files import atomic_write
-from warpshape.checkpoint import CHECKPOINT_FORMAT, READING_OPTIONS, check_data, jsonable, read_checkpoint
+from warpshape.checkpoint import jsonable, read_checkpoint
 from warpshape.datasets import TripletSampler
 from warpshape.datasets.parametric import on_device
 from warpshape.evaluation import pose_transfer_errors, pose_transfer_pairs, reconstruction_errors
 
+from . import checkpoints
+from .checkpoints import check_resumable
 from .config import (CPU_MODEL, EXPRESSION_NOISE, PRESET_MODELS, PRESETS, SCALE_AUGMENTATIONS, VARIANTS,
                      TrainConfig, config_from_preset, default_noise)
 from .losses import ConsistencyLoss, augment, mesh_size
@@ -313,7 +312,7 @@ class Trainer:
                 record.update(self.validate())
                 self.history.append(record)
                 self.save()
-                _append_jsonl(self.out_dir / "metrics.jsonl", record)
+                checkpoints.append_metrics(self.out_dir / "metrics.jsonl", record)
                 if writer is not None:
                     for key in ("loss", "loss_cross", "loss_self", "val_pose_transfer_mm", "val_reconstruction_mm",
                                 "arap_share"):
@@ -393,28 +392,17 @@ class Trainer:
 
     # ------------------------------------------------------------------------------------------
     def checkpoint(self, position: dict | None = None) -> dict:
-        """Everything a resumed run needs; ``position`` (from a step boundary) says where it stands
-        within the epoch after ``epoch``, ``None`` at an epoch's end."""
-        return {
-            "format": CHECKPOINT_FORMAT,
-            "epoch": self.epoch,
-            "position": position,
-            "model": self.model.state_dict(),
-            "model_export": _tensors(self.model.export()),
-            "optimizer": self.optimizer.state_dict(),
-            "scheduler": self.scheduler.state_dict(),
-            "train_config": dataclasses.asdict(self.config),
-            "dataset": self.dataset_info,
-            "history": self.history,
-            "rng": {"torch": torch.get_rng_state()},
-        }
+        """Everything a resumed run needs (:func:`~warpshape.train.checkpoints.training_state`);
+        ``position`` (from a step boundary) says where it stands within the epoch after ``epoch``,
+        ``None`` at an epoch's end."""
+        return checkpoints.training_state(epoch=self.epoch, position=position, model=self.model,
+                                          optimizer=self.optimizer, scheduler=self.scheduler, config=self.config,
+                                          dataset_info=self.dataset_info, history=self.history)
 
     def save(self, position: dict | None = None) -> Path:
         """Write ``checkpoint.pt`` atomically (temporary file, fsync, rename); ``position`` as in
         :meth:`checkpoint`."""
-        path = self.out_dir / "checkpoint.pt"
-        with atomic_write(path) as fh:
-            torch.save(self.checkpoint(position), fh)
+        path = checkpoints.write_checkpoint(self.out_dir / "checkpoint.pt", self.checkpoint(position))
         self.saved_epoch = self.epoch
         self.saved_step = None if position is None else int(position["step"])
         return path
@@ -449,38 +437,20 @@ class Trainer:
         was started, even if its preset trains longer now); ``"exact"``, the two must be equal (a run of
         a preset's schedule: a run made when the preset had other epochs is another schedule).
         ``new_run`` ends a refusal: how the caller's user trains a new run instead.
+
+        Raises:
+            ValueError: naming the checkpoint, for one this run cannot continue
+                (:func:`~warpshape.train.checkpoints.read_for_resume`, and a position within an epoch
+                that another number of processes or another kind of device wrote).
         """
         path = Path(path) if path else self.out_dir / "checkpoint.pt"
-        ckpt = read_checkpoint(path)
-        if ckpt.get("format") != CHECKPOINT_FORMAT:
-            raise ValueError(f"{path}: a shipped model (weights only, no optimiser state) cannot be resumed; "
-                             "train a run of your own")
-        if _data_identity(ckpt["dataset"]) != _data_identity(self.dataset_info):
-            raise ValueError(f"{path}: was trained on {_data_identity(ckpt['dataset'])}, not on "
-                             f"{_data_identity(self.dataset_info)}")
-        check_data(ckpt["dataset"], self.train_set, path)
-        check_resumable(path, ckpt["train_config"], self.config, epochs, new_run)
-        saved = jsonable({**_defaults(type(self.model.config)), **ckpt["model_export"]["config"]})
-        now = jsonable(self.model.config.to_dict())
-        # The rules that pick the levels are not compared; the levels they picked (factors, hops,
-        # widths, all fitted to the template) are.
-        diff = [f"{k} {saved.get(k)} there, {now.get(k)} here" for k in _differing(saved, now)
-                if k not in _LEVEL_RULES]
-        if diff:
-            raise ValueError(f"{path}: the model differs from the checkpoint's ({'; '.join(diff)}); "
-                             "resume with the same --preset, --shape-dim, --pose-dim and --kernels; a run of an "
-                             f"older warpshape whose preset built another model cannot be resumed: train a new "
-                             f"one ({new_run})")
-        self.model.load_state_dict(ckpt["model"])  # validates every buffer (ValueError)
-        try:
-            self.optimizer.load_state_dict(ckpt["optimizer"])
-            self.scheduler.load_state_dict(ckpt["scheduler"])
-            torch.set_rng_state(ckpt["rng"]["torch"])
-        except (KeyError, RuntimeError, TypeError, ValueError) as exc:
-            raise ValueError(f"{path}: unusable optimiser or RNG state ({type(exc).__name__}: {exc})") from None
+        ckpt = checkpoints.read_for_resume(path, model=self.model, train_set=self.train_set,
+                                           dataset_info=self.dataset_info, config=self.config, epochs=epochs,
+                                           new_run=new_run)
+        checkpoints.restore(path, ckpt, self.model, self.optimizer, self.scheduler)
         position = ckpt.get("position")
         if position is not None:
-            _check_position(path, position, self.world, self.steps_per_epoch, self.device)
+            checkpoints.check_position(path, position, self.world, self.steps_per_epoch, self.device)
         if epochs == "saved":
             self.config.epochs = int(ckpt["train_config"]["epochs"])
         self.epoch = int(ckpt["epoch"])
@@ -488,62 +458,8 @@ class Trainer:
         self._position = position
         self.saved_step = None if position is None else int(position["step"])
         self.history = list(ckpt["history"])
-        if self.rank == 0:
-            # metrics.jsonl holds exactly the checkpoint's epochs (a kill may have left a later line).
-            metrics = self.out_dir / "metrics.jsonl"
-            text = "".join(json.dumps(record) + "\n" for record in self.history)
-            if not metrics.is_file() or metrics.read_text() != text:
-                with atomic_write(metrics, "w") as fh:
-                    fh.write(text)
-
-
-def check_resumable(path, saved_config: dict, config: TrainConfig, epochs: str = "given",
-                    new_run: str = "another --out or --overwrite") -> None:
-    """Raise ``ValueError`` (naming every setting) if a run whose checkpoint ``path`` holds
-    ``saved_config`` (its ``train_config``) cannot go on under ``config``; ``epochs`` and ``new_run`` as
-    in :meth:`Trainer.resume`. Nothing is read but the two configurations."""
-    if epochs not in ("given", "saved", "exact"):
-        raise ValueError(f"epochs must be 'given', 'saved' or 'exact', got {epochs!r}")
-    # A setting added after the checkpoint was written counts as its default (what the run used).
-    saved = jsonable({**_defaults(TrainConfig), **saved_config})
-    now = jsonable(dataclasses.asdict(config))
-    # A checkpoint written before the preset was recorded says nothing about it; the rest decides.
-    diff = [k for k in _differing(saved, now) if k != "epochs" and (k != "preset" or "preset" in saved_config)]
-    # More epochs extend a run (its cosine restarts with the same period); fewer would stop it before
-    # its cosine reaches the floor, and a later plain resume would take them for the run's length.
-    fewer = epochs == "given" and now["epochs"] < saved["epochs"]
-    if saved["epochs"] != now["epochs"] and (epochs == "exact" or fewer):
-        why = (f"; --epochs {saved['epochs']} takes that run as it is" if epochs == "exact"
-               else "; fewer would end it before its cosine schedule does")
-        diff.append(f"epochs: {saved['epochs']} there, {now['epochs']} here{why}")
-    if diff:
-        raise ValueError(f"{path}: settings differ from the checkpoint's ({', '.join(diff)}); "
-                         "resume with the same settings (a run of an older warpshape whose preset had "
-                         f"other settings cannot be resumed with that preset: train a new one, with {new_run})")
-
-
-def _check_position(path, position: dict, world: int, steps_per_epoch: int, device) -> None:
-    """Refuse a position within an epoch that this run cannot take up (``ValueError``)."""
-    try:
-        step, states, sums = int(position["step"]), list(position["generators"]), list(position["sums"])
-        for key in ("timings", "seconds"):
-            position[key]
-    except (KeyError, TypeError, ValueError):
-        raise ValueError(f"{path}: its position within the epoch is unreadable") from None
-    if len(sums) != len(states):
-        raise ValueError(f"{path}: its position within the epoch is unreadable (the ranks' records disagree)")
-    if len(states) != world:
-        raise ValueError(f"{path}: was written within an epoch by {len(states)} process(es), whose random streams "
-                         f"it holds; resume it with {len(states)} (this run has {world})")
-    if not 0 < step < steps_per_epoch:
-        raise ValueError(f"{path}: was written at step {step} of an epoch, which has {steps_per_epoch} steps here")
-    probe = torch.Generator(device=device)
-    try:
-        for state in states:
-            probe.set_state(state)
-    except (RuntimeError, TypeError) as exc:
-        raise ValueError(f"{path}: its random streams do not fit a {device} generator (it was written on another "
-                         f"kind of device; {type(exc).__name__})") from None
+        if self.rank == 0:  # metrics.jsonl holds exactly the checkpoint's epochs
+            checkpoints.write_metrics(self.out_dir / "metrics.jsonl", self.history)
 
 
 def _gathered(tensor: torch.Tensor, device) -> list[torch.Tensor]:
@@ -602,48 +518,6 @@ def _sync(device: torch.device) -> None:
         torch.cuda.synchronize(device)
 
 
-def _tensors(obj):
-    """NumPy arrays -> tensors, recursively (so checkpoints load with ``weights_only=True``)."""
-    if isinstance(obj, np.ndarray):
-        return torch.from_numpy(np.ascontiguousarray(obj))
-    if isinstance(obj, dict):
-        return {k: _tensors(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return type(obj)(_tensors(v) for v in obj)
-    return obj
-
-
-_LEVEL_RULES = ("min_coarse_vertices", "min_levels")
-
-
-def _differing(saved: dict, now: dict) -> list[str]:
-    """The keys, of either dict, whose values differ (a key missing on one side counts), sorted."""
-    return sorted(k for k in saved.keys() | now.keys() if saved.get(k) != now.get(k))
-
-
-def _defaults(cls) -> dict:
-    """``{field: default}`` of a dataclass whose fields all have defaults."""
-    return {f.name: f.default for f in dataclasses.fields(cls)}
-
-
-def _data_identity(info: dict) -> dict:
-    """``dataset_info`` as given (name and command-line options), without the options that do not
-    change the data (``cache``, ``quiet``) and without ``resolved``, which :func:`check_data` compares."""
-    info = jsonable(info)
-    if isinstance(info, dict):
-        info.pop("resolved", None)
-        if isinstance(info.get("options"), dict):
-            info["options"] = {k: v for k, v in info["options"].items() if k not in READING_OPTIONS}
-    return info
-
-
-def _append_jsonl(path: Path, record: dict) -> None:
-    with open(path, "a") as fh:
-        fh.write(json.dumps(record) + "\n")
-        fh.flush()
-        os.fsync(fh.fileno())
-
-
 def _summary(r: dict) -> str:
     parts = [f"epoch {r['epoch']}", f"loss {r['loss']:.5f}", f"cross {r['loss_cross']:.5f}",
              f"self {r['loss_self']:.5f}", f"{r['seconds']:.1f}s", f"arap {100 * r['arap_share']:.1f}%"]
@@ -662,8 +536,8 @@ def _tensorboard(out_dir: Path):
     return SummaryWriter(str(out_dir / "tensorboard"))
 
 
-# The run's configuration (train/config.py) is named here too, where the trainer's users have always
-# imported it.
+# The run's configuration (train/config.py) and the checks before a resume (train/checkpoints.py) are
+# named here too, where the trainer's users have always imported them.
 __all__ = ["CPU_MODEL", "EXPRESSION_NOISE", "PRESETS", "PRESET_MODELS", "SCALE_AUGMENTATIONS", "VARIANTS", "TrainConfig",
            "Trainer", "TrainingDiverged", "TrainingStopped", "build_model", "check_resumable", "config_from_preset",
            "default_device", "default_noise", "read_checkpoint"]
