@@ -16,17 +16,17 @@ epochs (one made when the preset had others is another schedule, and is refused)
 extend a run. A run folder is locked while it trains (a second ``warpshape-experiment`` on the same
 folder is refused), and a run with other data or settings than the checkpoint in its folder is refused
 rather than mixed with it: pass another ``--out``.
+
+The table functions take their settings as arguments; the runs are trained by
+:mod:`warpshape.train.jobs` (one after the other, or ``--jobs N`` side by side in processes of their own).
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
-import contextlib
-import os
-import signal
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -47,235 +47,58 @@ PAPER_TABLE2 = {  # AMASS, (E_beta, E_theta) retrieving by beta / by theta
 PAPER_TABLE3_MM = {"ours": 1.28, "Jiang et al.": 1.64, "FLAME": 2.00}
 
 
-def _with_out_hint(exc: ValueError) -> str:
-    """A refusal to resume, with the way out this command has (it has no --overwrite)."""
-    return str(exc) if "another --out" in str(exc) else f"{exc}; or pass another --out"
-
-
-def train_or_resume(train_set, val_set, out_dir: Path, config, model_config, dataset_info: dict, device,
-                    log=print, quiet: bool = True, epochs: str = "exact"):
-    """Train one run in ``out_dir``, continuing from its checkpoint if there is one; return the model.
-
-    ``epochs``: how ``config.epochs`` must relate to the checkpoint's (:meth:`Trainer.resume`): ``"exact"``
-    (the default: a run of the preset's schedule) or ``"given"`` (``--epochs`` given: more extend it).
-
-    The folder is locked meanwhile. Without a checkpoint, what an earlier start left there (metrics,
-    pictures) is removed first, so a fresh run never appends to another run's metrics.
-
-    Raises:
-        ValueError: if another process trains there, or the checkpoint there has other data or settings.
-    """
-    from .train.rundir import RunLock, clear_run
-    from .train.trainer import Trainer, build_model
-
-    model = build_model(train_set, model_config, config.seed, device=device)
-    with RunLock(out_dir):
-        trainer = Trainer(model, train_set, val_set, config, out_dir, device=device, dataset_info=dataset_info,
-                          quiet=quiet)
-        if (out_dir / "checkpoint.pt").is_file():
-            try:
-                trainer.resume(epochs=epochs, new_run="another --out")
-            except ValueError as exc:
-                raise ValueError(_with_out_hint(exc)) from None
-            if trainer.epoch >= config.epochs:
-                log(f"{out_dir}: already trained ({trainer.epoch} epochs), not trained again")
-        else:
-            clear_run(out_dir)
-        if trainer.epoch < config.epochs:
-            trainer.fit(log=log)
-    return trainer.model.eval()
-
-
-def _train_job(job: dict) -> None:
-    """One run of :func:`train_in_parallel`, in its own process."""
-    import torch
-
-    from .datasets import load
-
-    torch.set_num_threads(job["threads"])
-    if "hold_out" in job:  # an extrapolation fold: every mesh but those of one expression class
-        all_set = load(job["dataset"], split="all", quiet=True, **job["options"])
-        train_set, val_set = _fold(all_set, job["hold_out"])[0], None
-    else:
-        train_set = load(job["dataset"], split="train", quiet=True, **job["options"])
-        val_set = load(job["dataset"], split="test", quiet=True, **job["options"])
-    tag = f"[{job['tag']}] "
-    train_or_resume(train_set, val_set, job["out"], job["config"], job["model_config"], job["info"], job["device"],
-                    log=lambda line: print(tag + line, flush=True), epochs=job.get("epochs", "exact"))
-
-
-class JobFailed(RuntimeError):
-    """A run of :func:`train_in_parallel` died or failed with an error that could not be sent back."""
-
-
-def _watch_parent(parent: int) -> None:
-    """End this process if the one that started it is gone (killed with no chance to stop its runs)."""
-    while os.getppid() == parent:
-        time.sleep(1.0)
-    os._exit(1)  # the checkpoint on disk is whole (written atomically); the lock dies with the process
-
-
-def _job_main(job: dict, conn) -> None:
-    """A process of :func:`train_in_parallel`: one job, then its error (or ``None``) sent back."""
-    import threading
-
-    threading.Thread(target=_watch_parent, args=(job["parent"],), daemon=True).start()
-    # A parent started in the background (SIGINT ignored, which children inherit) still stops its runs
-    # with SIGINT: the run takes it as Ctrl-C.
-    signal.signal(signal.SIGINT, signal.default_int_handler)
-    try:
-        _train_job(job)
-        conn.send(None)
-    except BaseException as exc:  # noqa: BLE001 - every failure goes to the parent, which raises it
-        try:
-            conn.send(exc)
-        except Exception:  # an exception that does not pickle
-            conn.send(JobFailed(f"{job['tag']}: {type(exc).__name__}: {exc}"))
-    finally:
-        conn.close()
-
-
-def _stop_on_signals():
-    """While the runs train, SIGTERM (``kill``) raises ``SystemExit`` here and SIGINT ``KeyboardInterrupt``
-    (also where the shell started this process with SIGINT ignored, as it does a background job), so the
-    clean-up stops the runs as well; returns the handlers to restore (empty off the main thread, where
-    Python cannot set one)."""
-    import threading
-
-    if threading.current_thread() is not threading.main_thread():
-        return {}
-
-    def stop(signum, frame):
-        raise SystemExit(128 + signum)
-
-    return {signal.SIGTERM: signal.signal(signal.SIGTERM, stop),
-            signal.SIGINT: signal.signal(signal.SIGINT, signal.default_int_handler)}
-
-
-def train_in_parallel(jobs: list[dict], workers: int) -> None:
-    """Train (or finish) several runs at once, each in its own process with its share of torch's threads.
-
-    On a CPU the model's small per-layer ops do not keep two cores busy from one process (measured in
-    ``docs/learning_curves.md``), so independent runs side by side finish sooner than one after the
-    other. Each job is a dict of :func:`train_or_resume`'s arguments, with ``dataset`` and ``options``
-    (reloaded in the worker, from the dataset cache) in place of the data sets, ``hold_out`` for an
-    extrapolation fold (the expression class its run leaves out of ``split="all"``), and ``tag`` for its
-    log lines. A run folder whose checkpoint cannot go on under its job's settings is refused before
-    any process starts. Jobs start in the order given, at most ``workers`` at a time. Every job runs to
-    its end even when another fails; then the first failure is raised. An interrupt (Ctrl-C), SIGTERM
-    or any error here stops every process at once, and a run whose parent was killed outright stops
-    within a second: checkpoints are written atomically and the locks die with their processes.
-    """
-    import multiprocessing as mp
-    from multiprocessing.connection import wait
-
-    import torch
-
-    from .train.trainer import check_resumable, read_checkpoint
-
-    # Here, not in the workers: a run refused there is found only after the others have trained.
-    for job in jobs:
-        path = Path(job["out"]) / "checkpoint.pt"
-        if path.is_file():
-            try:
-                check_resumable(path, read_checkpoint(path)["train_config"], job["config"], job.get("epochs", "exact"),
-                                "another --out")
-            except ValueError as exc:
-                raise ValueError(_with_out_hint(exc)) from None
-    workers = max(1, min(workers, len(jobs)))
-    threads = max(1, torch.get_num_threads() // workers)
-    # spawn, not fork: this process has torch's and the launch helper's threads running. Daemonic, so
-    # that no run outlives this process, however it ends.
-    ctx = mp.get_context("spawn")
-    pending, running, errors, started = list(jobs), {}, [], []
-    previous = _stop_on_signals()
-    try:
-        while pending or running:
-            while pending and len(running) < workers:
-                job = pending.pop(0)
-                recv, send = ctx.Pipe(duplex=False)
-                proc = ctx.Process(target=_job_main, args=({**job, "threads": threads, "parent": os.getpid()}, send),
-                                   name=f"warpshape-{job['tag']}", daemon=True)
-                started.append(proc)
-                proc.start()
-                send.close()
-                running[recv] = (proc, job["tag"])
-            for recv in wait(list(running)):  # a job's answer, or the end of a process that died
-                proc, tag = running.pop(recv)
-                try:
-                    exc = recv.recv()
-                except EOFError:
-                    exc = None
-                proc.join()
-                if isinstance(exc, KeyboardInterrupt):
-                    raise exc  # Ctrl-C reached this run before this process: stop, start nothing more
-                if exc is None and proc.exitcode != 0:
-                    exc = JobFailed(f"the process training {tag} ended with exit code {proc.exitcode}")
-                if exc is not None:
-                    errors.append(exc)
-    except BaseException as exc:
-        alive = [proc for proc in started if proc.pid is not None and proc.is_alive()]
-        if isinstance(exc, KeyboardInterrupt):
-            # Ctrl-C reaches the whole process group, a SIGINT sent to this process alone does not: a run
-            # still going after a moment did not get it, and is passed it (once: a second one would cut
-            # its clean-up short); then the runs stop and release their locks before they are made to.
-            end = time.monotonic() + 1
-            for proc in alive:
-                proc.join(max(0.0, end - time.monotonic()))
-            for proc in alive:
-                if proc.is_alive():
-                    with contextlib.suppress(ProcessLookupError):
-                        os.kill(proc.pid, signal.SIGINT)
-            end = time.monotonic() + 10
-            for proc in alive:
-                proc.join(max(0.0, end - time.monotonic()))
-        for proc in alive:
-            proc.terminate()
-        for proc in alive:
-            proc.join()
-        raise
-    finally:
-        for signum, handler in previous.items():
-            signal.signal(signum, handler)
-    if errors:
-        raise errors[0]
-
-
 def _write(path: Path, text: str) -> None:
     with atomic_write(path, "w") as fh:
         fh.write(text)
 
 
-def table1(args, train_set, val_set, info, schedule, model_config, device, log) -> dict:
-    from .evaluation import evaluate
-    from .train.trainer import VARIANTS, TrainConfig
+def table1(train_set, val_set, info: dict, config, model_config, device, log=print, *, out: Path,
+           data_options: dict, variants=None, pairs: int = 256, jobs: int = 1, epochs: str = "exact") -> dict:
+    """Table 1: train (or finish) the variants' runs in ``out/<variant>``, evaluate each on ``val_set``,
+    write ``table1.md`` and ``table1.json`` in ``out``; returns ``{"markdown", "results"}``.
 
-    asked = args.variant or VARIANTS
-    if args.variant and "supervised" in asked and not train_set.parametric:
+    Args:
+        train_set, val_set: the training and test splits; info: the data's ``{"name", "options"}``.
+        config: the runs' :class:`~warpshape.train.config.TrainConfig` (of a preset), its ``variant``
+            replaced by each run's; model_config: their :class:`~warpshape.model.ModelConfig`.
+        device: torch device; log: where the progress lines go.
+        out: the experiments' folder; data_options: the dataset's keyword options (the processes of
+            ``jobs > 1`` load the data again from them).
+        variants: the variants asked for (``None``: all four; the supervised one is skipped, with a
+            line, on data without a generator unless asked for by name, which is refused).
+        pairs: pose-transfer pairs of the evaluation; jobs: runs trained at once, in processes of their
+            own; epochs: how the runs' epochs must relate to their checkpoints' (``"exact"`` or
+            ``"given"``, :meth:`~warpshape.train.trainer.Trainer.resume`).
+    """
+    from .evaluation import evaluate
+    from .train.config import VARIANTS, preset_schedule
+    from .train.jobs import train_in_parallel, train_or_resume
+
+    asked = variants or VARIANTS
+    if variants and "supervised" in asked and not train_set.parametric:
         raise ValueError(f"--variant supervised needs a generator's ground truth, and {train_set.name} has none")
     variants = [v for v in VARIANTS if v in asked and (v != "supervised" or train_set.parametric)]
     if "supervised" in asked and "supervised" not in variants:
         log(f"supervised: skipped, {train_set.name} has no generator")
-    configs = {v: TrainConfig(**schedule, variant=v, seed=args.seed, val_pairs=args.val_pairs, preset=args.preset)
-               for v in variants}
-    jobs = min(args.jobs, len(variants))
+    configs = {v: dataclasses.replace(config, variant=v) for v in variants}
+    schedule = preset_schedule(config)
+    jobs = min(jobs, len(variants))
     if jobs > 1:
         log(f"== training {', '.join(variants)}: {jobs} at a time")
         # The dearest first (ARAP, then the generator's ground truth), so that no process is left
         # with a long run after the others have finished.
         order = sorted(variants, key=("full", "supervised", "no-arap", "no-self-consistency").index)
-        train_in_parallel([dict(tag=v, dataset=str(args.dataset), options=args.data_options, out=args.out / v,
-                                config=configs[v], model_config=model_config, info=info, device=device,
-                                epochs=args.epochs_rule)
+        train_in_parallel([dict(tag=v, dataset=info["name"], options=data_options, out=out / v, config=configs[v],
+                                model_config=model_config, info=info, device=device, epochs=epochs)
                            for v in order], jobs)
     results = {}
     for variant in variants:
         log(f"== {variant}")
-        model = train_or_resume(train_set, val_set, args.out / variant, configs[variant], model_config, info,
-                                device, log, epochs=args.epochs_rule)
-        report = evaluate(model, val_set, num_pairs=args.pairs, seed=args.seed, device=device)
+        model = train_or_resume(train_set, val_set, out / variant, configs[variant], model_config, info,
+                                device, log, epochs=epochs)
+        report = evaluate(model, val_set, num_pairs=pairs, seed=config.seed, device=device)
         results[variant] = report
-        _write(args.out / variant / "eval.json", json.dumps(report, indent=2))
+        _write(out / variant / "eval.json", json.dumps(report, indent=2))
     rows = ["| variant | pose transfer (mm), mean | median | p90 | paper, AMASS (mm) |", "|---|---:|---:|---:|---:|"]
     for variant, report in results.items():
         pt = report.get("pose_transfer_mm")
@@ -285,23 +108,29 @@ def table1(args, train_set, val_set, info, schedule, model_config, device, log) 
     text = (f"# Table 1: pose transfer on {train_set.description}\n\n"
             f"Test split: {len(val_set)} meshes of {val_set.num_subjects} held-out subjects; "
             f"{results and next(iter(results.values())).get('pose_transfer_mm', {}).get('pairs', 0)} pairs "
-            f"of different subjects, both directions; schedule {schedule}, seed {args.seed}.\n"
+            f"of different subjects, both directions; schedule {schedule}, seed {config.seed}.\n"
             "The paper's numbers are on AMASS (SMPL+H humans) and are shown for orientation only.\n\n"
             + "\n".join(rows) + "\n")
-    _write(args.out / "table1.md", text)
-    _write(args.out / "table1.json", json.dumps({"dataset": info, "schedule": schedule, "results": results}, indent=2))
+    _write(out / "table1.md", text)
+    _write(out / "table1.json", json.dumps({"dataset": info, "schedule": schedule, "results": results}, indent=2))
     return {"markdown": text, "results": results}
 
 
-def table2(args, train_set, val_set, info, schedule, model_config, device, log) -> dict:
+def table2(train_set, val_set, info: dict, config, model_config, device, log=print, *, out: Path,
+           pairs: int = 256, epochs: str = "exact") -> dict:
+    """Table 2: retrieval by shape and by pose code on ``val_set`` from the full variant's run in
+    ``out/full`` (trained, or finished, first: :func:`table1`'s), written to ``table2.md`` and
+    ``table2.json`` in ``out``; returns ``{"markdown", "retrieval", "references"}``. The arguments as
+    :func:`table1`'s (``config``'s variant is replaced by ``"full"``).
+    """
     from .evaluation import evaluate, retrieval_references
-    from .train.trainer import TrainConfig
+    from .train.jobs import train_or_resume
 
-    config = TrainConfig(**schedule, variant="full", seed=args.seed, val_pairs=args.val_pairs, preset=args.preset)
+    config = dataclasses.replace(config, variant="full")
     # The full model of table1 is the same run: share its folder so neither trains twice.
-    model = train_or_resume(train_set, val_set, args.out / "full", config, model_config, info, device, log,
-                            epochs=args.epochs_rule)
-    report = evaluate(model, val_set, num_pairs=args.pairs, seed=args.seed, device=device)
+    model = train_or_resume(train_set, val_set, out / "full", config, model_config, info, device, log,
+                            epochs=epochs)
+    report = evaluate(model, val_set, num_pairs=pairs, seed=config.seed, device=device)
     if "retrieval" not in report:
         raise ValueError(f"{train_set.name}: no retrieval errors for table2: {report['skipped']['retrieval']}")
     r = report["retrieval"]
@@ -328,21 +157,22 @@ def table2(args, train_set, val_set, info, schedule, model_config, device, log) 
             "on this split (all meshes, as the rows without 'other subjects only'): retrieval with the "
             "ground-truth parameters themselves as codes, and a random neighbour.\n\n"
             + "\n".join(rows) + "\n")
-    _write(args.out / "table2.md", text)
-    _write(args.out / "table2.json", json.dumps({"dataset": info, "retrieval": r, "references": refs}, indent=2))
+    _write(out / "table2.md", text)
+    _write(out / "table2.json", json.dumps({"dataset": info, "retrieval": r, "references": refs}, indent=2))
     return {"markdown": text, "retrieval": r, "references": refs}
 
 
-def _fold(all_set, held_out: int):
-    """``(train, test)`` subsets of ``all_set``: all meshes but those of expression class ``held_out``, and those."""
-    held = all_set.expressions == held_out
-    return (all_set.subset(np.flatnonzero(~held), split="train"),
-            all_set.subset(np.flatnonzero(held), split="test"))
-
-
-def extrapolation(args, all_set, info, schedule, model_config, device, log) -> dict:
+def extrapolation(all_set, info: dict, config, model_config, device, log=print, *, out: Path, data_options: dict,
+                  jobs: int = 1, epochs: str = "exact") -> dict:
+    """COMA's leave-one-expression-class-out protocol on ``all_set`` (every split of a dataset with
+    expression classes): per class, a run in ``out/fold_<class>`` (``_<variant>`` added but for the full
+    one) trained without it and its reconstruction error (mm) on it, beside PCA baselines; written to
+    ``extrapolation.md`` and ``extrapolation.json``; returns ``{"markdown", "average_mm",
+    "pca_average_mm", "folds"}``. The arguments as :func:`table1`'s (``config``'s variant is the folds'
+    one; they validate nothing per epoch).
+    """
     from .evaluation import pca_reconstruction_errors, reconstruction_errors
-    from .train.trainer import TrainConfig
+    from .train.jobs import expression_fold, train_in_parallel, train_or_resume
 
     if all_set.expressions is None:
         raise ValueError(f"{all_set.name}: no expression classes; the extrapolation protocol needs a dataset "
@@ -350,24 +180,25 @@ def extrapolation(args, all_set, info, schedule, model_config, device, log) -> d
     classes = [int(c) for c in np.unique(all_set.expressions)]
     names = list(all_set.expression_names)  # indexed by class; a class without a name goes by its number
     name = {c: names[c] if c < len(names) else str(c) for c in classes}
-    config = TrainConfig(**schedule, variant=args.variant, seed=args.seed, val_pairs=0, preset=args.preset)
-    folder = {c: f"fold_{c:02d}" + ("" if args.variant == "full" else f"_{args.variant}") for c in classes}
+    config = dataclasses.replace(config, val_pairs=0)
+    variant = config.variant
+    folder = {c: f"fold_{c:02d}" + ("" if variant == "full" else f"_{variant}") for c in classes}
     fold_info = {c: {**info, "fold": name[c]} for c in classes}
-    jobs = min(args.jobs, len(classes))
+    jobs = min(jobs, len(classes))
     if jobs > 1:
         log(f"== training {len(classes)} folds: {jobs} at a time")
-        train_in_parallel([dict(tag=folder[c], dataset=str(args.dataset), options=args.data_options, hold_out=c,
-                                out=args.out / folder[c], config=config, model_config=model_config,
-                                info=fold_info[c], device=device, epochs=args.epochs_rule)
+        train_in_parallel([dict(tag=folder[c], dataset=info["name"], options=data_options, hold_out=c,
+                                out=out / folder[c], config=config, model_config=model_config,
+                                info=fold_info[c], device=device, epochs=epochs)
                            for c in classes], jobs)
     # linear baselines of the model's code size and of twice it (4 + 4 dimensions: PCA-8 and PCA-16)
     pca = (model_config.shape_dim + model_config.pose_dim, 2 * (model_config.shape_dim + model_config.pose_dim))
     results = {}
     for k, c in enumerate(classes):
         log(f"== fold {k + 1}/{len(classes)}: {name[c]} held out")
-        train_set, test_set = _fold(all_set, c)
-        model = train_or_resume(train_set, None, args.out / folder[c], config, model_config, fold_info[c], device,
-                                log, epochs=args.epochs_rule)
+        train_set, test_set = expression_fold(all_set, c)
+        model = train_or_resume(train_set, None, out / folder[c], config, model_config, fold_info[c], device,
+                                log, epochs=epochs)
         err = reconstruction_errors(model, test_set.vertices, device=device)
         results[name[c]] = {"mean_mm": float(err.mean()), "median_mm": float(np.median(err)),
                             "meshes": len(test_set),
@@ -394,8 +225,8 @@ def extrapolation(args, all_set, info, schedule, model_config, device, log) -> d
             f"{' and '.join(str(k) for k in pca)} principal components (the model's code size, and twice it), "
             f"each held-out mesh projected onto them. Paper (COMA, average mm): {paper}.\n\n"
             + "\n".join(rows) + "\n")
-    _write(args.out / "extrapolation.md", text)
-    _write(args.out / "extrapolation.json", json.dumps({"dataset": info, "average_mm": mean, "pca_average_mm": pca_mean,
+    _write(out / "extrapolation.md", text)
+    _write(out / "extrapolation.json", json.dumps({"dataset": info, "average_mm": mean, "pca_average_mm": pca_mean,
                                                         "folds": results}, indent=2))
     return {"markdown": text, "average_mm": mean, "pca_average_mm": pca_mean, "folds": results}
 
@@ -444,45 +275,50 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv=None) -> int:
     from .cache import cache_dir
     from .datasets import check_dataset_arguments, dataset_options, load
-    from .train.config import config_from_preset, preset_data_options, preset_schedule
+    from .train.config import config_from_preset, preset_data_options
+    from .train.jobs import JobFailed
     from .train.trainer import TrainingDiverged, default_device
 
     parser = build_parser()
     args = parser.parse_args(argv)
     if args.variant and args.experiment == "table2":
         parser.error("--variant applies to table1 and extrapolation; table2 always evaluates the full run")
-    if args.experiment == "extrapolation":
-        if args.variant and len(set(args.variant)) > 1:
-            parser.error("extrapolation trains one variant per fold; give --variant once")
-        args.variant = (args.variant or ["full"])[0]
+    if args.experiment == "extrapolation" and args.variant and len(set(args.variant)) > 1:
+        parser.error("extrapolation trains one variant per fold; give --variant once")
     options = preset_data_options(args.preset, args.dataset, dataset_options(args))
-    args.out = Path(args.out or Path(DEFAULT_OUT) / Path(str(args.dataset)).name)
+    out = Path(args.out or Path(DEFAULT_OUT) / Path(str(args.dataset)).name)
     try:
         device = parse_device(args.device) if args.device else default_device()
-        check_writable(args.out, "--out", folder=True)
+        check_writable(out, "--out", folder=True)
         check_dataset_arguments(args)
         cache_dir()  # made now: an unusable cache folder is refused before any data is made
     except ValueError as exc:
         parser.error(str(exc))
     info = {"name": str(args.dataset), "options": {k: v for k, v in options.items() if k != "cache"}}
-    args.data_options = options
     # A run made when the preset had other epochs is another schedule; an explicit --epochs extends runs.
-    args.epochs_rule = "given" if args.epochs is not None else "exact"
+    epochs = "given" if args.epochs is not None else "exact"
+    runs = dict(out=out, epochs=epochs)
+
+    def configs(dataset, variant: str = "full"):
+        return config_from_preset(args.preset, dataset, epochs=args.epochs, batch_size=args.batch_size,
+                                  noise=args.noise, variant=variant, seed=args.seed, val_pairs=args.val_pairs)
+
     try:
         if args.experiment == "extrapolation":
             all_set = load(args.dataset, split="all", quiet=True, **options)
-            config, model_config = config_from_preset(args.preset, all_set, epochs=args.epochs,
-                                                      batch_size=args.batch_size, noise=args.noise)
-            schedule = preset_schedule(config)
-            out = extrapolation(args, all_set, info, schedule, model_config, device, print)
+            config, model_config = configs(all_set, (args.variant or ["full"])[0])
+            result = extrapolation(all_set, info, config, model_config, device, print, data_options=options,
+                                   jobs=args.jobs, **runs)
         else:
             train_set = load(args.dataset, split="train", quiet=True, **options)
             val_set = load(args.dataset, split="test", quiet=True, **options)
-            config, model_config = config_from_preset(args.preset, train_set, epochs=args.epochs,
-                                                      batch_size=args.batch_size, noise=args.noise)
-            schedule = preset_schedule(config)
-            run = table1 if args.experiment == "table1" else table2
-            out = run(args, train_set, val_set, info, schedule, model_config, device, print)
+            config, model_config = configs(train_set)
+            if args.experiment == "table1":
+                result = table1(train_set, val_set, info, config, model_config, device, print, data_options=options,
+                                variants=args.variant, pairs=args.pairs, jobs=args.jobs, **runs)
+            else:
+                result = table2(train_set, val_set, info, config, model_config, device, print, pairs=args.pairs,
+                                **runs)
     except (ValueError, ImportError) as exc:
         parser.error(str(exc))
     except (TrainingDiverged, JobFailed) as exc:
@@ -492,8 +328,8 @@ def main(argv=None) -> int:
         print(f"{parser.prog}: interrupted; every run keeps its last finished epoch, and the same command "
               "continues from there", file=sys.stderr)
         return 130
-    print(out["markdown"])
-    print(f"wrote {args.out}")
+    print(result["markdown"])
+    print(f"wrote {out}")
     return 0
 
 
