@@ -9,13 +9,19 @@ down at exit, in whatever order that happens. Imported before, it holds nothing 
 destroys it, and its threads are joined as soon as nothing else holds it (a DDP module does until it
 is freed), while the interpreter is whole. :func:`threads_left` names the ones still running (the
 tests check that none is).
+
+A stop asked for by a signal (SIGTERM, Ctrl-C) reaches one process, or each at another step; the ranks
+agree on it at every step boundary (:func:`agreed_stop`), so that all stop at the same step and write
+one checkpoint of one state.
 """
 
 from __future__ import annotations
 
 import importlib
 import os
+import signal
 
+import torch
 import torch.distributed as dist
 
 # Names (``/proc/self/task/*/comm``) of the threads a gloo process group and its TCP store start.
@@ -34,6 +40,50 @@ def end() -> None:
     it: here, unless a DDP module still holds it)."""
     if dist.is_initialized():
         dist.destroy_process_group()
+
+
+NO_SIGNAL = 1 << 16  # a stop asked for without a signal, in the number the ranks agree on
+
+
+def running() -> bool:
+    """Whether this process is one of several in a running process group."""
+    return dist.is_initialized() and dist.get_world_size() > 1
+
+
+def gathered(tensor: torch.Tensor, device) -> list[torch.Tensor]:
+    """``tensor`` of every rank, in rank order (on ``device`` under NCCL, which needs it there, else on
+    the CPU). Every rank must call it with a tensor of the same shape and dtype."""
+    tensor = tensor.to(device if dist.get_backend() == "nccl" else "cpu")
+    out = [torch.empty_like(tensor) for _ in range(dist.get_world_size())]
+    dist.all_gather(out, tensor)
+    return out
+
+
+def agreed_stop(asked, device) -> int | None:
+    """The stop every rank agrees on, from this rank's ``asked`` (``None``, ``0`` or ``False``: none;
+    ``True``: one without a signal; else a signal number): the largest any rank asked for, as a signal
+    number or :data:`NO_SIGNAL`, or ``None`` if no rank asked. One collective when several processes
+    run (every rank must call it at the same point), none otherwise."""
+    asked = 0 if not asked else NO_SIGNAL if asked is True else int(asked)
+    if running():
+        flag = torch.tensor([asked], device=device if dist.get_backend() == "nccl" else "cpu")
+        dist.all_reduce(flag, op=dist.ReduceOp.MAX)
+        asked = int(flag.item())
+    return asked or None
+
+
+def signal_of(asked: int) -> int | None:
+    """The signal number of an agreed stop (:func:`agreed_stop`), ``None`` for :data:`NO_SIGNAL`."""
+    try:
+        return int(signal.Signals(asked))
+    except ValueError:
+        return None
+
+
+def stopped_by(asked: int) -> str:
+    """``"by SIGTERM "`` for an agreed stop asked for by a signal, else ``""`` (for messages)."""
+    signum = signal_of(asked)
+    return f"by {signal.Signals(signum).name} " if signum is not None else ""
 
 
 def threads_left() -> list[str]:

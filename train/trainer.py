@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import itertools
 import os
-import signal
 import time
 from pathlib import Path
 
@@ -29,7 +28,7 @@ from warpshape.datasets import TripletSampler
 from warpshape.datasets.parametric import on_device
 from warpshape.evaluation import pose_transfer_errors, pose_transfer_pairs, reconstruction_errors
 
-from . import checkpoints
+from . import checkpoints, distributed
 from .checkpoints import check_resumable
 from .config import (CPU_MODEL, EXPRESSION_NOISE, PRESET_MODELS, PRESETS, SCALE_AUGMENTATIONS, VARIANTS,
                      TrainConfig, config_from_preset, default_noise)
@@ -349,26 +348,17 @@ class Trainer:
             view=dataset_view(self.dataset_info.get("name"))))
         return written
 
-    def _stop_asked(self) -> int | None:
-        """``stop_requested`` as every rank agrees on it (any rank's, under ``torchrun``)."""
-        asked = self.stop_requested
-        asked = 0 if not asked else _NO_SIGNAL if asked is True else int(asked)
-        if self.world > 1:
-            flag = torch.tensor([asked], device=self.device if dist.get_backend() == "nccl" else "cpu")
-            dist.all_reduce(flag, op=dist.ReduceOp.MAX)
-            asked = int(flag.item())
-        return asked or None
-
     def _stop_if_asked(self) -> None:
         """At an epoch boundary (its checkpoint, if any, written): stop if a stop was asked for."""
-        asked = self._stop_asked()
+        asked = distributed.agreed_stop(self.stop_requested, self.device)
         if asked is not None:
-            raise TrainingStopped(f"stopped {_by(asked)}after epoch {self.epoch}; {self.kept()}", _signum(asked))
+            raise TrainingStopped(f"stopped {distributed.stopped_by(asked)}after epoch {self.epoch}; {self.kept()}",
+                                  distributed.signal_of(asked))
 
     def _step_boundary(self, epoch: int, steps: int, generator, sums: dict, timings: dict, start: float) -> None:
         """Between two steps of ``epoch`` (``steps`` of it done): the checkpoint of the exact state every
         ``checkpoint_every`` steps of the run, or now and a stop if one was asked for."""
-        asked = self._stop_asked()
+        asked = distributed.agreed_stop(self.stop_requested, self.device)
         every = self.checkpoint_every
         due = every is not None and ((epoch - 1) * self.steps_per_epoch + steps) % every == 0
         if asked is None and not due:
@@ -376,9 +366,9 @@ class Trainer:
         # Every rank's generator and loss sums (its own share of each batch), so each takes up its own.
         states, losses = [generator.get_state()], [dict(sums)]
         if self.world > 1:
-            states = [t.cpu() for t in _gathered(states[0], self.device)]
+            states = [t.cpu() for t in distributed.gathered(states[0], self.device)]
             local = torch.tensor([sums[k] for k in sums], dtype=torch.float64)
-            losses = [dict(zip(sums, t.cpu().tolist())) for t in _gathered(local, self.device)]
+            losses = [dict(zip(sums, t.cpu().tolist())) for t in distributed.gathered(local, self.device)]
         if self.rank == 0:
             self.save(position={"step": steps, "generators": states, "sums": losses, "timings": dict(timings),
                                 "seconds": time.perf_counter() - start})
@@ -387,8 +377,8 @@ class Trainer:
         if self.world > 1:
             dist.barrier()  # the checkpoint is on disk before any rank reports it
         if asked is not None:
-            raise TrainingStopped(f"stopped {_by(asked)}at epoch {epoch}, step {steps} of {self.steps_per_epoch}; "
-                                  f"{self.kept()}", _signum(asked))
+            raise TrainingStopped(f"stopped {distributed.stopped_by(asked)}at epoch {epoch}, step {steps} of "
+                                  f"{self.steps_per_epoch}; {self.kept()}", distributed.signal_of(asked))
 
     # ------------------------------------------------------------------------------------------
     def checkpoint(self, position: dict | None = None) -> dict:
@@ -460,31 +450,6 @@ class Trainer:
         self.history = list(ckpt["history"])
         if self.rank == 0:  # metrics.jsonl holds exactly the checkpoint's epochs
             checkpoints.write_metrics(self.out_dir / "metrics.jsonl", self.history)
-
-
-def _gathered(tensor: torch.Tensor, device) -> list[torch.Tensor]:
-    """``tensor`` of every rank, in rank order (on ``device`` under NCCL, which needs it there, else on
-    the CPU)."""
-    tensor = tensor.to(device if dist.get_backend() == "nccl" else "cpu")
-    out = [torch.empty_like(tensor) for _ in range(dist.get_world_size())]
-    dist.all_gather(out, tensor)
-    return out
-
-
-_NO_SIGNAL = 1 << 16  # a stop asked for without a signal, in the number the ranks agree on
-
-
-def _by(asked: int) -> str:
-    """``"by SIGTERM "`` for a stop asked for by a signal, else ``""``."""
-    signum = _signum(asked)
-    return f"by {signal.Signals(signum).name} " if signum is not None else ""
-
-
-def _signum(asked: int) -> int | None:
-    try:
-        return int(signal.Signals(asked))
-    except ValueError:
-        return None
 
 
 def build_model(train_set, model_config=None, seed: int = 0, device=None):
