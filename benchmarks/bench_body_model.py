@@ -121,7 +121,7 @@ def child_step(args) -> None:
         make.append(time.perf_counter() - t)
     with tempfile.TemporaryDirectory() as out:
         trainer = Trainer(model, ds, None, TrainConfig(epochs=1, batch_size=args.batch), out, device="cpu", quiet=True)
-        batches = list(trainer._batches(1))
+        batches = list(trainer.batches(1))
         gen = torch.Generator().manual_seed(0)
         runs = []
         for k in range(1 + args.steps):

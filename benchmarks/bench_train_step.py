@@ -107,7 +107,7 @@ def _make_trainer(args, name, device, out):
     trainer = Trainer(model, data, None, train_config, out, device=device, quiet=True, compile=compiled)
     steps = warm + args.steps + args.profile
     if args.model == "quick":  # the epoch's own batches, as training draws them
-        batches = list(trainer._batches(1))
+        batches = list(trainer.batches(1))
         batches = [batches[k % len(batches)] for k in range(steps)]
     else:
         batches = [trainer.sampler.triplets(0)[: args.batch]] * steps

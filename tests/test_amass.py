@@ -449,8 +449,8 @@ def test_supervised_targets_are_made_on_the_training_device(amass, tmp_path):
     model = build_model(lazy, ModelConfig(shape_dim=4, pose_dim=8, min_coarse_vertices=30, hops=(1, 1, 1, 1)), device="cpu")
     trainer = Trainer(model, guarded, None, TrainConfig(epochs=1, batch_size=8, val_pairs=0, variant="supervised"),
                       tmp_path, device="cpu", quiet=True)
-    idx = next(iter(trainer._batches(1)))
-    truth = trainer._proxy(idx, None, None, None, {})
+    idx = next(iter(trainer.batches(1)))
+    truth = trainer.proxy(idx, None, None, None)
     assert truth.device.type == "cpu" and truth.dtype == torch.float32
     np.testing.assert_allclose(truth.numpy(), lazy.generate(lazy.shape_params[idx[:, 2]], lazy.pose_params[idx[:, 1]]),
                                atol=1e-6)

@@ -413,7 +413,7 @@ def test_each_rank_trains_on_an_equal_share_of_every_batch():
     shares = []
     for rank in range(3):
         trainer.rank, trainer.world = rank, 3
-        shares.append(list(trainer._batches(1)))
+        shares.append(list(trainer.batches(1)))
     for step in zip(*shares):
         assert len({len(s) for s in step}) == 1, [len(s) for s in step]
     assert [len(s) for s in shares[0]] == [2, 2, 1] and len(shares[0]) == trainer.steps_per_epoch

@@ -277,11 +277,11 @@ def test_augmentation_noise_has_the_amplitude_it_is_given():
 def test_trainer_draws_the_pose_encoder_sizes_from_its_training_set(data, tmp_path):
     t = make_trainer(data, tmp_path, scale_augmentation="size")
     sizes = mesh_size(torch.as_tensor(data[0].vertices))
-    torch.testing.assert_close(t._sizes, sizes)
+    torch.testing.assert_close(t.sizes, sizes)
     x = torch.as_tensor(data[0].vertices[:4]) * 10  # far larger than anything in training
-    out = mesh_size(t._augment(x, torch.Generator().manual_seed(0)))
+    out = mesh_size(t.augment(x, torch.Generator().manual_seed(0)))
     assert bool(((out > 0.69 * sizes.min()) & (out < 1.31 * sizes.max())).all())
-    assert make_trainer(data, tmp_path / "release")._sizes is None
+    assert make_trainer(data, tmp_path / "release").sizes is None
 
 
 def _ddp_worker(rank, world, port, x1, x2, a1, a2, state, out):

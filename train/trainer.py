@@ -9,10 +9,15 @@ A run can also stop between two steps of an epoch (:attr:`Trainer.checkpoint_eve
 for by a signal handler through :attr:`Trainer.stop_requested`): the checkpoint then also holds the
 epoch's position (steps done, every rank's generator state, the loss sums so far), and a resumed run
 repeats the uninterrupted one exactly on CPU from there too.
+
+Beside it: the run's settings and presets (:mod:`.config`), its checkpoint and the checks before a
+resume (:mod:`.checkpoints`), the ranks' agreement on a stop (:mod:`.distributed`), several runs side
+by side (:mod:`.jobs`).
 """
 
 from __future__ import annotations
 
+import contextlib
 import itertools
 import os
 import time
@@ -34,6 +39,9 @@ from .config import (CPU_MODEL, EXPRESSION_NOISE, PRESET_MODELS, PRESETS, SCALE_
                      TrainConfig, config_from_preset, default_noise)
 from .losses import ConsistencyLoss, augment, mesh_size
 
+PHASES = ("data", "forward", "arap", "backward", "optimizer")  # of a step, as Timings splits it
+
+
 class TrainingDiverged(RuntimeError):
     """The loss became NaN or inf; the run stops, and the checkpoint of its last finished epoch (if it
     wrote one) stays as it was."""
@@ -46,6 +54,29 @@ class TrainingStopped(RuntimeError):
     def __init__(self, message: str, signum: int | None = None):
         super().__init__(message)
         self.signum = signum
+
+
+class Timings:
+    """The seconds a training step spends in each phase: ``with timings("forward"): ...`` adds the
+    block's wall time, up to the end of the device's work on it (a synchronisation on CUDA), to
+    ``seconds["forward"]``.
+
+    Args:
+        seconds: the dict to add to (``None``: a new one of :data:`PHASES`, all 0).
+        device: the torch device whose work a phase waits for (``None`` or a CPU: none to wait for).
+    """
+
+    def __init__(self, seconds: dict | None = None, device=None):
+        self.seconds = dict.fromkeys(PHASES, 0.0) if seconds is None else seconds
+        self.device = torch.device(device) if device is not None else None
+
+    @contextlib.contextmanager
+    def __call__(self, phase: str):
+        start = time.perf_counter()
+        yield
+        if self.device is not None and self.device.type == "cuda":
+            torch.cuda.synchronize(self.device)
+        self.seconds[phase] = self.seconds.get(phase, 0.0) + time.perf_counter() - start
 
 
 def _seed(*parts: int) -> int:
@@ -71,6 +102,8 @@ class Trainer:
             saved with the run.
 
     Attributes (besides the arguments):
+        sizes: ``(N,)`` float32 size of every training mesh (``warpshape.train.losses.mesh_size``, metres)
+            for the ``"size"`` scale augmentation, else ``None``.
         checkpoint_every: also write the checkpoint after every this many steps of the run (counted
             over all epochs), between the end-of-epoch ones (``None``: at epoch ends only).
         stop_requested: set it (to the number of the signal that asks, or ``True``) from a signal handler
@@ -112,8 +145,8 @@ class Trainer:
         # an array's meshes as one tensor; meshes kept as body-model parameters are made per batch there
         self.data = on_device(train_set.vertices, self.device)
         # In slices: the whole set at once would take two more copies of it (paper-sized data on a GPU).
-        self._sizes = (torch.cat([mesh_size(x) for x in self.data.split(1024)])
-                       if config.scale_augmentation == "size" else None)
+        self.sizes = (torch.cat([mesh_size(x) for x in self.data.split(1024)])
+                      if config.scale_augmentation == "size" else None)
         self.loss_module = ConsistencyLoss(self.model)
         self._transfer = self.model.transfer  # the proxy's decoding, without gradient
         if compile:
@@ -132,12 +165,7 @@ class Trainer:
         self.scheduler = torch.optim.lr_scheduler.CosineAnnealingWarmRestarts(
             self.optimizer, T_0=max(1, period), eta_min=config.eta_min
         )
-        self.arap = None
-        if config.variant == "full" and config.arap_backend == "warp":
-            from warpshape.arap import ARAPSolver
-
-            self.arap = ARAPSolver(train_set.faces, train_set.num_vertices, self.device)
-        self._cg_stats = None  # ARAPStats of the latest CG-solved ARAP step, for the epoch's record
+        self._arap_stats = None  # ARAPStats of the latest ARAP step solved by CG, for the epoch's record
         self.faces = torch.as_tensor(train_set.faces)
         self.epoch = 0  # epochs completed
         self.saved_epoch: int | None = None  # epoch of the checkpoint on disk, written or resumed from
@@ -153,26 +181,24 @@ class Trainer:
         full, rest = divmod(n, b)
         return full + (1 if rest >= self.world else 0)
 
-    def _batches(self, epoch: int):
+    def batches(self, epoch: int):
+        """This rank's triplets of each step of ``epoch`` (from 1), in order: ``(b, 3)`` int64 mesh indices
+        (x1, x2, x3; x1 and x2 of one subject), ``b`` the global batch over the ranks."""
         for batch in self.sampler.batches(epoch, self.config.batch_size):
             if len(batch) >= self.world:  # a last batch too small to give every rank a mesh is dropped
                 # Equal shares: DDP averages the ranks' gradients with equal weights, so a rank with
                 # fewer meshes would weigh each of them more (the rest of a last batch is dropped).
                 yield batch[: len(batch) - len(batch) % self.world][self.rank :: self.world]
 
-    def _anchors(self, batch: int, generator: torch.Generator) -> torch.Tensor:
-        """``(B, K)`` per-sample random anchors, ``K`` a share in ``anchor_fraction`` drawn per batch."""
-        lo, hi = self.config.anchor_fraction
-        v = self.train_set.num_vertices
-        frac = lo + (hi - lo) * torch.rand((), generator=generator, device=self.device).item()
-        k = max(1, int(round(frac * v)))
-        return torch.rand((batch, v), generator=generator, device=self.device).argsort(dim=1)[:, :k]
+    def augment(self, x: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
+        """The augmentation ``T`` (:func:`~warpshape.train.losses.augment`) of ``x (B, V, 3)`` metres, as
+        the config sets it, drawn from ``generator``."""
+        return augment(x, generator, self.sizes, self.config.noise)
 
-    def _augment(self, x: torch.Tensor, generator) -> torch.Tensor:
-        return augment(x, generator, self._sizes, self.config.noise)
-
-    def _proxy(self, idx: np.ndarray, x2, x3, generator, timings: dict) -> torch.Tensor | None:
-        """``proxy'``: x3's shape in x2's pose (decoded, then ARAP-refined), or the ground truth."""
+    def proxy(self, idx: np.ndarray, x2: torch.Tensor, x3: torch.Tensor, generator) -> torch.Tensor | None:
+        """``proxy``, x3's shape in x2's pose (``(B, V, 3)`` metres, no gradient), before ARAP: decoded from
+        x3's shape code and the augmented x2's pose code; the generator's ground truth in the
+        ``"supervised"`` variant; ``None`` without self-consistency. ``idx``: the step's ``(B, 3)`` triplets."""
         variant = self.config.variant
         if variant == "no-self-consistency":
             return None
@@ -184,45 +210,68 @@ class Trainer:
             mesh = ds.generate(ds.shape_params[idx[:, 2]], ds.pose_params[idx[:, 1]])
             return torch.as_tensor(mesh, device=self.device)
         with torch.no_grad():
-            proxy = self._transfer(x3, self._augment(x2, generator))
-            if not bool(torch.isfinite(proxy).all()):
-                # Parameters are the same on every rank, so every rank stops here together.
-                raise TrainingDiverged(f"the decoded proxy is not finite at epoch {self.epoch + 1}; stopping, "
-                                       f"{self.kept()}")
-            if variant == "full":
-                t = time.perf_counter()
-                anchors = self._anchors(len(idx), generator)
-                if self.arap is not None:
-                    proxy = self.arap(x3, proxy, anchors, iterations=1)
-                    self._cg_stats = self.arap.last_stats
-                else:
-                    from warpshape.arap import arap
-
-                    proxy = arap(x3, proxy, self.faces, anchors, iterations=1, backend=self.config.arap_backend)
-                    self._cg_stats = proxy.arap_stats if self.config.arap_backend == "torch" else None
-                _sync(self.device)
-                timings["arap"] += time.perf_counter() - t
+            proxy = self._transfer(x3, self.augment(x2, generator))
+        if not bool(torch.isfinite(proxy).all()):
+            # Parameters are the same on every rank, so every rank stops here together.
+            raise TrainingDiverged(f"the decoded proxy is not finite at epoch {self.epoch + 1}; stopping, "
+                                   f"{self.kept()}")
         return proxy
 
-    def step(self, idx: np.ndarray, generator: torch.Generator, timings: dict) -> dict:
-        """One training step on triplets ``idx (B, 3)``; returns this rank's losses."""
-        t0 = time.perf_counter()
-        # one read of 3 B meshes (one making of them, for meshes kept as parameters)
-        x1, x2, x3 = self.data[torch.as_tensor(idx.T.reshape(-1), device=self.device)].split(len(idx))
-        t1 = time.perf_counter()
-        timings["data"] += t1 - t0
-        arap_before = timings["arap"]
-        proxy = self._proxy(idx, x2, x3, generator, timings)
-        x1_aug = self._augment(x1, generator)
-        if proxy is None or not self.config.augment_proxy:
-            proxy_aug = proxy
-        else:
-            proxy_aug = self._augment(proxy, generator)
-        loss_cross, loss_self = self.loss_module(x1, x2, x1_aug, proxy_aug)
-        loss = 0.5 * loss_cross + 0.5 * loss_self
-        _sync(self.device)
-        t2 = time.perf_counter()
-        timings["forward"] += (t2 - t1) - (timings["arap"] - arap_before)
+    @torch.no_grad()
+    def refine(self, x3: torch.Tensor, proxy: torch.Tensor, generator) -> torch.Tensor:
+        """The ARAP proxy correction: one ARAP iteration of ``proxy`` towards x3's local shape, with random
+        anchors (:meth:`_anchors`) held where the decoder put them; ``(B, V, 3)``, no gradient."""
+        from warpshape.arap import refine
+
+        anchors = self._anchors(len(proxy), generator)
+        result = refine(x3, proxy, self.faces, anchors, iterations=1, backend=self.config.arap_backend)
+        if result.solved_by_cg:  # a direct solve has no iterations to report
+            self._arap_stats = result.stats
+        return result.vertices
+
+    def _anchors(self, batch: int, generator: torch.Generator) -> torch.Tensor:
+        """``(B, K)`` per-sample random anchors, ``K`` a share in ``anchor_fraction`` drawn per batch."""
+        lo, hi = self.config.anchor_fraction
+        v = self.train_set.num_vertices
+        frac = lo + (hi - lo) * torch.rand((), generator=generator, device=self.device).item()
+        k = max(1, int(round(frac * v)))
+        return torch.rand((batch, v), generator=generator, device=self.device).argsort(dim=1)[:, :k]
+
+    def step(self, idx: np.ndarray, generator: torch.Generator, timings: dict | None = None) -> dict:
+        """One training step (``docs/method.md``) on triplets ``idx (B, 3)``; returns this rank's losses.
+
+        ``generator`` draws the augmentation and the anchors; ``timings``, if given, a dict to which the
+        step adds its seconds per phase (:data:`PHASES`; ARAP's not in the forward's).
+        """
+        clock = Timings(timings, self.device)
+        with clock("data"):
+            # one read of 3 B meshes (one making of them, for meshes kept as parameters)
+            x1, x2, x3 = self.data[torch.as_tensor(idx.T.reshape(-1), device=self.device)].split(len(idx))
+        with clock("forward"):
+            proxy = self.proxy(idx, x2, x3, generator)
+        if self.config.variant == "full":
+            with clock("arap"):
+                proxy = self.refine(x3, proxy, generator)
+        with clock("forward"):
+            # cross-consistency: x2's shape (x1's subject) in x1's pose gives back x1; self-consistency:
+            # x1's shape in the proxy's pose (x2's) gives back x2
+            x1_aug = self.augment(x1, generator)
+            augment_proxy = proxy is not None and self.config.augment_proxy
+            proxy_aug = self.augment(proxy, generator) if augment_proxy else proxy
+            loss_cross, loss_self = self.loss_module(x1, x2, x1_aug, proxy_aug)
+            loss = 0.5 * loss_cross + 0.5 * loss_self
+        with clock("backward"):
+            self._stop_if_not_finite(loss, loss_cross, loss_self)
+            self.optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+        with clock("optimizer"):
+            self.optimizer.step()
+            self._lr_used = self.optimizer.param_groups[0]["lr"]  # before the schedule moves on: the lr logged
+            self.scheduler.step()
+        return {"loss": loss.item(), "loss_cross": loss_cross.item(), "loss_self": loss_self.item()}
+
+    def _stop_if_not_finite(self, loss, loss_cross, loss_self) -> None:
+        """Raise :class:`TrainingDiverged` if any rank's loss is NaN or inf, before it reaches the weights."""
         finite = torch.isfinite(loss.detach()).to(torch.float32)
         if self.world > 1:
             dist.all_reduce(finite, op=dist.ReduceOp.MIN)
@@ -231,24 +280,15 @@ class Trainer:
                 f"loss is not finite at epoch {self.epoch + 1} (cross {loss_cross.item():.4g}, "
                 f"self {loss_self.item():.4g}); stopping, {self.kept()}"
             )
-        self.optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        _sync(self.device)
-        t3 = time.perf_counter()
-        timings["backward"] += t3 - t2
-        self.optimizer.step()
-        self._lr_used = self.optimizer.param_groups[0]["lr"]  # before the schedule moves on: the lr logged
-        self.scheduler.step()
-        _sync(self.device)
-        timings["optimizer"] += time.perf_counter() - t3
-        return {"loss": loss.item(), "loss_cross": loss_cross.item(), "loss_self": loss_self.item()}
 
     def train_epoch(self) -> dict:
+        """Train the epoch after :attr:`epoch` (from where a resumed run stands in it) and return its
+        record: mean losses over the ranks, seconds, steps, learning rate, seconds per step by phase."""
         epoch = self.epoch + 1
         self.model.train()
         generator = torch.Generator(device=self.device)
         generator.manual_seed(_seed(self.config.seed, epoch, self.rank))
-        timings = dict.fromkeys(("data", "forward", "arap", "backward", "optimizer"), 0.0)
+        timings = dict.fromkeys(PHASES, 0.0)
         sums = dict.fromkeys(("loss", "loss_cross", "loss_self"), 0.0)
         steps = 0
         start = time.perf_counter()
@@ -262,7 +302,7 @@ class Trainer:
         bar = tqdm(total=self.steps_per_epoch, initial=steps, desc=f"epoch {epoch}/{self.config.epochs}",
                    disable=True if (self.quiet or self.rank) else None)
         with bar:
-            for idx in itertools.islice(self._batches(epoch), steps, None):
+            for idx in itertools.islice(self.batches(epoch), steps, None):
                 t = time.perf_counter()
                 losses = self.step(idx, generator, timings)
                 for k in sums:
@@ -283,8 +323,8 @@ class Trainer:
         step_total = sum(timings.values())
         record["arap_share"] = timings["arap"] / step_total if step_total else 0.0
         record["step_seconds"] = {k: v / max(steps, 1) for k, v in timings.items()}
-        if self._cg_stats is not None:
-            record["arap_cg_iterations"] = float(np.mean(self._cg_stats.cg_iterations))
+        if self._arap_stats is not None:
+            record["arap_cg_iterations"] = float(np.mean(self._arap_stats.cg_iterations))
         self.epoch = epoch
         return record
 
@@ -478,11 +518,6 @@ def default_device() -> torch.device:
     return torch.device("cuda" if torch.cuda.is_available() else "cpu")
 
 
-def _sync(device: torch.device) -> None:
-    if device.type == "cuda":
-        torch.cuda.synchronize(device)
-
-
 def _summary(r: dict) -> str:
     parts = [f"epoch {r['epoch']}", f"loss {r['loss']:.5f}", f"cross {r['loss_cross']:.5f}",
              f"self {r['loss_self']:.5f}", f"{r['seconds']:.1f}s", f"arap {100 * r['arap_share']:.1f}%"]
@@ -503,6 +538,6 @@ def _tensorboard(out_dir: Path):
 
 # The run's configuration (train/config.py) and the checks before a resume (train/checkpoints.py) are
 # named here too, where the trainer's users have always imported them.
-__all__ = ["CPU_MODEL", "EXPRESSION_NOISE", "PRESETS", "PRESET_MODELS", "SCALE_AUGMENTATIONS", "VARIANTS", "TrainConfig",
-           "Trainer", "TrainingDiverged", "TrainingStopped", "build_model", "check_resumable", "config_from_preset",
-           "default_device", "default_noise", "read_checkpoint"]
+__all__ = ["CPU_MODEL", "EXPRESSION_NOISE", "PHASES", "PRESETS", "PRESET_MODELS", "SCALE_AUGMENTATIONS", "VARIANTS",
+           "TrainConfig", "Timings", "Trainer", "TrainingDiverged", "TrainingStopped", "build_model", "check_resumable",
+           "config_from_preset", "default_device", "default_noise", "read_checkpoint"]
