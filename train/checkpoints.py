@@ -12,8 +12,6 @@ refuses it, naming every difference, before anything of the trainer changes.
 from __future__ import annotations
 
 import dataclasses
-import json
-import os
 from pathlib import Path
 
 import numpy as np
@@ -160,26 +158,6 @@ def check_position(path, position: dict, world: int, steps_per_epoch: int, devic
                          f"kind of device; {type(exc).__name__})") from None
 
 
-def write_metrics(path, history: list[dict]) -> None:
-    """Make ``path`` (a run's ``metrics.jsonl``) hold exactly ``history``, one JSON line an epoch: a
-    run killed after its metrics line but before its checkpoint left a line the checkpoint lacks.
-    Not written when it already does."""
-    path = Path(path)
-    text = "".join(json.dumps(record) + "\n" for record in history)
-    if not path.is_file() or path.read_text() != text:
-        with atomic_write(path, "w") as fh:
-            fh.write(text)
-
-
-def append_metrics(path, record: dict) -> None:
-    """Append one epoch's ``record`` to ``path`` (a run's ``metrics.jsonl``) as a JSON line, on disk
-    (fsync) before the call returns."""
-    with open(path, "a") as fh:
-        fh.write(json.dumps(record) + "\n")
-        fh.flush()
-        os.fsync(fh.fileno())
-
-
 def data_identity(info: dict) -> dict:
     """``dataset_info`` as given (name and command-line options), without the options that do not
     change the data (``cache``, ``quiet``) and without ``resolved``, which :func:`check_data` compares."""
@@ -212,5 +190,5 @@ def _defaults(cls) -> dict:
     return {f.name: f.default for f in dataclasses.fields(cls)}
 
 
-__all__ = ["LEVEL_RULES", "append_metrics", "check_position", "check_resumable", "data_identity", "read_checkpoint",
-           "read_for_resume", "restore", "training_state", "write_checkpoint", "write_metrics"]
+__all__ = ["LEVEL_RULES", "check_position", "check_resumable", "data_identity", "read_checkpoint", "read_for_resume",
+           "restore", "training_state", "write_checkpoint"]

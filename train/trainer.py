@@ -11,13 +11,12 @@ epoch's position (steps done, every rank's generator state, the loss sums so far
 repeats the uninterrupted one exactly on CPU from there too.
 
 Beside it: the run's settings and presets (:mod:`.config`), its checkpoint and the checks before a
-resume (:mod:`.checkpoints`), the ranks' agreement on a stop (:mod:`.distributed`), several runs side
-by side (:mod:`.jobs`).
+resume (:mod:`.checkpoints`), the ranks' agreement on a stop (:mod:`.distributed`), the timing of its
+steps and the records of its epochs (:mod:`.metrics`), several runs side by side (:mod:`.jobs`).
 """
 
 from __future__ import annotations
 
-import contextlib
 import itertools
 import os
 import time
@@ -33,13 +32,12 @@ from warpshape.datasets import TripletSampler
 from warpshape.datasets.parametric import on_device
 from warpshape.evaluation import pose_transfer_errors, pose_transfer_pairs, reconstruction_errors
 
-from . import checkpoints, distributed
+from . import checkpoints, distributed, metrics
 from .checkpoints import check_resumable
 from .config import (CPU_MODEL, EXPRESSION_NOISE, PRESET_MODELS, PRESETS, SCALE_AUGMENTATIONS, VARIANTS,
                      TrainConfig, config_from_preset, default_noise)
 from .losses import ConsistencyLoss, augment, mesh_size
-
-PHASES = ("data", "forward", "arap", "backward", "optimizer")  # of a step, as Timings splits it
+from .metrics import PHASES, Timings
 
 
 class TrainingDiverged(RuntimeError):
@@ -54,29 +52,6 @@ class TrainingStopped(RuntimeError):
     def __init__(self, message: str, signum: int | None = None):
         super().__init__(message)
         self.signum = signum
-
-
-class Timings:
-    """The seconds a training step spends in each phase: ``with timings("forward"): ...`` adds the
-    block's wall time, up to the end of the device's work on it (a synchronisation on CUDA), to
-    ``seconds["forward"]``.
-
-    Args:
-        seconds: the dict to add to (``None``: a new one of :data:`PHASES`, all 0).
-        device: the torch device whose work a phase waits for (``None`` or a CPU: none to wait for).
-    """
-
-    def __init__(self, seconds: dict | None = None, device=None):
-        self.seconds = dict.fromkeys(PHASES, 0.0) if seconds is None else seconds
-        self.device = torch.device(device) if device is not None else None
-
-    @contextlib.contextmanager
-    def __call__(self, phase: str):
-        start = time.perf_counter()
-        yield
-        if self.device is not None and self.device.type == "cuda":
-            torch.cuda.synchronize(self.device)
-        self.seconds[phase] = self.seconds.get(phase, 0.0) + time.perf_counter() - start
 
 
 def _seed(*parts: int) -> int:
@@ -343,7 +318,7 @@ class Trainer:
     def fit(self, log=print, until: int | None = None) -> list[dict]:
         """Train until ``config.epochs`` (or ``until``) epochs are done, with a checkpoint and a metrics
         line after each."""
-        writer = _tensorboard(self.out_dir) if self.rank == 0 else None
+        epochs_log = metrics.EpochLog(self.out_dir) if self.rank == 0 else None
         last = self.config.epochs if until is None else min(until, self.config.epochs)
         while self.epoch < last:
             record = self.train_epoch()
@@ -351,14 +326,8 @@ class Trainer:
                 record.update(self.validate())
                 self.history.append(record)
                 self.save()
-                checkpoints.append_metrics(self.out_dir / "metrics.jsonl", record)
-                if writer is not None:
-                    for key in ("loss", "loss_cross", "loss_self", "val_pose_transfer_mm", "val_reconstruction_mm",
-                                "arap_share"):
-                        if key in record:
-                            writer.add_scalar(key, record[key], record["epoch"])
-                    writer.flush()
-                log(_summary(record))
+                epochs_log.write(record)
+                log(metrics.summary(record))
             if self.world > 1:
                 dist.barrier()
             if self.epoch < last:  # (a finished run is not stopped: only its pictures are left to draw)
@@ -489,7 +458,7 @@ class Trainer:
         self.saved_step = None if position is None else int(position["step"])
         self.history = list(ckpt["history"])
         if self.rank == 0:  # metrics.jsonl holds exactly the checkpoint's epochs
-            checkpoints.write_metrics(self.out_dir / "metrics.jsonl", self.history)
+            metrics.rewrite(self.out_dir / "metrics.jsonl", self.history)
 
 
 def build_model(train_set, model_config=None, seed: int = 0, device=None):
@@ -518,26 +487,8 @@ def default_device() -> torch.device:
     return torch.device("cuda" if torch.cuda.is_available() else "cpu")
 
 
-def _summary(r: dict) -> str:
-    parts = [f"epoch {r['epoch']}", f"loss {r['loss']:.5f}", f"cross {r['loss_cross']:.5f}",
-             f"self {r['loss_self']:.5f}", f"{r['seconds']:.1f}s", f"arap {100 * r['arap_share']:.1f}%"]
-    if "val_pose_transfer_mm" in r:
-        parts.append(f"val pose transfer {r['val_pose_transfer_mm']:.2f} mm")
-    if "val_reconstruction_mm" in r:
-        parts.append(f"reconstruction {r['val_reconstruction_mm']:.2f} mm")
-    return "  ".join(parts)
-
-
-def _tensorboard(out_dir: Path):
-    try:
-        from torch.utils.tensorboard import SummaryWriter
-    except Exception:  # tensorboard is optional
-        return None
-    return SummaryWriter(str(out_dir / "tensorboard"))
-
-
-# The run's configuration (train/config.py) and the checks before a resume (train/checkpoints.py) are
-# named here too, where the trainer's users have always imported them.
+# The run's configuration (train/config.py), the checks before a resume (train/checkpoints.py) and the
+# step's timer (train/metrics.py) are named here too, where the trainer's users have always imported them.
 __all__ = ["CPU_MODEL", "EXPRESSION_NOISE", "PHASES", "PRESETS", "PRESET_MODELS", "SCALE_AUGMENTATIONS", "VARIANTS",
            "TrainConfig", "Timings", "Trainer", "TrainingDiverged", "TrainingStopped", "build_model", "check_resumable",
            "config_from_preset", "default_device", "default_noise", "read_checkpoint"]
