@@ -199,22 +199,28 @@ def _nonsense(model):
     return out
 
 
-def test_a_registration_says_when_it_failed(trained, decoded, registered, tmp_path, capsys):
+def test_a_registration_says_when_it_failed(trained, decoded, registered, tmp_path, capsys, monkeypatch):
     """The trust measure: both directions, coverage, area and how far the refinement had to go. A real
     input passes it; a triangle, a sphere and a cube fail it, and the command writes nothing (exit 1, one
     line) unless told to keep what it found."""
+    import warpshape.register as registration
+
     ckpt, model, _ = trained
     assert registered.failed is None, registered.trust
     t = registered.trust
     assert t["coverage_input"] >= 0.95 and t["coverage_template"] >= 0.95 and 0.7 <= t["area_ratio"] <= 1.4, t
+    made = []  # the registrations the command makes, each checked as it is (one registration per input)
+    real = registration.register
+    monkeypatch.setattr(registration, "register", lambda *a, **k: made.append(real(*a, **k)) or made[-1])
     for name, (v, f) in _nonsense(model).items():
-        reg = register(model, v, f)
-        assert reg.failed, (name, reg.trust)
         save_mesh(tmp_path / f"{name}.ply", v, f)
         out = tmp_path / f"{name}.out.ply"
         capsys.readouterr()
         code = register_cli.main(["--checkpoint", str(ckpt), "--mesh", str(tmp_path / f"{name}.ply"), "-o",
                                   str(out), "--correspondence", str(tmp_path / f"{name}.npz")])
+        (reg,) = made
+        made.clear()
+        assert reg.failed, (name, reg.trust)
         err = capsys.readouterr().err.strip().splitlines()
         assert code == 1 and len(err) == 1 and "the registration failed" in err[0] and "nothing written" in err[0]
         assert not out.exists() and not (tmp_path / f"{name}.npz").exists()
