@@ -13,7 +13,8 @@ import torch
 from warpshape import experiments, profiler
 from warpshape.cli import (eval as eval_cli, transfer as transfer_cli, interpolate as interpolate_cli,
                            retrieve as retrieve_cli, register as register_cli, render as render_cli)
-from warpshape.cli.common import DEVICE_HELP, best_device, device_from
+from warpshape.checks import best_device
+from warpshape.cli.common import DEVICE_HELP, device_from
 from warpshape.train import cli as train_cli
 
 PARSERS = {

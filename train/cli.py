@@ -23,13 +23,13 @@ import threading
 from pathlib import Path
 
 from warpshape.cli.common import DEVICE_HELP, ArgumentParser, os_error_message
-from warpshape.checks import (check_replaceable, check_writable, int_at_least, non_negative_float, parse_device,
-                              positive_float, seed_number)
+from warpshape.checks import (best_device, check_replaceable, check_writable, int_at_least, non_negative_float,
+                              parse_device, positive_float, seed_number)
 
 from . import distributed
 from .rundir import PICTURES, RUN_FILES, RunLock, RunLocked, clear_run, holds_run
 from .config import PRESETS, VARIANTS, config_from_preset, preset_data_options
-from .trainer import Trainer, TrainingDiverged, TrainingStopped, build_model, default_device
+from .trainer import Trainer, TrainingDiverged, TrainingStopped, build_model
 
 DEFAULT_OUT = "runs"
 
@@ -181,7 +181,7 @@ def _run(args, parser) -> int:
         device = parse_device(args.device) if args.device else None
     except ValueError as exc:
         parser.error(str(exc))
-    if args.compile and (device or default_device()).type == "cpu" and not _cpp_compiler():
+    if args.compile and (device or best_device()).type == "cpu" and not _cpp_compiler():
         parser.error("--compile: torch.compile's CPU code needs a C++ compiler (g++, clang++ or $CXX), and none "
                      "is on PATH; install one or leave out --compile")
     out = _out_dir(args, parser)
@@ -194,7 +194,7 @@ def _run(args, parser) -> int:
     opened = [None]  # the trainer, once made: closed before the process group ends
     try:
         if device is None:
-            device = default_device()
+            device = best_device()
         elif device.type == "cuda" and world > 1:
             try:
                 device = parse_device(f"cuda:{int(os.environ.get('LOCAL_RANK', 0))}", "--device (per process)")

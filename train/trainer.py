@@ -18,7 +18,6 @@ steps and the records of its epochs (:mod:`.metrics`), several runs side by side
 from __future__ import annotations
 
 import itertools
-import os
 import time
 from pathlib import Path
 
@@ -27,6 +26,7 @@ import torch
 import torch.distributed as dist
 from tqdm.auto import tqdm
 
+from warpshape.checks import best_device
 from warpshape.checkpoint import jsonable, read_checkpoint
 from warpshape.datasets import TripletSampler
 from warpshape.datasets.parametric import on_device
@@ -98,7 +98,7 @@ class Trainer:
         self.out_dir = Path(out_dir)
         self.quiet = quiet
         self.rank, self.world = (dist.get_rank(), dist.get_world_size()) if dist.is_initialized() else (0, 1)
-        self.device = torch.device(device) if device is not None else default_device()
+        self.device = torch.device(device) if device is not None else best_device()
         if config.variant == "supervised" and not train_set.parametric:
             raise ValueError(
                 f"{train_set.name}: the supervised variant needs a parametric dataset (with generate()); "
@@ -465,30 +465,22 @@ def build_model(train_set, model_config=None, seed: int = 0, device=None):
     """A fresh autoencoder on ``train_set``'s topology, its hierarchy built from the mean training mesh.
 
     The initial weights depend only on ``seed``. ``device``: where meshes kept as body-model parameters
-    are made for the mean and the normalisation, one pass (default: :func:`default_device`, where the
+    are made for the mean and the normalisation, one pass (default: :func:`~warpshape.checks.best_device`, where the
     trainer trains); an array's meshes are averaged in NumPy as always. The model stays on the CPU.
     """
     from warpshape.model import ShapePoseAutoencoder
 
     moments = getattr(train_set.vertices, "moments", None)
     if moments is not None:  # made on demand: one pass on the training device, kept for both uses below
-        moments(device if device is not None else default_device())
+        moments(device if device is not None else best_device())
     torch.manual_seed(seed)
     model = ShapePoseAutoencoder(train_set.vertices.mean(axis=0), train_set.faces, model_config)
     model.set_normalization(train_set.vertices)
     return model
 
 
-def default_device() -> torch.device:
-    """Where a run trains by default: this rank's CUDA device under ``torchrun``, else CUDA if torch
-    sees one, else the CPU."""
-    if dist.is_initialized() and torch.cuda.is_available():
-        return torch.device("cuda", int(os.environ.get("LOCAL_RANK", 0)))
-    return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-
-
 # The run's configuration (train/config.py), the checks before a resume (train/checkpoints.py) and the
 # step's timer (train/metrics.py) are named here too, where the trainer's users have always imported them.
 __all__ = ["CPU_MODEL", "EXPRESSION_NOISE", "PHASES", "PRESETS", "PRESET_MODELS", "SCALE_AUGMENTATIONS", "VARIANTS",
            "TrainConfig", "Timings", "Trainer", "TrainingDiverged", "TrainingStopped", "build_model", "check_resumable",
-           "config_from_preset", "default_device", "default_noise", "read_checkpoint"]
+           "config_from_preset", "default_noise", "read_checkpoint"]

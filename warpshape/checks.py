@@ -322,6 +322,20 @@ def parse_device(spec: str, option: str = "--device"):
     return device
 
 
+def best_device():
+    """The device warpshape runs on when none is named (a ``torch.device``): this rank's CUDA device
+    (``LOCAL_RANK``) in a process group started by ``torchrun``, else ``cuda`` where torch sees a CUDA
+    device, else ``cpu``. Every command's ``--device`` default and the trainer's are this one rule."""
+    import torch
+    import torch.distributed as dist
+
+    if not torch.cuda.is_available():
+        return torch.device("cpu")
+    if dist.is_available() and dist.is_initialized():
+        return torch.device("cuda", int(os.environ.get("LOCAL_RANK", 0)))
+    return torch.device("cuda")
+
+
 def _nearest_existing(path: Path) -> Path:
     while not path.exists() and path != path.parent:
         path = path.parent

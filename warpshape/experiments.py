@@ -32,7 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from .cli.common import DEVICE_HELP, ArgumentParser
-from .checks import check_writable, int_at_least, non_negative_float, parse_device, seed_number
+from .checks import best_device, check_writable, int_at_least, non_negative_float, parse_device, seed_number
 from .files import atomic_write
 
 DEFAULT_OUT = "experiments"
@@ -277,7 +277,7 @@ def main(argv=None) -> int:
     from .datasets import check_dataset_arguments, dataset_options, load
     from .train.config import config_from_preset, preset_data_options
     from .train.jobs import JobFailed
-    from .train.trainer import TrainingDiverged, default_device
+    from .train.trainer import TrainingDiverged
 
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -288,7 +288,7 @@ def main(argv=None) -> int:
     options = preset_data_options(args.preset, args.dataset, dataset_options(args))
     out = Path(args.out or Path(DEFAULT_OUT) / Path(str(args.dataset)).name)
     try:
-        device = parse_device(args.device) if args.device else default_device()
+        device = parse_device(args.device) if args.device else best_device()
         check_writable(out, "--out", folder=True)
         check_dataset_arguments(args)
         cache_dir()  # made now: an unusable cache folder is refused before any data is made

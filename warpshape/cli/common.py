@@ -6,8 +6,9 @@ one way a command turns a bad input into one line and an exit code.
   is one of the inputs, numbers out of range) are in :mod:`warpshape.checks`.
 * ``--help`` shows every option's default and a few examples (:class:`HelpFormatter`, ``examples=``).
 * ``--device`` defaults to the best device this machine has (:func:`add_device_argument`,
-  :func:`best_device`); ``-o/--output`` always names a file and ``--out`` a folder; an option spelled as
-  another command spells a different one is refused with the spelling to use (:func:`refuse_option`).
+  :func:`warpshape.checks.best_device`); ``-o/--output`` always names a file and ``--out`` a folder;
+  an option spelled as another command spells a different one is refused with the spelling to use
+  (:func:`refuse_option`).
 * A command's work is a function of its parsed arguments run by :func:`run`: a ``ValueError`` (the
   checks' and the library's one-line messages, :class:`UsageError` among them), an ``ImportError`` (an
   optional package missing) or an ``OSError`` becomes ``PROG: error: MESSAGE`` and exit code 2.
@@ -66,24 +67,16 @@ class ArgumentParser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: error: {message}\n")
 
 
-def best_device():
-    """The device a command runs on when ``--device`` is not given: ``cuda`` where torch sees a CUDA
-    device, else ``cpu`` (a ``torch.device``)."""
-    import torch
-
-    return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-
-
 def add_device_argument(parser) -> None:
     """``--device`` as every command has it: default ``None``, which :func:`device_from` turns into
-    :func:`best_device`."""
+    :func:`warpshape.checks.best_device`."""
     parser.add_argument("--device", default=None, help=DEVICE_HELP)
 
 
 def device_from(spec, option: str = "--device"):
     """``--device`` as given, checked against this machine (:func:`warpshape.checks.parse_device`),
-    else :func:`best_device`; ``ValueError`` for a device this machine lacks."""
-    from ..checks import parse_device
+    else :func:`warpshape.checks.best_device`; ``ValueError`` for a device this machine lacks."""
+    from ..checks import best_device, parse_device
 
     return parse_device(spec, option) if spec else best_device()
 
