@@ -217,6 +217,10 @@ from warpshape.ops import spiral_gather
 
 x = torch.randn(1 << 20)
 x.add_(1)  # torch's workers exist before the first launch, as in a training step
+# Warp's start and a first (unsplit) launch, which builds the module: nothing but the result printed
+print(spiral_gather(torch.ones(1, 2, 1), torch.tensor([[0, 1], [1, 2]])).sum().item(), flush=True)
+sys.stderr.write("-- the split launches --\\n")
+sys.stderr.flush()
 teams_before = list(L._openmp_teams)
 tasks_before = set(os.listdir("/proc/self/task"))
 L.MIN_CHUNK_WORK = 1
@@ -252,7 +256,9 @@ def _openmp_probe(first, **env_extra):
         out = subprocess.run([sys.executable, "-c", _OPENMP_PROBE, first], env=env, capture_output=True, text=True,
                              timeout=300)
         assert out.returncode == 0, out.stderr
-        _OPENMP_PROBES[key] = json.loads(out.stdout.strip().splitlines()[-1])
+        *printed, result = out.stdout.strip().splitlines()
+        _OPENMP_PROBES[key] = {**json.loads(result), "printed_at_start": printed,
+                               "stderr_at_start": out.stderr.partition("-- the split launches --\n")[0]}
     return _OPENMP_PROBES[key]
 
 
@@ -272,7 +278,7 @@ def test_torchs_idle_openmp_threads_stop_spinning_whatever_the_import_order(firs
     gomp = [r for r in got["runtimes"] if os.path.basename(r).startswith("libgomp")]
     if not gomp:
         pytest.skip(f"torch's OpenMP runtime is not GNU OpenMP here: {got['runtimes']}")
-    assert got["teams_before"] == 0  # nothing happens at import, only at a launch
+    assert got["teams_before"] == 0  # nothing happens at import or an unsplit launch, only at a split one
     torch_gomp = [r for r in gomp if r.startswith(got["torch_lib"])] or gomp
     assert {runtime for runtime, _, _ in got["teams"]} == set(gomp), got
     assert set(torch_gomp) <= {runtime for runtime, _, _ in got["teams"]}
@@ -282,6 +288,15 @@ def test_torchs_idle_openmp_threads_stop_spinning_whatever_the_import_order(firs
     assert all(size == got["extra"] + 1 for _, size, _ in got["teams"]), got  # one new sleeper per missing one
     # the team's holder thread and its size - 1 OpenMP workers exist (besides the launch's own workers)
     assert got["new_tasks"] >= got["teams"][0][1], got
+
+
+@pytest.mark.parametrize("first", ["torch", "warpshape"])
+def test_warp_starts_quietly(first):
+    """Importing warpshape, starting Warp and building a kernel module at the first launch print nothing
+    (no banner, no module-load lines, no warning): a command's output is its own."""
+    got = _openmp_probe(first)
+    assert got["printed_at_start"] == ["3.0"]
+    assert got["stderr_at_start"] == ""
 
 
 def test_a_wait_policy_the_user_chose_is_kept():

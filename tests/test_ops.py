@@ -1,7 +1,5 @@
-"""warpshape.ops / warpshape.layers: Warp kernels against torch references, gradients, bad input, quiet start."""
-
-import subprocess
-import sys
+"""warpshape.ops / warpshape.layers: Warp kernels against torch references, gradients, bad input (the quiet
+start is checked in test_kernels.py's fresh processes)."""
 
 import numpy as np
 import pytest
@@ -275,13 +273,3 @@ def test_pool_matches_hierarchy(sphere):
     torch.testing.assert_close(Pool(levels[1].up, backend="torch")(xd), up(xd))
     # Buffers travel with state_dict.
     assert {"a_indptr", "a_indices", "a_values"} <= set(down.state_dict())
-
-
-def test_warp_starts_quietly():
-    code = (
-        "import torch; from warpshape.ops import spiral_gather;"
-        "print(spiral_gather(torch.ones(1, 2, 1), torch.tensor([[0, 1], [1, 2]])).sum().item())"
-    )
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
-    assert out.stdout.strip() == "3.0"
-    assert out.stderr == ""
