@@ -74,8 +74,17 @@ def test_coarse_levels_are_closed_manifolds(bumpy):
         assert len(np.unique(lv.faces)) == lv.num_vertices
 
 
-def test_deterministic_and_cached(bumpy, monkeypatch):
-    v, f = bumpy
+@pytest.fixture(scope="module")
+def small_bumpy():
+    """The same surface at 642 vertices: four builds of it check determinism and the cache."""
+    m = trimesh.creation.icosphere(subdivisions=3)
+    v = np.asarray(m.vertices)
+    v = v * (1 + 0.15 * np.sin(3 * v[:, :1]) * np.cos(2 * v[:, 1:2]))
+    return v, np.asarray(m.faces, dtype=np.int64)
+
+
+def test_deterministic_and_cached(small_bumpy, monkeypatch):
+    v, f = small_bumpy
     a = build_hierarchy(v, f, factors=(4, 2), use_cache=False)
     b = build_hierarchy(v, f, factors=(4, 2), use_cache=False)
     c1 = build_hierarchy(v, f, factors=(4, 2))  # writes the cache
@@ -95,7 +104,7 @@ def test_deterministic_and_cached(bumpy, monkeypatch):
             np.testing.assert_array_equal(x.kept, w.kept)
     # Another setting is another cache entry, not a stale hit.
     monkeypatch.undo()
-    assert [lv.num_vertices for lv in build_hierarchy(v, f, factors=(2,))] == [2562, 1281]
+    assert [lv.num_vertices for lv in build_hierarchy(v, f, factors=(2,))] == [642, 321]
 
 
 def test_bad_input(bumpy):
