@@ -38,7 +38,7 @@ step bench_spiral   python benchmarks/bench_spiral.py --device cuda
 step bench_scaling  python benchmarks/bench_scaling.py --device cuda
 step bench_train    python benchmarks/bench_train_step.py --device cuda --json "$out/train_step.json"
 step bench_train_small python benchmarks/bench_train_step.py --device cuda --batch 8 --vertices 2500
-step profile        python -m warpshape.profiler --device cuda --batch 32 --train-step --json "$out/profile.json"
+step profile        warpshape-profile --device cuda --batch-size 32 --train-step --json "$out/profile.json"
 
 echo
 echo "== summary ($out)"

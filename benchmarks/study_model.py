@@ -72,7 +72,7 @@ def main() -> int:
         SpiralConv.reset_parameters = he_reset
     print(f"study_model: {args.width:g}x the release's widths, normalize={not args.no_normalize}, "
           f"init={args.init}: {change}", flush=True)
-    from warpshape.train.cli import main as train
+    from warpshape.cli.train import main as train
 
     return train(rest)
 

@@ -249,7 +249,7 @@ def test_a_wrong_body_model_is_refused_before_the_sequences_are_read(amass, tmp_
 
 
 def _train_main(capsys, *args):
-    from warpshape.train.cli import main
+    from warpshape.cli.train import main
 
     try:
         code = main(list(args))

@@ -12,7 +12,7 @@ import pytest
 from warpshape.cli import transfer as transfer_cli, interpolate as interpolate_cli, retrieve as retrieve_cli
 from warpshape.datasets import load
 from warpshape.synthetic import write_amass_sequence
-from warpshape.train import cli as train_cli
+from warpshape.cli import train as train_cli
 
 from test_robustness import meshes, npz, refused, run, snapshot, train_args  # noqa: F401  (fixtures)
 

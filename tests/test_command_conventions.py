@@ -5,36 +5,36 @@ the descriptions are plain text."""
 from __future__ import annotations
 
 import argparse
+import importlib
 import shlex
 
 import pytest
 import torch
 
-from warpshape import experiments, profiler
-from warpshape.cli import (eval as eval_cli, transfer as transfer_cli, interpolate as interpolate_cli,
-                           retrieve as retrieve_cli, register as register_cli, render as render_cli)
 from warpshape.checks import best_device
+from warpshape.cli import COMMANDS
+from warpshape.cli import interpolate as interpolate_cli, render as render_cli
 from warpshape.cli.common import DEVICE_HELP, device_from
-from warpshape.train import cli as train_cli
 
-PARSERS = {
-    "warpshape-train": train_cli.build_parser,
-    "warpshape-experiment": experiments.build_parser,
-    "warpshape-eval": eval_cli.build_parser,
-    "warpshape-transfer": transfer_cli.build_parser,
-    "warpshape-interpolate": interpolate_cli.build_parser,
-    "warpshape-retrieve": retrieve_cli.build_parser,
-    "warpshape-register": register_cli.build_parser,
-    "warpshape-render": render_cli.build_parser,
-    "warpshape-profile": profiler.build_parser,
-}
+PARSERS = {prog: importlib.import_module(f"warpshape.cli.{module}").build_parser for prog, module in COMMANDS.items()}
+# Commands that run no model: pictures on the CPU, files written, cards listed.
+NO_DEVICE = ("warpshape-render", "warpshape-export", "warpshape-models")
+
+
+def test_every_installed_command_is_a_module_of_the_command_layer():
+    from pathlib import Path
+
+    tomllib = pytest.importorskip("tomllib")  # Python 3.11 on
+
+    scripts = tomllib.loads((Path(__file__).resolve().parents[1] / "pyproject.toml").read_text())["project"]["scripts"]
+    assert scripts == {prog: f"warpshape.cli.{module}:main" for prog, module in COMMANDS.items()}
 
 
 def _options(parser):
     return {flag: action for action in parser._actions for flag in action.option_strings}
 
 
-@pytest.mark.parametrize("prog", [prog for prog in PARSERS if prog != "warpshape-render"])  # render draws on the CPU
+@pytest.mark.parametrize("prog", [prog for prog in PARSERS if prog not in NO_DEVICE])
 def test_device_defaults_to_the_best_device_everywhere(prog):
     device = _options(PARSERS[prog]())["--device"]
     assert device.default is None and device.help == DEVICE_HELP
@@ -68,6 +68,8 @@ def test_the_examples_of_every_help_parse(prog):
     assert len(lines) >= 1
     for line in lines:
         words = shlex.split(line)
+        if ">" in words:  # the shell's redirection, no argument
+            words = words[: words.index(">")]
         if words[0] == "torchrun":  # torchrun ... -m warpshape.train ARGS
             words = words[words.index("warpshape.train"):]
         else:

@@ -127,7 +127,7 @@ def test_the_trainer_compiles_its_losses(tmp_path, monkeypatch):
 def test_compile_is_refused_without_a_cpp_compiler(monkeypatch, capsys, tmp_path):
     """On the CPU, inductor compiles C++: without a compiler, ``--compile`` is one line and exit code 2,
     before any data is made."""
-    from warpshape.train.cli import main
+    from warpshape.cli.train import main
 
     monkeypatch.setenv("PATH", str(tmp_path))
     monkeypatch.delenv("CXX", raising=False)

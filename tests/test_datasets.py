@@ -511,8 +511,8 @@ def test_smal_rejects_a_pose_std_that_is_not_a_positive_angle(bad):
 
 
 def test_data_preset_and_training_preset_are_both_reachable():
-    from warpshape.experiments import build_parser as experiment_parser
-    from warpshape.train.cli import build_parser as train_parser
+    from warpshape.cli.experiment import build_parser as experiment_parser
+    from warpshape.cli.train import build_parser as train_parser
 
     for parser, first in ((train_parser(), []), (experiment_parser(), ["table1"])):
         args = parser.parse_args([*first, "--preset", "paper", "--data-preset", "small"])

@@ -9,7 +9,7 @@ import pytest
 
 from warpshape.datasets import load
 from warpshape.evaluation import pca_reconstruction_errors
-from warpshape.experiments import main
+from warpshape.cli.experiment import main
 from warpshape.mesh import save_mesh
 
 TINY = ["--num-shapes", "6", "--num-poses", "4", "--vertices", "500", "--test-fraction", "0.34",
@@ -207,7 +207,7 @@ def _interrupt_table1_jobs(tmp_path, stop) -> tuple[int, str]:
     import time
 
     args = [a for a in TINY if a not in ("--epochs", "1")]
-    cmd = [sys.executable, "-m", "warpshape.experiments", "table1", "--dataset", "smal", *args,
+    cmd = [sys.executable, "-m", "warpshape.cli.experiment", "table1", "--dataset", "smal", *args,
            "--epochs", "200", "--jobs", "2", "--out", str(tmp_path / "x")]
     # A shell starts background jobs with SIGINT ignored, and Python keeps it so; a terminal does not.
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True,

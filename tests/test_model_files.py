@@ -14,12 +14,12 @@ import numpy as np
 import pytest
 import torch
 
-from warpshape import experiments
+from warpshape.cli import experiment as experiment_cli
 from warpshape.cli import eval as eval_cli, retrieve as retrieve_cli
 from warpshape.datasets import load
 from warpshape.datasets.body_model import read_model_file
 from warpshape.synthetic import body_model_arrays, write_amass_sequence, write_body_model
-from warpshape.train import cli as train_cli
+from warpshape.cli import train as train_cli
 
 from test_robustness import refused, train_args, write_npz
 
@@ -172,7 +172,7 @@ def test_body_model_options_of_every_command(tmp_path, marker, capsys, amass_roo
     v = np.load(small_run.parent / "tiny.npz")
     save_mesh(query, v["vertices"][0], v["faces"])
     refused(retrieve_cli.main, ["--checkpoint", str(small_run), "--query", str(query), "--by", "pose", *data], capsys, message)
-    refused(experiments.main, ["table1", *data, "--out", str(tmp_path / "exp")], capsys, message)
+    refused(experiment_cli.main, ["table1", *data, "--out", str(tmp_path / "exp")], capsys, message)
     assert not (tmp_path / "run").exists() and not (tmp_path / "exp").exists()
 
 

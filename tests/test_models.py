@@ -81,7 +81,7 @@ def test_an_unknown_name_is_one_line_listing_the_shipped_ones(shipped, capsys):
 
 
 def test_a_shipped_model_is_not_resumed(shipped, npz, tmp_path, capsys):
-    from warpshape.train import cli as train_cli
+    from warpshape.cli import train as train_cli
 
     out = tmp_path / "r"
     out.mkdir()

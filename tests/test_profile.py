@@ -15,15 +15,15 @@ KEYS = {"op", "backend", "device", "shape", "median_ms", "p10_ms", "p90_ms"}
 
 
 def _run(*args, timeout=120):
-    return subprocess.run([sys.executable, "-m", "warpshape.profiler", *args], capture_output=True, text=True,
+    return subprocess.run([sys.executable, "-m", "warpshape.cli.profile", *args], capture_output=True, text=True,
                           timeout=timeout)
 
 
 def test_cli_tiny_run_writes_records(tmp_path, capsys):
-    from warpshape.profiler import main  # in-process; the last test starts the program itself
+    from warpshape.cli.profile import main  # in-process; the last test starts the program itself
 
     out = tmp_path / "profile.json"
-    assert main(["--vertices", "600", "--batch", "2", "--repeat", "1", "--train-step", "--json", str(out)]) == 0
+    assert main(["--vertices", "600", "--batch-size", "2", "--repeat", "1", "--train-step", "--json", str(out)]) == 0
     stdout = capsys.readouterr().out
     records = json.loads(out.read_text())
     assert isinstance(records, list) and records
@@ -40,10 +40,10 @@ def test_cli_tiny_run_writes_records(tmp_path, capsys):
     assert "x warp" in stdout and "first call" in stdout
 
 
-@pytest.mark.parametrize("args", [["--batch", "0"], ["--vertices", "abc"], ["--device", "tpu"], ["--bogus"],
+@pytest.mark.parametrize("args", [["--batch-size", "0"], ["--batch", "2"], ["--vertices", "abc"], ["--device", "tpu"], ["--bogus"],
                                   ["--json", "/no/such/folder/out.json"]])
 def test_cli_bad_args_exit_2_in_one_line(args, capsys):
-    from warpshape.profiler import main  # in-process, as above
+    from warpshape.cli.profile import main  # in-process, as above
 
     with pytest.raises(SystemExit) as exc:
         main(args)

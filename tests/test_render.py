@@ -244,7 +244,7 @@ TINY = dict(num_shapes=6, num_poses=4, vertices=500, test_fraction=0.34)
 def run(tmp_path_factory):
     """A one-epoch run on a tiny quadruped set; the grid its trainer drew at the end is kept."""
     from warpshape.render import model_grid
-    from warpshape.train.cli import main as train
+    from warpshape.cli.train import main as train
 
     out = tmp_path_factory.mktemp("run")
     drawn = []

@@ -19,13 +19,13 @@ import pytest
 import torch
 import trimesh
 
-from warpshape import experiments
+from warpshape.cli import experiment as experiment_cli
 from warpshape.cli import (eval as eval_cli, transfer as transfer_cli, interpolate as interpolate_cli,
                            retrieve as retrieve_cli)
 from warpshape.files import atomic_write
 from warpshape.mesh import save_mesh
 from warpshape.model import load_model
-from warpshape.train import cli as train_cli
+from warpshape.cli import train as train_cli
 from warpshape.train.rundir import LOCK_NAME, RunLock
 from warpshape.train.trainer import Trainer, read_checkpoint
 
@@ -178,7 +178,7 @@ def test_outputs_that_cannot_be_written_are_refused_up_front(npz, run, meshes, t
     blocker.write_text("x")
     refused(train_cli.main, train_args(npz, blocker), capsys, f"--out {blocker}: is a file, not a folder")
     refused(train_cli.main, train_args(npz, blocker / "run"), capsys, f"{blocker} is a file, not a folder")
-    refused(experiments.main, ["table1", "--dataset", str(npz), "--out", str(blocker / "x")], capsys,
+    refused(experiment_cli.main, ["table1", "--dataset", str(npz), "--out", str(blocker / "x")], capsys,
             "is a file, not a folder")
     refused(transfer_cli.main, ["--checkpoint", str(run), "--shape", str(a), "--pose", str(b),
                                  "-o", str(blocker / "out.obj")], capsys, "is a file, not a folder")
@@ -245,12 +245,12 @@ def test_npz_datasets_work_in_every_tool(npz, run, meshes, tmp_path, capsys, mon
     monkeypatch.chdir(tmp_path)
     common = ["--dataset", str(npz), "--test-fraction", "0.25", "--epochs", "1", "--batch-size", "4",
               "--pairs", "4", "--val-pairs", "0", "--no-cache"]
-    assert experiments.main(["table1", *common]) == 0
+    assert experiment_cli.main(["table1", *common]) == 0
     assert (tmp_path / "experiments" / "tiny.npz" / "no-arap" / "checkpoint.pt").is_file()
     # table2 reuses the full run; this data has no parameters to score retrieval by, which it says
     with RunLock(tmp_path / "experiments" / "tiny.npz" / "full"):
-        refused(experiments.main, ["table2", *common], capsys, "is training into this folder")
-    refused(experiments.main, ["table2", *common], capsys, "retrieval")
+        refused(experiment_cli.main, ["table2", *common], capsys, "is training into this folder")
+    refused(experiment_cli.main, ["table2", *common], capsys, "retrieval")
 
 
 # --------------------------------------------------------------------------------------------------
@@ -355,7 +355,7 @@ def test_careless_arguments_are_refused_before_any_data_is_made(npz, run, meshes
     cases = [
         (train_cli.main, train_args(npz, out, "--seed", "-1"), "argument --seed: must be >= 0, got -1"),
         (train_cli.main, ["--dataset-seed", "-3", "--out", str(out)], "argument --dataset-seed: must be >= 0, got -3"),
-        (experiments.main, ["table1", "--seed", "-1", "--out", str(out)], "argument --seed: must be >= 0"),
+        (experiment_cli.main, ["table1", "--seed", "-1", "--out", str(out)], "argument --seed: must be >= 0"),
         (eval_cli.main, ["--checkpoint", str(run), "--seed", "-1"], "argument --seed: must be >= 0, got -1"),
         (train_cli.main, train_args(npz, out, "--lr", "inf"), "argument --lr: must be a finite number > 0, got inf"),
         (train_cli.main, train_args(npz, out, "--lr", "nan"), "must be a finite number > 0, got nan"),
@@ -380,7 +380,7 @@ def test_an_unusable_cache_folder_is_refused_in_one_line(npz, tmp_path, capsys, 
     for cache in (blocker, blocker / "sub"):
         monkeypatch.setenv("WARPSHAPE_CACHE", str(cache))
         for main, argv in ((train_cli.main, train_args(npz, tmp_path / "r")),
-                           (experiments.main, ["table1", "--out", str(tmp_path / "e")])):
+                           (experiment_cli.main, ["table1", "--out", str(tmp_path / "e")])):
             refused(main, argv, capsys, f"WARPSHAPE_CACHE {cache}: cannot be used as the cache ({blocker} is a file, "
                     "not a folder); set WARPSHAPE_CACHE to a folder that can be written")
     monkeypatch.undo()
@@ -644,7 +644,7 @@ def test_sigint_to_the_experiment_parent_alone_stops_its_runs(npz, tmp_path):
     import time
 
     out = tmp_path / "exp"
-    cmd = [sys.executable, "-m", "warpshape.experiments", "table1", "--dataset", str(npz), "--test-fraction",
+    cmd = [sys.executable, "-m", "warpshape.cli.experiment", "table1", "--dataset", str(npz), "--test-fraction",
            "0.25", "--epochs", "1000", "--batch-size", "4", "--jobs", "2", "--variant", "full", "--variant",
            "no-arap", "--device", "cpu", "--out", str(out)]
     ignore = lambda: signal.signal(signal.SIGINT, signal.SIG_IGN)  # noqa: E731  (as a shell's background job)

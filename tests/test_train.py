@@ -350,7 +350,7 @@ def _main(capsys, *args):
     reported as :func:`_cli` reports the program: returncode, stdout, stderr."""
     import types
 
-    from warpshape.train import cli as train_cli
+    from warpshape.cli import train as train_cli
 
     capsys.readouterr()
     try:

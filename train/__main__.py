@@ -1,5 +1,7 @@
+"""``python -m warpshape.train`` (and ``torchrun ... -m warpshape.train``): the ``warpshape-train`` command."""
+
 import sys
 
-from .cli import main
+from warpshape.cli.train import main
 
 sys.exit(main())

@@ -17,9 +17,11 @@ one checkpoint of one state.
 
 from __future__ import annotations
 
+import contextlib
 import importlib
 import os
 import signal
+import threading
 
 import torch
 import torch.distributed as dist
@@ -102,3 +104,34 @@ def threads_left() -> list[str]:
         if name in GROUP_THREADS:
             names.append(name)
     return sorted(names)
+
+
+def all_agree(ok: bool) -> bool:
+    """Whether every process is ``ok`` (so that one refusing does not leave the others waiting)."""
+    if not dist.is_initialized():
+        return ok
+    flag = torch.tensor([int(ok)], device="cuda" if dist.get_backend() == "nccl" else "cpu")
+    dist.all_reduce(flag, op=dist.ReduceOp.MIN)
+    return bool(flag.item())
+
+
+@contextlib.contextmanager
+def stop_at_a_step_boundary(trainer):
+    """While training: SIGTERM and SIGINT ask ``trainer`` (a :class:`~warpshape.train.trainer.Trainer`)
+    to stop at its next step boundary, after its checkpoint (the ranks then agree on it:
+    :func:`agreed_stop`); a second SIGINT raises ``KeyboardInterrupt`` at once."""
+
+    def ask(signum, frame):
+        if signum == signal.SIGINT and trainer.stop_requested:
+            raise KeyboardInterrupt
+        trainer.stop_requested = signum
+
+    if threading.current_thread() is not threading.main_thread():  # only the main thread gets signals
+        yield
+        return
+    previous = {s: signal.signal(s, ask) for s in (signal.SIGTERM, signal.SIGINT)}
+    try:
+        yield
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler)

@@ -1,6 +1,7 @@
-"""warpshape-profile: where the time goes, kernel family by kernel family, against torch and NumPy.
+"""Where the time goes, kernel family by kernel family, against torch and NumPy (the ``warpshape-profile``
+command: :mod:`warpshape.cli.profile`).
 
-    warpshape-profile [--device cpu|cuda] [--vertices N] [--batch B] [--channels C] [--repeat R]
+    warpshape-profile [--device cpu|cuda] [--vertices N] [--batch-size B] [--channels C] [--repeat R]
                       [--threads N] [--json OUT.json] [--train-step] [--fresh-cache]
 
 Every Warp kernel family of warpshape is timed next to its counterparts on the same inputs and device:
@@ -46,9 +47,7 @@ Defaults (V = 6890, B = 8, C = 16, 5 repeats) are a quick look on a CPU; the tra
 
 from __future__ import annotations
 
-import argparse
 import json
-import os
 import sys
 import tempfile
 import time
@@ -57,8 +56,6 @@ import warnings
 import numpy as np
 import torch
 
-from .cli.common import ArgumentParser, add_device_argument, device_from
-from .checks import int_at_least
 from .synthetic import closed_mesh, deformed_batch, random_anchors, synthetic_dataset
 from .arap import TorchARAP, rotations_from_svd
 
@@ -397,94 +394,3 @@ def profile_train_step(rep: Report, vertices, faces, batch, repeat, device, sync
         share = np.median([r["arap"] / r["total"] for r in runs])
         mps = batch / (np.median([r["total"] for r in runs]) / 1e3)
         print(f"{kernels} kernels: ARAP {100 * share:.1f} % of the step, {mps:.1f} meshes/s", flush=True)
-
-
-# --------------------------------------------------------------------------------------------------
-# command line
-# --------------------------------------------------------------------------------------------------
-def build_parser() -> argparse.ArgumentParser:
-    p = ArgumentParser(
-        prog="warpshape-profile",
-        description="Time every Warp kernel family of warpshape against its torch and NumPy counterparts "
-                    "(median ms, p10-p90 spread, ratio to Warp). The defaults are a quick look; the "
-                    "benchmarks in benchmarks/ time the training's sizes.",
-        examples=["warpshape-profile",
-                  "warpshape-profile --train-step --threads 1 --json profile.json",
-                  "warpshape-profile --device cuda --batch 32 --train-step"],
-    )
-    add_device_argument(p)
-    p.add_argument("--vertices", type=int_at_least(200), default=6890,
-                   help="mesh size V (default 6890, the SMPL template's; at least 200)")
-    p.add_argument("--batch", type=int_at_least(1), default=8,
-                   help="meshes per batch B (default 8, kept small for the CPU; the paper's training uses 64)")
-    p.add_argument("--channels", type=int_at_least(1), default=16,
-                   help="feature channels C of the gather and pooling ops (default 16)")
-    p.add_argument("--repeat", type=int_at_least(1), default=5,
-                   help="timed calls per op after the first (default 5)")
-    p.add_argument("--threads", type=int_at_least(1), default=None,
-                   help="CPU threads of torch and of the Warp launches (default: torch's choice; 1 avoids stalls "
-                        "when other jobs share the cores)")
-    p.add_argument("--json", metavar="OUT.json", help="also write the records to this file")
-    p.add_argument("--train-step", action="store_true",
-                   help="also time Trainer.step split into data/forward/arap/backward/optimizer, Warp vs torch kernels")
-    p.add_argument("--fresh-cache", action="store_true",
-                   help="use an empty Warp kernel cache, so first calls show the real compile time")
-    return p
-
-
-def main(argv=None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    try:
-        device = device_from(args.device)
-    except ValueError as exc:
-        parser.error(str(exc))
-    if device.type == "cuda" and device.index is None:
-        device = torch.device("cuda", torch.cuda.current_device())
-    if args.json:
-        folder = os.path.dirname(os.path.abspath(args.json))
-        if not os.path.isdir(folder):
-            parser.error(f"--json {args.json}: folder {folder} does not exist")
-
-    import warp as wp
-
-    from warpshape import warp_runtime as _warp
-
-    fresh = tempfile.TemporaryDirectory(prefix="warpshape-kernel-cache-") if args.fresh_cache else None
-    if fresh is not None:
-        wp.config.kernel_cache_dir = fresh.name  # read when Warp starts, so before init()
-    _warp.init()
-    if args.threads:
-        torch.set_num_threads(args.threads)
-    sync = synchronizer(device)
-    start = time.perf_counter()
-    vertices, faces = closed_mesh(args.vertices)
-    rep = Report(str(device))
-    load = os.getloadavg()
-    print(f"# warpshape-profile: device {device} ({torch.cuda.get_device_name(device) if device.type == 'cuda' else 'CPU'}), "
-          f"torch {torch.__version__} ({torch.get_num_threads()} threads), warp {wp.__version__}, "
-          f"{os.cpu_count()} CPUs, load {load[0]:.2f}/{load[1]:.2f}/{load[2]:.2f}")
-    print(f"# mesh V={len(vertices)} F={len(faces)}, B={args.batch}, C={args.channels}, repeat={args.repeat}; "
-          f"kernel cache {wp.config.kernel_cache_dir}{' (fresh)' if fresh else ''}")
-    print("# x warp = median / Warp's median: above 1, Warp is faster")
-    profile_spiral(rep, vertices, faces, args.batch, args.channels, args.repeat, device, sync)
-    profile_pooling(rep, vertices, faces, args.batch, args.channels, args.repeat, device, sync)
-    profile_arap(rep, vertices, faces, args.batch, args.repeat, device, sync)
-    if args.train_step:
-        profile_train_step(rep, vertices, faces, args.batch, args.repeat, device, sync)
-    print("\n## first call of each Warp op (module compile or kernel-cache load, plus the call itself)")
-    print(f"{'op':28s} {'first call ms':>14s} {'steady ms':>10s} {'overhead ms':>12s}")
-    for op, first, steady in rep.first_calls:
-        print(f"{op:28s} {first:14.1f} {steady:10.2f} {first - steady:12.1f}")
-    print(f"\n# total {time.perf_counter() - start:.1f} s")
-    if args.json:
-        with open(args.json, "w") as fh:
-            json.dump(rep.records, fh, indent=1)
-        print(f"# wrote {len(rep.records)} records to {args.json}")
-    if fresh is not None:
-        fresh.cleanup()
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())

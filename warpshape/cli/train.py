@@ -15,21 +15,18 @@ last checkpoint); ``--resume`` then goes on from that step as if the run had not
 from __future__ import annotations
 
 import argparse
-import contextlib
 import os
-import signal
 import sys
-import threading
 from pathlib import Path
 
-from warpshape.cli.common import DEVICE_HELP, ArgumentParser, os_error_message
-from warpshape.checks import (best_device, check_replaceable, check_writable, int_at_least, non_negative_float,
+from ..checks import (best_device, check_replaceable, check_writable, int_at_least, non_negative_float,
                               parse_device, positive_float, seed_number)
 
-from . import distributed
-from .rundir import PICTURES, RUN_FILES, RunLock, RunLocked, clear_run, holds_run
-from .config import PRESETS, VARIANTS, config_from_preset, preset_data_options
-from .trainer import Trainer, TrainingDiverged, TrainingStopped, build_model
+from ..train import distributed
+from ..train.config import PRESETS, VARIANTS, config_from_preset, preset_data_options
+from ..train.rundir import PICTURES, RUN_FILES, RunLock, RunLocked, clear_run, holds_run
+from ..train.trainer import Trainer, TrainingDiverged, TrainingStopped, build_model
+from .common import DEVICE_HELP, ArgumentParser, os_error_message
 
 DEFAULT_OUT = "runs"
 
@@ -142,18 +139,6 @@ def _cpp_compiler() -> str | None:
     return next((shutil.which(n) for n in names if shutil.which(n)), None)
 
 
-def _agree(ok: bool) -> bool:
-    """Whether every process is ``ok`` (so that one refusing does not leave the others waiting)."""
-    import torch
-    import torch.distributed as dist
-
-    if not dist.is_initialized():
-        return ok
-    flag = torch.tensor([int(ok)], device="cuda" if dist.get_backend() == "nccl" else "cpu")
-    dist.all_reduce(flag, op=dist.ReduceOp.MIN)
-    return bool(flag.item())
-
-
 def _check_up_front(args, parser, world: int) -> None:
     """What can be refused before any data is made: dataset options the data does not take, an unusable
     cache folder, a global batch that ``world`` processes cannot share equally."""
@@ -212,7 +197,7 @@ def _run(args, parser) -> int:
                     problem = str(exc)
                 except OSError as exc:
                     problem = f"--out {out}: {os_error_message(exc)}"
-            if not _agree(problem is None):
+            if not distributed.all_agree(problem is None):
                 parser.error(problem or "process 0 could not take the run folder")
             if args.overwrite and rank == 0:
                 clear_run(out)
@@ -307,7 +292,7 @@ def _fit(trainer: Trainer, parser, rank: int, world: int) -> int:
         + (f" x {world} processes" if world > 1 else "")
         + _resuming(trainer))
     try:
-        with _stop_at_a_step_boundary(trainer):
+        with distributed.stop_at_a_step_boundary(trainer):
             trainer.fit(log=say)
     except TrainingDiverged as exc:
         print(f"{parser.prog}: {exc}", file=sys.stderr)
@@ -332,24 +317,3 @@ def _resuming(trainer: Trainer) -> str:
     if trainer.saved_step is not None:
         return f"; resuming at epoch {trainer.epoch + 1}, step {trainer.saved_step} of {trainer.steps_per_epoch}"
     return f"; resuming after epoch {trainer.epoch}" if trainer.epoch else ""
-
-
-@contextlib.contextmanager
-def _stop_at_a_step_boundary(trainer: Trainer):
-    """While training: SIGTERM and SIGINT ask ``trainer`` to stop at its next step boundary (after its
-    checkpoint); a second SIGINT raises ``KeyboardInterrupt`` at once."""
-
-    def ask(signum, frame):
-        if signum == signal.SIGINT and trainer.stop_requested:
-            raise KeyboardInterrupt
-        trainer.stop_requested = signum
-
-    if threading.current_thread() is not threading.main_thread():  # only the main thread gets signals
-        yield
-        return
-    previous = {s: signal.signal(s, ask) for s in (signal.SIGTERM, signal.SIGINT)}
-    try:
-        yield
-    finally:
-        for s, handler in previous.items():
-            signal.signal(s, handler)
