@@ -318,7 +318,7 @@ def test_train_eval_and_retrieve_on_amass(amass, tmp_path, capsys, monkeypatch):
     from warpshape.checkpoint import read_checkpoint
     from warpshape.evaluation import pose_transfer_pairs
     from warpshape.mesh import save_mesh
-    from warpshape.model import load_model
+    from warpshape.checkpoint import load_model
 
     d, _, _ = amass
     out = tmp_path / "run"

@@ -12,12 +12,12 @@ import pytest
 import torch
 
 import warpshape
-from warpshape import export, models
+from warpshape import checkpoint, export, models
 from warpshape.cli import export as export_cli
 from warpshape.cli import eval as eval_cli, transfer as transfer_cli
 from warpshape.checkpoint import read_checkpoint
 from warpshape.mesh import load_mesh
-from warpshape.model import load_model
+from warpshape.checkpoint import load_model
 
 from test_robustness import npz, refused, run  # noqa: F401  (fixtures)
 
@@ -31,7 +31,7 @@ def shipped(run, tmp_path, monkeypatch):
     """The 1-epoch run packed as the shipped model ``tiny`` of a package folder of the test's own."""
     folder = tmp_path / "package"
     folder.mkdir()
-    monkeypatch.setattr(models, "_HERE", folder)
+    monkeypatch.setattr(checkpoint, "MODELS_DIR", folder)
     models.pack(run, folder / "tiny.pt", CARD, num_samples=3)
     return folder / "tiny.pt"
 

@@ -273,7 +273,7 @@ def _eval_errors(checkpoint, rows, cols):
     """``warpshape-eval``'s pose-transfer errors (mm) for the test-split pairs (rows x cols)."""
     from warpshape.datasets import load
     from warpshape.evaluation import pose_transfer_errors
-    from warpshape.model import load_model
+    from warpshape.checkpoint import load_model
 
     ds = load("smal", split="test", quiet=True, **TINY)
     pairs = np.array([(r, c) for r in rows for c in cols])
@@ -325,7 +325,7 @@ def test_cli_interpolation_strip_from_a_checkpoint(tmp_path, run, monkeypatch, c
     reconstruction."""
     from warpshape.datasets import load
     from warpshape.evaluation import centred
-    from warpshape.model import load_model
+    from warpshape.checkpoint import load_model
     from warpshape.render import figures
 
     seen = []

@@ -24,7 +24,7 @@ from warpshape.cli import (eval as eval_cli, transfer as transfer_cli, interpola
                            retrieve as retrieve_cli)
 from warpshape.files import atomic_write
 from warpshape.mesh import save_mesh
-from warpshape.model import load_model
+from warpshape.checkpoint import load_model
 from warpshape.cli import train as train_cli
 from warpshape.train.rundir import LOCK_NAME, RunLock
 from warpshape.train.trainer import Trainer, read_checkpoint

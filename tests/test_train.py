@@ -12,7 +12,8 @@ import pytest
 import torch
 
 from warpshape.datasets import load
-from warpshape.model import ModelConfig, ShapePoseAutoencoder, load_model
+from warpshape.checkpoint import load_model
+from warpshape.model import ModelConfig, ShapePoseAutoencoder
 from warpshape.train.losses import ConsistencyLoss, augment, mesh_size
 from warpshape.train.trainer import TrainConfig, Trainer, TrainingDiverged, TrainingStopped, read_checkpoint
 

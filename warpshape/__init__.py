@@ -17,7 +17,7 @@ __all__ = ["__version__", "load_model"]
 def __getattr__(name):
     # Lazy, so that ``import warpshape.kernels`` does not pull in torch and the model.
     if name == "load_model":
-        from .model import load_model
+        from .checkpoint import load_model
 
         return load_model
     raise AttributeError(f"module 'warpshape' has no attribute {name!r}")

@@ -13,9 +13,48 @@ import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 
-import torch
-
 CHECKPOINT_FORMAT = "warpshape-checkpoint-1"
+# The format of a shipped model file (warpshape.models): a checkpoint's model, recipe and view, float16
+# weights, no optimiser state, a card and held-out samples.
+MODEL_FORMAT = "warpshape-model-1"
+MODELS_DIR = Path(__file__).resolve().parent / "models"
+
+
+def shipped_names() -> list[str]:
+    """The shipped models' names, sorted (``["faces", "hands", "humans", "smal"]`` when all are there)."""
+    return sorted(p.stem for p in MODELS_DIR.glob("*.pt"))
+
+
+def _no_such(path) -> ValueError:
+    return ValueError(f"{path}: no such checkpoint, and no shipped model of that name "
+                      f"(shipped: {', '.join(shipped_names()) or 'none'}; warpshape-models lists them)")
+
+
+def shipped_path(name: str) -> Path:
+    """The file of the shipped model ``name``.
+
+    Raises:
+        ValueError: naming the shipped models, if ``name`` is none of them.
+    """
+    if name not in shipped_names():
+        raise _no_such(name)
+    return MODELS_DIR / f"{name}.pt"
+
+
+def resolve(checkpoint) -> Path:
+    """The file a ``--checkpoint`` value means: a path that exists (a checkpoint file or a run folder)
+    wins; else the shipped model of that name.
+
+    Raises:
+        ValueError: in one line, for a path that does not exist and names no shipped model; the message
+            lists the shipped models.
+    """
+    path = Path(checkpoint)
+    if path.exists():
+        return path
+    if str(checkpoint) in shipped_names():
+        return shipped_path(str(checkpoint))
+    raise _no_such(path)
 
 
 def read_checkpoint(path) -> dict:
@@ -30,14 +69,14 @@ def read_checkpoint(path) -> dict:
             (truncated, corrupt), holds Python objects other than tensors and plain values (refused
             unread: nothing in the file runs), or is not a warpshape checkpoint.
     """
-    from .models import MODEL_FORMAT, names, resolve
+    import torch  # here, so that naming a checkpoint (resolve, shipped_names) needs no torch
 
     given, path = str(path), resolve(path)
     if path.is_dir():
         path = path / "checkpoint.pt"
     if not path.is_file():
         shadowed = (f"; the folder {given} here is taken before the shipped model of that name (give a path to "
-                    "another folder, or run from another one)") if given in names() else ""
+                    "another folder, or run from another one)") if given in shipped_names() else ""
         raise ValueError(f"{path}: no such checkpoint{shadowed}")
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=True)
@@ -202,3 +241,18 @@ def load_trained(path, device=None) -> Trained:
         raise ValueError(f"{path}: {exc}") from None
     info = dict(ckpt.get("dataset") or {})
     return Trained(model.to(device or "cpu").eval(), str(path), ckpt, info, dataset_view(info.get("name")))
+
+
+def load_model(path, device=None):
+    """Rebuild a trained model from a checkpoint written by ``warpshape-train``, or a shipped model.
+
+    Args:
+        path: ``checkpoint.pt`` (or a folder holding one), or a shipped model's name (``"smal"``,
+            ``"humans"``, ``"hands"``, ``"faces"``: :mod:`warpshape.models`); a path that exists wins.
+        device: where to put the model (default: CPU).
+
+    Returns:
+        The :class:`~warpshape.model.ShapePoseAutoencoder` in eval mode (:func:`load_trained` also gives
+        its dataset and view).
+    """
+    return load_trained(path, device).model

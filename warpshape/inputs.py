@@ -10,17 +10,10 @@ from __future__ import annotations
 import numpy as np
 
 from . import messages
-from .mesh import load_mesh
+from .mesh import has_template_topology, load_mesh
 from .units import SIZE_RATIO_LIMIT, mesh_size, scale_advice
 
-__all__ = ["as_model_mesh", "has_template_topology", "read_model_mesh", "read_template_mesh", "warn_if_out_of_scale"]
-
-
-def has_template_topology(vertices: np.ndarray, faces: np.ndarray, model) -> bool:
-    """Whether a mesh ``(V, 3)``, ``(F, 3)`` int has ``model``'s template topology: its vertex count and
-    the same faces in the same order (the one test of it; every other topology is registered)."""
-    expect = model.faces.cpu().numpy()
-    return len(vertices) == model.num_vertices and faces.shape == expect.shape and np.array_equal(faces, expect)
+__all__ = ["as_model_mesh", "read_model_mesh", "read_template_mesh", "warn_if_out_of_scale"]
 
 
 def read_template_mesh(path, model, scale: float = 1.0) -> np.ndarray:

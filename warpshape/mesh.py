@@ -276,3 +276,13 @@ def _template_cached(face_bytes: bytes, num_faces: int, num_vertices: int) -> Te
     for a in (edges, indptr, indices):
         a.setflags(write=False)
     return Template(faces, num_vertices, edges, indptr, indices, digest)
+
+
+def has_template_topology(vertices: np.ndarray, faces: np.ndarray, model) -> bool:
+    """Whether a mesh ``(V, 3)``, ``(F, 3)`` int has ``model``'s template topology: its vertex count and
+    the same faces in the same order (the one test of it; every other topology is registered).
+
+    ``model``: anything with ``num_vertices`` and ``faces`` (a ``(F, 3)`` tensor), as
+    :class:`~warpshape.model.ShapePoseAutoencoder`."""
+    expect = model.faces.cpu().numpy()
+    return len(vertices) == model.num_vertices and faces.shape == expect.shape and np.array_equal(faces, expect)

@@ -439,20 +439,4 @@ def _check_state(model: nn.Module, state, strict: bool) -> None:
                                  "(these buffers follow from the topology; a state dict must come with its hierarchy)")
 
 
-def load_model(path, device=None) -> ShapePoseAutoencoder:
-    """Rebuild a trained model from a checkpoint written by ``warpshape-train``, or a shipped model.
-
-    Args:
-        path: ``checkpoint.pt`` (or a folder holding one), or a shipped model's name (``"smal"``,
-            ``"humans"``, ``"hands"``, ``"faces"``: :mod:`warpshape.models`); a path that exists wins.
-        device: where to put the model (default: CPU).
-
-    Returns:
-        The model in eval mode (:func:`warpshape.checkpoint.load_trained` also gives its dataset and view).
-    """
-    from .checkpoint import load_trained
-
-    return load_trained(path, device).model
-
-
-__all__ = ["ModelConfig", "ShapePoseAutoencoder", "default_code_sizes", "load_model"]
+__all__ = ["ModelConfig", "ShapePoseAutoencoder", "default_code_sizes"]

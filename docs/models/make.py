@@ -50,7 +50,7 @@ def main() -> int:
     from warpshape import models
     from warpshape.checkpoint import load_data, read_checkpoint
     from warpshape.evaluation import evaluate
-    from warpshape.model import load_model
+    from warpshape.checkpoint import load_model
 
     run = Path(args.run)
     ckpt = read_checkpoint(run)

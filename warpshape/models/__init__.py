@@ -18,50 +18,14 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+from ..checkpoint import MODEL_FORMAT, read_checkpoint, resolve  # noqa: F401  (warpshape.models' names too)
+from ..checkpoint import shipped_names as names
+from ..checkpoint import shipped_path as path_of
+
 __all__ = ["MODEL_FORMAT", "card", "card_markdown", "names", "pack", "path_of", "resolve", "samples", "samples_of"]
-
-MODEL_FORMAT = "warpshape-model-1"
-_HERE = Path(__file__).resolve().parent
-
-
-def names() -> list[str]:
-    """The shipped models' names, sorted (``["faces", "hands", "humans", "smal"]`` when all are there)."""
-    return sorted(p.stem for p in _HERE.glob("*.pt"))
-
-
-def path_of(name: str) -> Path:
-    """The file of the shipped model ``name``.
-
-    Raises:
-        ValueError: naming the shipped models, if ``name`` is none of them.
-    """
-    if name not in names():
-        raise ValueError(f"{name}: no such checkpoint, and no shipped model of that name "
-                         f"(shipped: {', '.join(names()) or 'none'}; warpshape-models lists them)")
-    return _HERE / f"{name}.pt"
-
-
-def resolve(checkpoint) -> Path:
-    """The file a ``--checkpoint`` value means: a path that exists (a checkpoint file or a run folder)
-    wins; else the shipped model of that name.
-
-    Raises:
-        ValueError: in one line, for a path that does not exist and names no shipped model; the message
-            lists the shipped models.
-    """
-    path = Path(checkpoint)
-    if path.exists():
-        return path
-    if str(checkpoint) in names():
-        return path_of(str(checkpoint))
-    shipped = ", ".join(names()) or "none"
-    raise ValueError(f"{path}: no such checkpoint, and no shipped model of that name (shipped: {shipped}; "
-                     "warpshape-models lists them)")
 
 
 def _read(name: str) -> dict:
-    from ..checkpoint import read_checkpoint
-
     return read_checkpoint(path_of(name))
 
 
@@ -104,7 +68,7 @@ def pack(checkpoint, out, card: dict, num_samples: int = 8, seed: int = 0) -> Pa
     import numpy as np
     import torch
 
-    from ..checkpoint import load_data, read_checkpoint
+    from ..checkpoint import load_data
     from ..export import pick_meshes
     from ..files import atomic_write
     from ..model import ShapePoseAutoencoder

@@ -49,7 +49,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..inputs import has_template_topology
+from ..mesh import has_template_topology
 from ..units import SIZE_RATIO_LIMIT, mesh_size
 from .config import RegisterConfig
 from .fit import fit_latent
