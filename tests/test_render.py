@@ -438,3 +438,37 @@ def test_strip_row_labels_are_wrapped_to_fit_short_rows(tmp_path, ball, monkeypa
     assert "shape code\n(pose kept)" in drawn
     assert "shape\ninterpolation" in drawn  # words are not cut
     assert "pose\ncode (shape kept)" in drawn
+
+
+@pytest.mark.parametrize("residual_mm", [0.0, 12.5])
+def test_the_registration_pictures_colour_bar_is_inside_the_picture(tmp_path, ball, monkeypatch, residual_mm):
+    """The colour bar's label and tick labels lie within the figure (a label longer than the bar is broken
+    into lines), and an exact registration gets a readable scale instead of one of micrometres."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+
+    from warpshape.render import layout
+
+    v, f = ball
+    seen = []
+    original = layout.save_png
+
+    def check(fig, path):
+        renderer = FigureCanvasAgg(fig).get_renderer()
+        fig.draw(renderer)
+        bar = fig.axes[-1]
+        lo, hi = bar.get_ylim()
+        drawn = [t for t, y in zip(bar.get_yticklabels(), bar.get_yticks()) if lo <= y <= hi]  # the rest are not drawn
+        texts = [bar.yaxis.label, bar.yaxis.get_offset_text(), *drawn]
+        for text in texts:
+            if text.get_text():
+                box = text.get_window_extent(renderer)
+                assert 0 <= box.x0 and box.x1 <= fig.bbox.width and 0 <= box.y0 and box.y1 <= fig.bbox.height, \
+                    (text.get_text(), box, fig.bbox)
+        seen.append((bar.yaxis.label.get_text(), bar.yaxis.get_offset_text().get_text()))
+        return original(fig, path)
+
+    monkeypatch.setattr(layout, "save_png", check)
+    residuals = np.full(len(v), residual_mm, dtype=np.float32)
+    render.registration_figure(v, f, v, f, residuals, tmp_path / "reg.png")
+    (label, offset), = seen
+    assert " ".join(label.split()) == "distance to the registration (mm)" and offset == ""

@@ -235,7 +235,7 @@ def registration_figure(input_vertices, input_faces, registered_vertices, templa
         residuals_mm: ``(N,)`` per input vertex (:attr:`warpshape.register.Registration.residuals_mm`).
         path: the PNG to write (parent folders are created; written atomically).
         title: a line above the panels. view: a :class:`View` or preset name (default the quadruped's).
-        vmax_mm: top of the colour scale (default the 99th percentile of the residuals).
+        vmax_mm: top of the colour scale (default the 99th percentile of the residuals, at least 0.01).
 
     Returns:
         ``path`` as a ``Path``. The panels share one metric scale.
@@ -248,7 +248,8 @@ def registration_figure(input_vertices, input_faces, registered_vertices, templa
     res = as_array(residuals_mm, "residuals_mm")
     if res.shape != (len(v_in),) or not np.all(np.isfinite(res)):
         raise ValueError(f"residuals_mm: expected {len(v_in)} finite values, got shape {res.shape}")
-    vmax = float(vmax_mm) if vmax_mm is not None else max(float(np.percentile(res, 99)), 1e-6)
+    # (a floor of 0.01 mm, so that an exact registration gets a readable scale, not one of 1e-6 mm)
+    vmax = float(vmax_mm) if vmax_mm is not None else max(float(np.percentile(res, 99)), 0.01)
     window = Windows([v_in, v_reg], view, "shared")
     sheet = Sheet(1, 3, window.shared, title=title, colorbar=True)
     render_mesh(v_in, f_in, sheet.panel(0, 0, f"input, {len(v_in)} vertices"), view, color=SOURCE_COLOR,

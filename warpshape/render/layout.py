@@ -8,6 +8,7 @@ metres, each mesh standing on the window's floor line, so a small cat next to a 
 
 from __future__ import annotations
 
+import textwrap
 from pathlib import Path
 from typing import Sequence
 
@@ -34,7 +35,7 @@ class Sheet:
         # thin sliver nor a long tail a letterbox.
         self.ph = PANEL_INCHES * float(np.clip(window[1] / window[0], 0.45, 1.8))
         self.gap = 0.06
-        self.left, self.right = left, right + (0.9 if colorbar else 0.0)
+        self.left, self.right = left, right + (1.05 if colorbar else 0.0)  # the bar, its ticks and two lines of label
         self.top = 0.42 if title else 0.08
         self.bottom = 0.06
         self.cell_h = self.ph + LABEL_INCHES
@@ -62,14 +63,27 @@ class Sheet:
         return ax
 
     def colorbar(self, mappable, label: str, extend: str = "neither"):
-        """A colour bar right of the panels, centred on them, at most 3 inches tall."""
+        """A colour bar right of the panels, centred on them, at most 3 inches tall; its end ticks' labels
+        and its label stay inside the figure."""
         x = (self.width - self.right + 0.25) / self.width
-        h = min(self.rows * self.cell_h, 3.0)
+        h = min(self.rows * self.cell_h - 0.15, 3.0)  # half a tick label's height free at each end
         y = (self.height - self.top - 0.5 * self.rows * self.cell_h - 0.5 * h) / self.height
         cax = self.fig.add_axes((x, y, 0.14 / self.width, h / self.height))
         bar = self.fig.colorbar(mappable, cax=cax, extend=extend)
-        bar.set_label(label, fontsize=8)
         bar.ax.tick_params(labelsize=7)
+        bar.set_label(label, fontsize=8)
+        # A label longer than the bar runs off the figure: break it into lines until it fits.
+        from matplotlib.backends.backend_agg import FigureCanvasAgg
+
+        renderer = (self.fig.canvas if isinstance(self.fig.canvas, FigureCanvasAgg)
+                    else FigureCanvasAgg(self.fig)).get_renderer()
+        width = len(label)
+        while width > 8:
+            box = bar.ax.yaxis.label.get_window_extent(renderer)
+            if box.y0 >= 0 and box.y1 <= self.fig.bbox.height and box.x1 <= self.fig.bbox.width:
+                break
+            width = max(8, int(width * 0.75))
+            bar.set_label(textwrap.fill(label, width), fontsize=8)
 
     def save(self, path) -> Path:
         """Write the sheet as a PNG (:func:`save_png`)."""
