@@ -7,13 +7,18 @@ import trimesh
 from warpshape.hierarchy import build_hierarchy, from_arrays, level_sizes, to_arrays
 
 
-@pytest.fixture(scope="module")
-def bumpy():
-    """A closed, smooth, non-convex surface (2562 vertices)."""
-    m = trimesh.creation.icosphere(subdivisions=4)
+def _bumpy(subdivisions: int):
+    """A closed, smooth, non-convex surface: a bumped icosphere (``10 * 4**subdivisions + 2`` vertices)."""
+    m = trimesh.creation.icosphere(subdivisions=subdivisions)
     v = np.asarray(m.vertices)
     v = v * (1 + 0.15 * np.sin(3 * v[:, :1]) * np.cos(2 * v[:, 1:2]))
     return v, np.asarray(m.faces, dtype=np.int64)
+
+
+@pytest.fixture(scope="module")
+def bumpy():
+    """The surface at 2562 vertices."""
+    return _bumpy(4)
 
 
 def test_sizes_follow_ceil(bumpy):
@@ -77,10 +82,7 @@ def test_coarse_levels_are_closed_manifolds(bumpy):
 @pytest.fixture(scope="module")
 def small_bumpy():
     """The same surface at 642 vertices: four builds of it check determinism and the cache."""
-    m = trimesh.creation.icosphere(subdivisions=3)
-    v = np.asarray(m.vertices)
-    v = v * (1 + 0.15 * np.sin(3 * v[:, :1]) * np.cos(2 * v[:, 1:2]))
-    return v, np.asarray(m.faces, dtype=np.int64)
+    return _bumpy(3)
 
 
 def test_deterministic_and_cached(small_bumpy, monkeypatch):
