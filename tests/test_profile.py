@@ -41,7 +41,7 @@ def test_cli_tiny_run_writes_records(tmp_path, capsys):
 
 
 @pytest.mark.parametrize("args", [["--batch-size", "0"], ["--batch", "2"], ["--vertices", "abc"], ["--device", "tpu"], ["--bogus"],
-                                  ["--json", "/no/such/folder/out.json"]])
+                                  ["--json", f"{__file__}/out.json"]])  # under a file: refused even for root
 def test_cli_bad_args_exit_2_in_one_line(args, capsys):
     from warpshape.cli.profile import main  # in-process, as above
 
