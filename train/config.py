@@ -21,7 +21,7 @@ ARAP_BACKENDS = ("warp", "torch", "numpy")
 # hour, with room for a slower machine, at batch 8 (batch 16 learned less per mesh seen in the same
 # time; other learning rates than 1e-3 did worse); 19 epochs, two more than the fewest that bring the
 # held-out reconstruction under 20 mm. "long": the quick preset's model and recipe over 48 epochs,
-# within an hour. The README has what each takes and reaches, docs/learning_curves.md the
+# within an hour. docs/training.md has what each takes and reaches, docs/learning_curves.md the
 # measurements behind every quick-preset choice.
 # Both CPU presets give T's scale per mesh, to the size of a random training mesh ("size"): the
 # quadrupeds span 10x in size and the release's +-30 % per batch let the pose code carry it; hiding it

@@ -5,8 +5,8 @@ An implementation of Zhou, Bhatnagar and Pons-Moll, "Unsupervised Shape and Pose
 
 The package's own namespace holds :func:`load_model` (a trained model from its checkpoint); the parts
 are its modules: ``warpshape.model``, ``warpshape.arap``, ``warpshape.datasets``, ``warpshape.register``,
-``warpshape.evaluation``, ``warpshape.train`` and the others listed in the README's layout. Importing
-it changes nothing in the environment.
+``warpshape.evaluation``, ``warpshape.train``, ``warpshape.cli`` and the others listed in docs/layout.md.
+Importing it changes nothing in the environment.
 """
 
 __version__ = "0.2.0"

@@ -46,7 +46,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--jobs", type=int_at_least(1), default=1,
                    help="table1 and extrapolation: train this many variants (folds) at once, each in its own "
                         "process with its share of the CPU threads (default 1; on a small CPU, one-thread runs "
-                        "side by side do more work than one run on every thread: README, benchmarks/RESULTS.md)")
+                        "side by side do more work than one run on every thread: benchmarks/RESULTS.md)")
     p.add_argument("--variant", choices=VARIANTS, action="append", default=None,
                    help="table1: a variant to train and tabulate, repeat for several (default all four); "
                         "extrapolation: the one variant to train per fold (default full)")

@@ -49,7 +49,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help=f"training schedule. quick (default): a useful model on a small CPU "
                         f"({PRESETS['quick']['epochs']} epochs); long: the same over {PRESETS['long']['epochs']} "
                         "epochs; paper: the release's (200 epochs, batch 64), with smal's paper-sized data unless "
-                        "--data-preset says otherwise (the README has what each takes and reaches)")
+                        "--data-preset says otherwise (docs/training.md has what each takes and reaches)")
     t.add_argument("--out", default=None, help=f"output folder (default {DEFAULT_OUT}/<dataset>)")
     t.add_argument("--epochs", type=int_at_least(1), default=None,
                    help="epochs (default: the preset's; with --resume, the run's own)")
