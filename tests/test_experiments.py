@@ -127,7 +127,7 @@ def test_extrapolation_on_a_coma_layout_folder(tmp_path, capsys):
     assert "| **average** |" in text and "PCA-8 (mm)" in text and "n/a" in text
     from warpshape.checkpoint import read_checkpoint
 
-    # data with expression classes train with a tenth of the release's noise (train.trainer.default_noise)
+    # data with expression classes train with a tenth of the release's noise (train.config.default_noise)
     assert read_checkpoint(out / "fold_00")["train_config"]["noise"] == 0.001
     for fold in ("fold_00", "fold_01"):
         one, two = _checkpoint_tensors(out / fold / "checkpoint.pt"), _checkpoint_tensors(both / fold / "checkpoint.pt")
