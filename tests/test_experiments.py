@@ -189,10 +189,12 @@ def test_table1_jobs_finishes_the_others_when_one_fails(tmp_path, capsys):
     from warpshape.train.rundir import RunLock
 
     out = tmp_path / "x"
+    # Three runs, two at a time: supervised waits for a free slot, which no-arap's failure gives first.
+    variants = ["--variant", "full", "--variant", "no-arap", "--variant", "supervised"]
     with RunLock(out / "no-arap"), pytest.raises(SystemExit):  # "another process" trains no-arap
-        main(["table1", "--dataset", "smal", *TINY, "--jobs", "2", "--out", str(out)])
+        main(["table1", "--dataset", "smal", *TINY, *variants, "--jobs", "2", "--out", str(out)])
     assert "no-arap" in capsys.readouterr().err
-    for variant in ("full", "no-self-consistency", "supervised"):
+    for variant in ("full", "supervised"):
         assert (out / variant / "checkpoint.pt").is_file(), variant
     assert not (out / "no-arap" / "checkpoint.pt").exists()
 
